@@ -1,0 +1,349 @@
+"""Surfaces: the triangle mesh every acquisition path produces and every recognition stage takes.
+
+Two data types live here, with the one conversion between them:
+
+`RangeGrid`
+    What a scanner measures: a point per camera pixel, in millimetres in the
+    camera frame (OpenCV axes: x right, y down, z forward), a validity mask and
+    an optional texture (grayscale, linear, 0..1). The coded-light decoder
+    (`acquisition`) and the virtual range scanner (`sim`) both make one.
+
+`Surface`
+    A triangle mesh in millimetres with an optional per-vertex albedo. It is
+    what `RangeGrid.to_surface` gives, what PLY files hold and what
+    `recognition.preprocess` starts from.
+
+PLY files are binary little-endian with vertex properties x, y, z (float32),
+red, green, blue (uchar: the albedo as gray, for viewers) and `albedo`
+(float32, 0..1); faces are `vertex_indices` lists. `read_ply` also accepts
+ASCII and big-endian PLY from other tools, with or without albedo.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from facescan.errors import FacescanError
+
+# A range-grid edge longer than this many times the median edge is taken to
+# bridge a depth jump (nose side, chin over neck) and is not triangulated.
+DEPTH_JUMP_EDGE_FACTOR = 4.0
+
+
+@dataclass
+class Surface:
+    """A triangle mesh in millimetres.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64
+        Vertex positions in mm. The frame is named in ``meta['frame']``
+        ('camera' for scans, 'model' for the face model's own axes).
+    faces : (m, 3) int64
+        Vertex indices of each triangle, counter-clockwise seen from outside
+        (for a scan: seen from the camera).
+    albedo : (n,) float32 or None
+        Grayscale reflectance per vertex, linear, in [0, 1].
+    meta : dict
+        JSON-serialisable facts about where the surface came from.
+    pixel : (n, 2) int64 or None
+        (row, col) of the range-grid pixel each vertex came from, for surfaces
+        made by `RangeGrid.to_surface`; not stored in PLY files.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    albedo: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+    pixel: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int64)
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
+            raise FacescanError(f"surface vertices must be an (n, 3) array, got shape {self.vertices.shape}")
+        if self.faces.size == 0:
+            self.faces = self.faces.reshape(0, 3)
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise FacescanError(f"surface faces must be an (m, 3) array of vertex indices, got shape {self.faces.shape}")
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= len(self.vertices)):
+            raise FacescanError(
+                f"surface faces index vertices 0..{len(self.vertices) - 1} but hold indices "
+                f"{self.faces.min()}..{self.faces.max()}: the face list does not belong to these vertices"
+            )
+        if self.albedo is not None:
+            self.albedo = np.ascontiguousarray(self.albedo, dtype=np.float32).reshape(-1)
+            if len(self.albedo) != len(self.vertices):
+                raise FacescanError(
+                    f"surface albedo has {len(self.albedo)} values for {len(self.vertices)} vertices"
+                )
+        if self.pixel is not None:
+            self.pixel = np.asarray(self.pixel, dtype=np.int64).reshape(-1, 2)
+            if len(self.pixel) != len(self.vertices):
+                raise FacescanError(f"surface pixel map has {len(self.pixel)} rows for {len(self.vertices)} vertices")
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.faces)
+
+    def copy(self) -> "Surface":
+        return Surface(self.vertices.copy(), self.faces.copy(),
+                       None if self.albedo is None else self.albedo.copy(), json.loads(json.dumps(self.meta)),
+                       None if self.pixel is None else self.pixel.copy())
+
+    def submesh(self, keep: np.ndarray) -> "Surface":
+        """The surface restricted to vertices where `keep` (n,) bool is True; faces need all three kept."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (self.n_vertices,):
+            raise FacescanError(f"submesh mask must have one entry per vertex ({self.n_vertices}), got {keep.shape}")
+        new_index = np.full(self.n_vertices, -1, dtype=np.int64)
+        new_index[keep] = np.arange(int(keep.sum()))
+        faces = new_index[self.faces]
+        faces = faces[(faces >= 0).all(axis=1)]
+        albedo = None if self.albedo is None else self.albedo[keep]
+        pixel = None if self.pixel is None else self.pixel[keep]
+        return Surface(self.vertices[keep], faces, albedo, dict(self.meta), pixel)
+
+
+@dataclass
+class RangeGrid:
+    """A range image: one 3-D point per camera pixel.
+
+    Attributes
+    ----------
+    points : (H, W, 3) float64
+        Point seen by each pixel, mm, camera frame (x right, y down, z forward);
+        NaN where `valid` is False.
+    valid : (H, W) bool
+        Pixels with a measurement.
+    texture : (H, W) float32 or None
+        Grayscale intensity per pixel, linear, in [0, 1].
+    meta : dict
+        JSON-serialisable facts (resolution, source, defect model, ...).
+    """
+
+    points: np.ndarray
+    valid: np.ndarray
+    texture: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.points = np.asarray(self.points, dtype=np.float64)
+        self.valid = np.asarray(self.valid, dtype=bool)
+        if self.points.ndim != 3 or self.points.shape[2] != 3:
+            raise FacescanError(f"range grid points must be (H, W, 3), got shape {self.points.shape}")
+        if self.valid.shape != self.points.shape[:2]:
+            raise FacescanError(f"range grid mask has shape {self.valid.shape}, points {self.points.shape[:2]}")
+        if self.texture is not None:
+            self.texture = np.asarray(self.texture, dtype=np.float32)
+            if self.texture.shape != self.valid.shape:
+                raise FacescanError(f"range grid texture has shape {self.texture.shape}, mask {self.valid.shape}")
+        # A pixel is valid only if its point is finite: NaNs never leak into a mesh.
+        self.valid = self.valid & np.isfinite(self.points).all(axis=2)
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(self.valid.mean()) if self.valid.size else 0.0
+
+    def to_surface(self, *, max_edge_mm: float | None = None) -> Surface:
+        """Triangulate valid neighbouring pixels into a mesh, dropping edges across depth jumps.
+
+        Each 2x2 pixel cell gives up to two triangles (split along the shorter
+        diagonal). A triangle is kept when its three pixels are valid and none
+        of its edges is longer than `max_edge_mm` (default: DEPTH_JUMP_EDGE_FACTOR
+        times the median horizontal edge). Unused vertices are dropped; the
+        surface's `pixel` holds the (row, col) of every vertex.
+        """
+        H, W = self.valid.shape
+        if int(self.valid.sum()) < 3:
+            raise FacescanError(
+                f"range grid has {int(self.valid.sum())} valid pixels of {H * W}: nothing to triangulate "
+                "(is anything in front of the scanner, and is it lit?)"
+            )
+        idx = np.arange(H * W).reshape(H, W)
+        p = self.points.reshape(-1, 3)
+        a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+        v = self.valid.ravel()
+
+        def length(i, j):
+            return np.linalg.norm(p[i] - p[j], axis=1)
+
+        if max_edge_mm is None:
+            horizontal = length(a, b)[v[a] & v[b]]
+            if horizontal.size == 0:
+                raise FacescanError("range grid has no two horizontally adjacent valid pixels: nothing to triangulate")
+            max_edge_mm = DEPTH_JUMP_EDGE_FACTOR * float(np.median(horizontal))
+        with np.errstate(invalid="ignore"):
+            ab, ac, bd, cd, ad, bc = (length(a, b), length(a, c), length(b, d), length(c, d), length(a, d), length(b, c))
+        split_ad = np.nan_to_num(ad, nan=np.inf) <= np.nan_to_num(bc, nan=np.inf)
+        # Image rows grow downward, so (a, c, d) is counter-clockwise seen from the camera.
+        tri1 = np.where(split_ad[:, None], np.stack([a, c, d], 1), np.stack([a, c, b], 1))
+        tri2 = np.where(split_ad[:, None], np.stack([a, d, b], 1), np.stack([b, c, d], 1))
+        e1 = np.where(split_ad, np.fmax(np.fmax(ac, cd), ad), np.fmax(np.fmax(ac, bc), ab))
+        e2 = np.where(split_ad, np.fmax(np.fmax(ad, bd), ab), np.fmax(np.fmax(bc, cd), bd))
+        faces = np.concatenate([tri1[v[tri1].all(1) & (e1 <= max_edge_mm)],
+                                tri2[v[tri2].all(1) & (e2 <= max_edge_mm)]])
+        used = np.zeros(H * W, dtype=bool)
+        used[faces.ravel()] = True
+        new_index = np.full(H * W, -1, dtype=np.int64)
+        new_index[used] = np.arange(int(used.sum()))
+        rows, cols = np.divmod(np.flatnonzero(used), W)
+        albedo = None if self.texture is None else self.texture.ravel()[used]
+        meta = dict(self.meta, frame=self.meta.get("frame", "camera"), units="mm",
+                    grid_shape=[H, W], max_edge_mm=float(max_edge_mm))
+        return Surface(p[used], new_index[faces], albedo, meta, pixel=np.stack([rows, cols], 1))
+
+
+# --------------------------------------------------------------------------- PLY
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+def write_ply(surface: Surface, path: str | Path) -> Path:
+    """Write `surface` as binary little-endian PLY (see module docstring); returns the path.
+
+    The file is written to a temporary name and renamed, so a crash never
+    leaves a half-written mesh under the final name.
+    """
+    path = Path(path)
+    n, m = surface.n_vertices, surface.n_faces
+    has_albedo = surface.albedo is not None
+    vertex_fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if has_albedo:
+        vertex_fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("albedo", "<f4")]
+    vertex = np.empty(n, dtype=vertex_fields)
+    vertex["x"], vertex["y"], vertex["z"] = surface.vertices.T
+    if has_albedo:
+        gray = np.clip(np.rint(surface.albedo * 255.0), 0, 255).astype(np.uint8)
+        vertex["red"] = vertex["green"] = vertex["blue"] = gray
+        vertex["albedo"] = surface.albedo
+    face = np.empty(m, dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face["n"], face["v"] = 3, surface.faces
+    comments = [f"comment facescan {json.dumps({k: v for k, v in surface.meta.items() if k != 'pixel'})}"]
+    header = ["ply", "format binary_little_endian 1.0", *comments, "comment units mm",
+              f"element vertex {n}", "property float x", "property float y", "property float z"]
+    if has_albedo:
+        header += ["property uchar red", "property uchar green", "property uchar blue", "property float albedo"]
+    header += [f"element face {m}", "property list uchar int vertex_indices", "end_header"]
+    tmp = path.with_name(path.name + ".partial")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(vertex.tobytes())
+        fh.write(face.tobytes())
+    tmp.replace(path)
+    return path
+
+
+def read_ply(path: str | Path) -> Surface:
+    """Read a triangle-mesh PLY (binary or ASCII) into a `Surface`.
+
+    Albedo comes from an `albedo` vertex property if present, else from
+    red/green/blue as gray (scaled to 0..1), else is None. Polygons with more
+    than three corners are fanned into triangles.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FacescanError(f"no scan at {path}: the file does not exist")
+    raw = path.read_bytes()
+    end = raw.find(b"end_header")
+    if not raw.startswith(b"ply") or end < 0:
+        raise FacescanError(f"{path} is not a PLY file (it does not start with a 'ply' header)")
+    body_start = raw.index(b"\n", end) + 1
+    header = raw[:end].decode("ascii", errors="replace").splitlines()
+    fmt, elements, meta = None, [], {}
+    for line in header:
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "format":
+            fmt = words[1]
+        elif words[0] == "element":
+            elements.append([words[1], int(words[2]), []])
+        elif words[0] == "property" and elements:
+            elements[-1][2].append(words[1:])
+        elif words[0] == "comment" and len(words) > 2 and words[1] == "facescan":
+            try:
+                meta = json.loads(line.split("facescan", 1)[1])
+            except json.JSONDecodeError:
+                meta = {}
+    if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
+        raise FacescanError(f"{path}: unsupported PLY format {fmt!r}")
+    try:
+        data = _read_ply_body(raw[body_start:], fmt, elements)
+    except (ValueError, IndexError, KeyError) as error:
+        raise FacescanError(f"{path}: the PLY body does not match its header ({error}); the file is truncated or corrupt") from None
+    if "vertex" not in data:
+        raise FacescanError(f"{path}: the PLY file has no vertex element")
+    vertex = data["vertex"]
+    vertices = np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float64)
+    faces = data.get("face", np.zeros((0, 3), dtype=np.int64))
+    if "albedo" in vertex:
+        albedo = np.asarray(vertex["albedo"], dtype=np.float32)
+    elif "red" in vertex:
+        albedo = (np.stack([vertex["red"], vertex["green"], vertex["blue"]], 1).mean(1) / 255.0).astype(np.float32)
+    else:
+        albedo = None
+    meta.setdefault("source", str(path))
+    return Surface(vertices, faces, albedo, meta)
+
+
+def _read_ply_body(body: bytes, fmt: str, elements: list) -> dict:
+    """Parse the PLY body: {'vertex': {name: (n,) array}, 'face': (m, 3) int64}."""
+    out: dict = {}
+    if fmt == "ascii":
+        tokens = body.split()
+        pos = 0
+        for name, count, props in elements:
+            if name == "face":
+                faces = []
+                for _ in range(count):
+                    k = int(tokens[pos]); pos += 1
+                    poly = [int(t) for t in tokens[pos:pos + k]]; pos += k
+                    faces.extend([poly[0], poly[i], poly[i + 1]] for i in range(1, k - 1))
+                out["face"] = np.array(faces, dtype=np.int64).reshape(-1, 3)
+            else:
+                width = len(props)
+                values = np.array(tokens[pos:pos + count * width], dtype=np.float64).reshape(count, width)
+                pos += count * width
+                out[name] = {p[-1]: values[:, i] for i, p in enumerate(props)}
+        return out
+    order = "<" if fmt == "binary_little_endian" else ">"
+    offset = 0
+    for name, count, props in elements:
+        if props and props[0][0] == "list":
+            count_type, index_type = order + _PLY_TYPES[props[0][1]], order + _PLY_TYPES[props[0][2]]
+            if len(props) == 1:
+                # Fast path: all triangles (the common case), checked before trusting it.
+                tri = np.dtype([("n", count_type), ("v", index_type, (3,))])
+                block = np.frombuffer(body, dtype=tri, count=count, offset=offset) if count else np.zeros(0, tri)
+                if count == 0 or (block["n"] == 3).all():
+                    out["face"] = block["v"].astype(np.int64)
+                    offset += tri.itemsize * count
+                    continue
+            faces, n_size, i_size = [], np.dtype(count_type).itemsize, np.dtype(index_type).itemsize
+            for _ in range(count):
+                k = int(np.frombuffer(body, count_type, 1, offset)[0]); offset += n_size
+                poly = np.frombuffer(body, index_type, k, offset); offset += k * i_size
+                faces.extend([poly[0], poly[i], poly[i + 1]] for i in range(1, k - 1))
+                for extra in props[1:]:
+                    offset += np.dtype(_PLY_TYPES[extra[0]]).itemsize
+            out["face"] = np.array(faces, dtype=np.int64).reshape(-1, 3)
+        else:
+            dtype = np.dtype([(p[-1], order + _PLY_TYPES[p[0]]) for p in props])
+            block = np.frombuffer(body, dtype=dtype, count=count, offset=offset)
+            offset += dtype.itemsize * count
+            out[name] = {p[-1]: block[p[-1]] for p in props}
+    return out

@@ -1,0 +1,1 @@
+"""Recognition: preprocessing, landmarks, geodesic mask, geodesics, embeddings, signatures, the gallery and evaluation."""
