@@ -19,7 +19,8 @@ from facescan.errors import FacescanError
 # broken optional subsystem names itself instead of breaking every command.
 COMMAND_MODULES = (
     "sim.dataset_cli",          # sim dataset
-    "sim.rig_cli",              # sim scan, sim calib-target
+    "sim.rig_cli",              # sim scan
+    "sim.calibration_target_cli",  # sim calib-target
     "recognition.cli",          # canonize, enroll, identify, verify, eval, demo
     "recognition.sphere_cli",   # sweep
     "acquisition.cli",          # reconstruct
