@@ -1,0 +1,193 @@
+"""Gallery: enroll / identify / verify on a real SQLite file, atomicity under failure and kill, bad files."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facescan.errors import FacescanError
+from recognition.canonical import Signature
+from recognition.gallery import Gallery
+
+PROJECT = Path(__file__).resolve().parents[1]
+
+
+def euclidean(a, b):
+    return float(np.linalg.norm(a.values - b.values))
+
+
+def sig(values, matcher="test"):
+    return Signature(matcher, np.asarray(values, dtype=float))
+
+
+@pytest.fixture
+def gallery_path(tmp_path):
+    path = tmp_path / "g.sqlite"
+    with Gallery.open(path, create=True) as g:
+        g.enroll("alice", [sig([0, 0, 0]), sig([0.1, 0, 0])], form_meta={"space": "r3", "stress": 0.01})
+        g.enroll("bob", [sig([5, 0, 0])])
+        g.enroll("carol", [sig([0, 9, 0]), sig([1, 2], matcher="other")])
+    return path
+
+
+def snapshot(path):
+    return path.read_bytes()
+
+
+def test_enroll_roundtrip_keeps_values_shape_and_meta(gallery_path):
+    with Gallery.open(gallery_path) as g:
+        assert g.names() == ["alice", "bob", "carol"]
+        assert len(g) == 3 and "bob" in g and "dave" not in g
+        alice = g.get("alice")
+        assert alice.form_meta == {"space": "r3", "stress": 0.01}
+        assert [s.values.tolist() for s in alice.signatures["test"]] == [[0, 0, 0], [0.1, 0, 0]]
+        assert g.matchers() == ["other", "test"]
+    # blobs are raw little-endian float64 with a JSON shape, not pickles
+    db = sqlite3.connect(gallery_path)
+    shape, blob = db.execute("SELECT shape, data FROM signatures WHERE matcher = 'other'").fetchone()
+    db.close()
+    assert shape == "[2]" and np.frombuffer(blob, "<f8").tolist() == [1.0, 2.0]
+
+
+def test_identify_ranks_by_smallest_dissimilarity(gallery_path):
+    with Gallery.open(gallery_path) as g:
+        ranked = g.identify(sig([0.12, 0, 0]), dissimilarity=euclidean)
+        assert [m.name for m in ranked] == ["alice", "bob", "carol"]
+        assert ranked[0].score == pytest.approx(0.02)  # the closer of alice's two signatures
+        assert [m.name for m in g.identify(sig([4, 1, 0]), dissimilarity=euclidean, top=1)] == ["bob"]
+        with pytest.raises(FacescanError, match="no signatures for matcher 'nope'"):
+            g.identify(sig([0], matcher="nope"), dissimilarity=euclidean)
+
+
+def test_verify_threshold_and_stored_threshold(gallery_path):
+    with Gallery.open(gallery_path) as g:
+        assert g.verify("bob", sig([5, 0.5, 0]), threshold=1.0, dissimilarity=euclidean).accepted
+        result = g.verify("bob", sig([0, 0, 0]), threshold=1.0, dissimilarity=euclidean)
+        assert not result.accepted and result.score == pytest.approx(5.0)
+        with pytest.raises(FacescanError, match="--threshold"):
+            g.verify("bob", sig([5, 0, 0]), dissimilarity=euclidean)
+        g.set_threshold("test", 2.0)
+    with Gallery.open(gallery_path) as g:
+        assert g.threshold("test") == 2.0
+        assert g.verify("alice", sig([1.5, 0, 0]), dissimilarity=euclidean).accepted
+        with pytest.raises(FacescanError, match="not enrolled"):
+            g.verify("dave", sig([0, 0, 0]), dissimilarity=euclidean)
+
+
+def test_duplicate_name_is_an_error_unless_replace(gallery_path):
+    with Gallery.open(gallery_path) as g:
+        with pytest.raises(FacescanError, match="already enrolled.*--replace"):
+            g.enroll("bob", [sig([7, 7, 7])])
+        assert g.get("bob").signatures["test"][0].values.tolist() == [5, 0, 0]
+        g.enroll("bob", [sig([7, 7, 7])], replace=True)
+        assert g.get("bob").signatures["test"][0].values.tolist() == [7, 7, 7]
+        assert len(g) == 3
+
+
+def test_failure_inside_enroll_leaves_gallery_as_it_was(gallery_path):
+    def signatures_then_failure():
+        yield sig([1, 1, 1])
+        yield sig([2, 2, 2])
+        raise RuntimeError("canonization crashed half-way")
+
+    before = snapshot(gallery_path)
+    with Gallery.open(gallery_path) as g:
+        with pytest.raises(RuntimeError):
+            g.enroll("dave", signatures_then_failure())
+        with pytest.raises(FacescanError):  # a bad replace must not delete the old bob either
+            g.enroll("bob", [sig([1, 1, 1]), "not a signature"], replace=True)
+        assert g.names() == ["alice", "bob", "carol"]
+        assert g.get("bob").signatures["test"][0].values.tolist() == [5, 0, 0]
+        assert g.signatures("test")[-1][0] == "carol"
+    assert snapshot(gallery_path) == before
+
+
+def test_killed_enroll_leaves_gallery_as_it_was(gallery_path):
+    script = textwrap.dedent(f"""
+        import sys, time
+        sys.path.insert(0, {str(PROJECT)!r})
+        import numpy as np
+        from recognition.canonical import Signature
+        from recognition.gallery import Gallery
+        def slow():
+            for i in range(1000):
+                yield Signature("test", np.full(3, float(i)))
+                if i == 5:
+                    print("inside", flush=True)
+                    time.sleep(60)
+        with Gallery.open({str(gallery_path)!r}) as g:
+            g.enroll("eve", slow())
+    """)
+    before = snapshot(gallery_path)
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout.readline().strip() == "inside"
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.wait(timeout=30)
+    assert process.returncode == -signal.SIGKILL
+    with Gallery.open(gallery_path) as g:  # SQLite rolls the hot journal back on open
+        assert g.names() == ["alice", "bob", "carol"]
+        g.enroll("eve", [sig([3, 3, 3])])
+        assert g.identify(sig([3, 3, 3]), dissimilarity=euclidean)[0].name == "eve"
+    assert before  # the pre-kill file was a readable gallery too
+    db = sqlite3.connect(gallery_path)
+    assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    db.close()
+
+
+@pytest.mark.parametrize("content", [b"", os.urandom(4096), b"SQLite format 3\x00" + b"\x00" * 20],
+                         ids=["empty", "random-bytes", "truncated-header"])
+def test_not_a_gallery_is_refused_and_untouched(tmp_path, content):
+    path = tmp_path / "thing.db"
+    path.write_bytes(content)
+    for create in (False, True):
+        with pytest.raises(FacescanError, match="gallery|SQLite"):
+            Gallery.open(path, create=create)
+    assert path.read_bytes() == content
+
+
+def test_sqlite_of_another_schema_is_refused_and_untouched(tmp_path):
+    path = tmp_path / "other.sqlite"
+    db = sqlite3.connect(path)
+    db.execute("CREATE TABLE customers (id INTEGER, name TEXT)")
+    db.execute("INSERT INTO customers VALUES (1, 'x')")
+    db.commit()
+    db.close()
+    before = path.read_bytes()
+    with pytest.raises(FacescanError, match="not a facescan gallery.*customers"):
+        Gallery.open(path, create=True)
+    assert path.read_bytes() == before
+
+
+def test_half_written_gallery_is_refused(gallery_path, tmp_path):
+    with Gallery.open(gallery_path) as g:  # make it a few pages long
+        g.enroll("big", [sig(np.arange(4000.0))])
+    data = gallery_path.read_bytes()
+    half = tmp_path / "half.sqlite"
+    half.write_bytes(data[: len(data) // 2])
+    with pytest.raises(FacescanError, match="damaged|half-written|integrity"):
+        with Gallery.open(half) as g:
+            g.names()
+    assert half.read_bytes() == data[: len(data) // 2]
+
+
+def test_newer_format_version_is_refused(gallery_path):
+    db = sqlite3.connect(gallery_path)
+    db.execute("UPDATE facescan_gallery SET value = '99' WHERE key = 'format_version'")
+    db.commit()
+    db.close()
+    with pytest.raises(FacescanError, match="version 99"):
+        Gallery.open(gallery_path)
+
+
+def test_missing_gallery_without_create(tmp_path):
+    with pytest.raises(FacescanError, match="no gallery at"):
+        Gallery.open(tmp_path / "none.sqlite")
+    assert not (tmp_path / "none.sqlite").exists()
