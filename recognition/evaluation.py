@@ -1,0 +1,319 @@
+"""Recognition accuracy from dissimilarity matrices: EER, rank-1 error, CMC, splits, twin errors, plots.
+
+The protocol is the paper's: the neutral scan of each subject is the gallery, every
+expressive scan is a probe. From a (P, G) matrix of probe-to-gallery dissimilarities
+(lower = more alike) this module computes
+
+* the ROC and its equal error rate (EER) from genuine (same subject) and impostor scores,
+* the rank-1 error and the cumulative match characteristic (CMC),
+* the same split by expression strength and by open/closed mouth,
+* twin errors: probes whose nearest gallery subject is their twin, counted apart,
+
+and draws the ROC, CMC and a 2-D MDS map of all-vs-all dissimilarities (the paper's Fig. 6).
+The metrics are pure numpy on given matrices; `evaluate_dataset` at the end produces the
+matrices for a dataset directory (canonize every scan once, with a cache, then match).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from facescan.errors import FacescanError
+
+STRENGTHS = ("neutral", "mild", "moderate", "strong", "extreme")
+
+
+@dataclass(frozen=True)
+class ScanLabel:
+    """What the evaluation needs to know about one scan (from the dataset manifest)."""
+
+    subject: int
+    expression: str = "neutral"
+    strength: str = "neutral"
+    mouth_open: bool = False
+    twin_of: int | None = None
+    file: str = ""
+
+    @classmethod
+    def from_manifest(cls, entry: dict) -> "ScanLabel":
+        return cls(subject=int(entry["subject"]), expression=str(entry.get("expression", "neutral")),
+                   strength=str(entry.get("strength", "neutral")), mouth_open=bool(entry.get("mouth_open", False)),
+                   twin_of=None if entry.get("twin_of") is None else int(entry["twin_of"]),
+                   file=str(entry.get("file", "")))
+
+
+# ---------------------------------------------------------------------------- verification
+def roc_curve(genuine: np.ndarray, impostor: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """False accept and false reject rates over all decision thresholds.
+
+    A pair is accepted when its dissimilarity is ``<= threshold``.
+
+    Parameters
+    ----------
+    genuine, impostor : (a,), (b,) float64
+        Dissimilarities of same-subject and of different-subject pairs.
+
+    Returns
+    -------
+    far, frr, thresholds : (k,) float64
+        ``thresholds`` ascending, starting at -inf (accept nothing: far 0, frr 1).
+    """
+    genuine, impostor = _scores(genuine, "genuine"), _scores(impostor, "impostor")
+    thresholds = np.concatenate([[-np.inf], np.unique(np.concatenate([genuine, impostor]))])
+    far = np.searchsorted(np.sort(impostor), thresholds, side="right") / impostor.size
+    frr = 1.0 - np.searchsorted(np.sort(genuine), thresholds, side="right") / genuine.size
+    return far, frr, thresholds
+
+
+def equal_error_rate(genuine: np.ndarray, impostor: np.ndarray) -> tuple[float, float]:
+    """The EER (where FAR = FRR, linearly interpolated along the ROC) and a threshold achieving it.
+
+    Returns
+    -------
+    eer : float in [0, 1]
+    threshold : float
+        The first threshold at which FAR >= FRR (accept when dissimilarity <= threshold).
+    """
+    far, frr, thresholds = roc_curve(genuine, impostor)
+    difference = far - frr  # -1 at -inf, +1 at the largest score: it crosses 0 once (monotone)
+    i = int(np.argmax(difference >= 0))
+    d0, d1 = difference[i - 1], difference[i]
+    alpha = d0 / (d0 - d1) if d1 != d0 else 1.0
+    eer = far[i - 1] + alpha * (far[i] - far[i - 1])
+    return float(eer), float(thresholds[i])
+
+
+def genuine_impostor(scores: np.ndarray, probe_subjects: np.ndarray, gallery_subjects: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Split a (P, G) dissimilarity matrix into genuine and impostor score vectors."""
+    same = np.asarray(probe_subjects)[:, None] == np.asarray(gallery_subjects)[None, :]
+    return scores[same], scores[~same]
+
+
+# ---------------------------------------------------------------------------- identification
+def subject_scores(scores: np.ndarray, gallery_subjects: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Collapse gallery columns to one per subject (the smallest dissimilarity).
+
+    Returns
+    -------
+    per_subject : (P, S) float64
+    subjects : (S,) int, the subject of each column
+    """
+    subjects, column_of = np.unique(np.asarray(gallery_subjects), return_inverse=True)
+    per_subject = np.full((scores.shape[0], subjects.size), np.inf)
+    np.minimum.at(per_subject.T, column_of, scores.T)
+    return per_subject, subjects
+
+
+def match_ranks(scores: np.ndarray, probe_subjects: np.ndarray, gallery_subjects: np.ndarray) -> np.ndarray:
+    """Rank (1 = best) of each probe's true subject among the gallery subjects.
+
+    Ties count against the probe (another subject at the same score ranks ahead), so a
+    matcher that returns constants does not look good.
+
+    Returns
+    -------
+    ranks : (P,) int; ``gallery size + 1`` for a probe whose subject is not enrolled.
+    """
+    per_subject, subjects = subject_scores(scores, gallery_subjects)
+    probe_subjects = np.asarray(probe_subjects)
+    has = np.isin(probe_subjects, subjects)
+    column = np.searchsorted(subjects, probe_subjects).clip(0, subjects.size - 1)
+    true_score = per_subject[np.arange(len(probe_subjects)), column]
+    others = per_subject.copy()
+    others[np.arange(len(probe_subjects)), column] = np.inf
+    ranks = 1 + (others <= true_score[:, None]).sum(axis=1)
+    ranks[~has] = subjects.size + 1
+    return ranks
+
+
+def cmc_curve(scores: np.ndarray, probe_subjects: np.ndarray, gallery_subjects: np.ndarray) -> np.ndarray:
+    """(S,) float: fraction of probes whose subject is within the top k, k = 1..S."""
+    ranks = match_ranks(scores, probe_subjects, gallery_subjects)
+    n_subjects = np.unique(gallery_subjects).size
+    return np.array([(ranks <= k).mean() for k in range(1, n_subjects + 1)])
+
+
+def nearest_impostor(scores: np.ndarray, probe_subjects: np.ndarray, gallery_subjects: np.ndarray) -> np.ndarray:
+    """(P,) int: the closest gallery subject other than the probe's own."""
+    per_subject, subjects = subject_scores(scores, gallery_subjects)
+    others = np.where(subjects[None, :] == np.asarray(probe_subjects)[:, None], np.inf, per_subject)
+    return subjects[np.argmin(others, axis=1)]
+
+
+# ---------------------------------------------------------------------------- the summary
+def summarize(scores: np.ndarray, probes: list[ScanLabel], gallery: list[ScanLabel]) -> dict:
+    """All accuracy numbers of one (P, G) probe-to-gallery dissimilarity matrix.
+
+    Returns
+    -------
+    dict with n_subjects, n_probes, rank1_error, eer, eer_threshold, rank1_error_open,
+    rank1_error_closed, twin_errors (count of probes identified as their twin),
+    rank1_error_without_twins, cmc (list), by_strength {strength: {n_probes, rank1_error, eer, twin_errors}},
+    errors (list of {file, subject, identified_as, twin}).
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.shape != (len(probes), len(gallery)):
+        raise FacescanError(f"score matrix is {scores.shape} but there are {len(probes)} probes and {len(gallery)} gallery scans")
+    if not np.isfinite(scores).all():
+        raise FacescanError("the dissimilarity matrix has non-finite entries: a matcher failed on some pair")
+    p_subj = np.array([p.subject for p in probes])
+    g_subj = np.array([g.subject for g in gallery])
+    twins = _twin_map(list(probes) + list(gallery))
+    ranks = match_ranks(scores, p_subj, g_subj)
+    wrong = ranks > 1
+    impostor = nearest_impostor(scores, p_subj, g_subj)
+    is_twin_error = wrong & np.array([twins.get(s) == i for s, i in zip(p_subj, impostor)])
+
+    def block(rows: np.ndarray) -> dict:
+        n = int(rows.sum())
+        if n == 0:
+            return dict(n_probes=0, rank1_error=None, eer=None, twin_errors=0)
+        genuine, imp = genuine_impostor(scores[rows], p_subj[rows], g_subj)
+        return dict(n_probes=n, rank1_error=float(wrong[rows].mean()),
+                    eer=equal_error_rate(genuine, imp)[0] if imp.size else None,
+                    twin_errors=int(is_twin_error[rows].sum()))
+
+    genuine, imp = genuine_impostor(scores, p_subj, g_subj)
+    eer, threshold = equal_error_rate(genuine, imp)
+    mouth = np.array([p.mouth_open for p in probes])
+    strengths = np.array([p.strength for p in probes])
+    not_twin = ~is_twin_error
+    return dict(
+        n_subjects=int(np.unique(g_subj).size),
+        n_probes=len(probes),
+        rank1_error=float(wrong.mean()),
+        eer=eer,
+        eer_threshold=threshold,
+        rank1_error_open=block(mouth)["rank1_error"],
+        rank1_error_closed=block(~mouth)["rank1_error"],
+        twin_errors=int(is_twin_error.sum()),
+        rank1_error_without_twins=float((wrong & not_twin).mean()),
+        cmc=cmc_curve(scores, p_subj, g_subj).tolist(),
+        by_strength={s: block(strengths == s) for s in _ordered(set(strengths.tolist()))},
+        by_mouth={"open": block(mouth), "closed": block(~mouth)},
+        errors=[dict(file=probes[i].file, subject=int(p_subj[i]), identified_as=int(impostor[i]),
+                     twin=bool(is_twin_error[i])) for i in np.flatnonzero(wrong)],
+    )
+
+
+def _twin_map(labels: list[ScanLabel]) -> dict[int, int]:
+    twins = {}
+    for label in labels:
+        if label.twin_of is not None:
+            twins[label.subject] = label.twin_of
+            twins[label.twin_of] = label.subject
+    return twins
+
+
+def _ordered(strengths: set) -> list[str]:
+    return [s for s in STRENGTHS if s in strengths] + sorted(strengths - set(STRENGTHS))
+
+
+def _scores(values: np.ndarray, what: str) -> np.ndarray:
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    if values.size == 0:
+        raise FacescanError(f"no {what} scores: an EER needs at least one {what} pair")
+    if not np.isfinite(values).all():
+        raise FacescanError(f"{what} scores contain non-finite values")
+    return values
+
+
+# ---------------------------------------------------------------------------- pictures
+def classical_mds(dissimilarity: np.ndarray, *, dim: int = 2) -> np.ndarray:
+    """(n, dim) float64: Torgerson's classical MDS of a symmetric (n, n) dissimilarity matrix."""
+    d = np.asarray(dissimilarity, dtype=np.float64)
+    d = 0.5 * (d + d.T)
+    n = len(d)
+    centred = -0.5 * (d ** 2 - (d ** 2).mean(axis=0) - (d ** 2).mean(axis=1)[:, None] + (d ** 2).mean())
+    values, vectors = np.linalg.eigh(centred)
+    order = np.argsort(values)[::-1][:dim]
+    return vectors[:, order] * np.sqrt(np.clip(values[order], 0, None))[None, :] if n else np.zeros((0, dim))
+
+
+def plot_roc(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, *, title: str = "ROC") -> Path:
+    """Plot FRR against FAR (log FAR) for each named (genuine, impostor) pair; PNG at `path`."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    for name, (genuine, impostor) in curves.items():
+        far, frr, _ = roc_curve(genuine, impostor)
+        eer, _ = equal_error_rate(genuine, impostor)
+        ax.plot(np.maximum(far, 1e-4) * 100, frr * 100, label=f"{name} (EER {eer * 100:.2f} %)")
+    ax.plot([0.01, 100], [0.01, 100], color="0.7", lw=0.8, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlim(0.01, 100)
+    ax.set_ylim(0, 100)
+    ax.set_xlabel("false accept rate (%)")
+    ax.set_ylabel("false reject rate (%)")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_cmc(curves: dict[str, np.ndarray], path: str | Path, *, title: str = "CMC") -> Path:
+    """Plot recognition rate against rank for each named CMC curve; PNG at `path`."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    for name, cmc in curves.items():
+        cmc = np.asarray(cmc)
+        ax.step(np.arange(1, cmc.size + 1), cmc * 100, where="post", label=f"{name} (rank-1 {cmc[0] * 100:.1f} %)")
+    ax.set_xlabel("rank")
+    ax.set_ylabel("recognition rate (%)")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_mds_map(dissimilarity: np.ndarray, labels: list[ScanLabel], path: str | Path, *,
+                 title: str = "dissimilarities (classical MDS)") -> Path:
+    """The paper's Fig. 6: all-vs-all dissimilarities drawn in 2-D, one colour per subject.
+
+    Marker: circle closed mouth, triangle open mouth, star the neutral (gallery) scan;
+    marker size grows with expression strength.
+    """
+    plt = _pyplot()
+    xy = classical_mds(dissimilarity)
+    subjects = np.array([l.subject for l in labels])
+    palette = plt.get_cmap("tab20")
+    sizes = {s: 14 + 12 * i for i, s in enumerate(STRENGTHS)}
+    fig, ax = plt.subplots(figsize=(7, 6))
+    for k, subject in enumerate(np.unique(subjects)):
+        colour = palette(k % 20)
+        for label, (x, y) in zip(labels, xy):
+            if label.subject != subject:
+                continue
+            marker = "*" if label.strength == "neutral" else ("^" if label.mouth_open else "o")
+            ax.scatter(x, y, s=sizes.get(label.strength, 30) * (3 if marker == "*" else 1), marker=marker,
+                       color=colour, edgecolors="k" if marker == "*" else "none", linewidths=0.5, alpha=0.85)
+        centre = xy[subjects == subject].mean(axis=0)
+        ax.annotate(str(subject), centre, fontsize=7, ha="center", va="center")
+    ax.set_title(title + "\ncolour: subject; o closed, ^ open mouth, * neutral; size: strength", fontsize=9)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return _save(fig, path)
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+    return path
+
+
+def finite_or_none(value: float) -> float | None:
+    """JSON has no inf/nan: map them to null."""
+    return None if value is None or not math.isfinite(value) else float(value)
