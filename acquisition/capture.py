@@ -1,0 +1,364 @@
+"""Capture directories: the frames a rig photographed, the pattern spec, and optional calibration and truth.
+
+Layout (written by the simulated rig, the calibration target and a real rig alike)::
+
+    CAPTURE_DIR/
+      capture.json      {"format": "facescan-capture", "format_version": 1,
+                         "patterns": <PatternSpec.to_dict()>,
+                         "camera": {"width": W, "height": H, "bit_depth": 16[, "gamma": 1.0]},
+                         "frames": ["frame_000.png", ...],      # one per pattern, in spec order
+                         "frame_roles": ["gray_col_00", ...],   # spec.frame_names(), checked on read
+                         "meta": {...}}
+      frame_000.png ... grayscale PNG (16-bit; 8-bit accepted), linear unless camera.gamma != 1
+      calibration.yaml  optional RigCalibration (OpenCV FileStorage YAML)
+      ground_truth.npz  optional: depth (H, W) float32 mm along camera z, points (H, W, 3) float32 mm
+                        camera frame, mask (H, W) bool (pixel sees the object)
+
+`read_capture` also reads folders from other tools that have no capture.json,
+when told their pattern set: ``patterns="opencv-graycode:1024x768"`` reads a
+folder like ``procam-graycode/capture_0`` (graycode_00.png .. graycode_41.png,
+OpenCV GrayCodePattern order, then white, then black), taking the PNG files
+in natural name order.
+
+Reading checks what can be checked from the pixels, so a broken capture is
+refused with the reason instead of decoding into garbage: the frame count
+against the spec, equal frame sizes, that the white frame is brighter than the
+black one, that each Gray (pattern, inverse) pair is complementary
+(pattern + inverse = white + black on lit pixels, which a swapped or missing
+frame breaks), and that the capture is neither black nor saturated.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from acquisition.patterns import PatternSpec, parse_patterns
+from calibration.model import RigCalibration, load_calibration, save_calibration
+from facescan.errors import FacescanError
+
+CAPTURE_FORMAT = "facescan-capture"
+CAPTURE_VERSION = 1
+CAPTURE_JSON = "capture.json"
+CALIBRATION_FILE = "calibration.yaml"
+GROUND_TRUTH_FILE = "ground_truth.npz"
+
+# A pixel is "lit" when white - black exceeds this (fraction of full scale).
+LIT_THRESHOLD = 0.02
+# Fewer lit pixels than this fraction of the image: the projector did not reach the camera.
+MIN_LIT_FRACTION = 0.001
+# More of the lit pixels than this at full scale in the white frame: overexposed.
+MAX_SATURATED_FRACTION = 0.5
+SATURATION_LEVEL = 0.995
+# Median over lit pixels of |pattern + inverse - white - black| / (white - black) above this:
+# the two frames are not a complementary pair (a frame is missing, swapped or from another capture).
+MAX_PAIR_MISMATCH = 0.25
+
+
+@dataclass
+class Capture:
+    """A loaded capture.
+
+    Attributes
+    ----------
+    frames : (K, H, W) float32
+        Camera images in spec order, linear, in [0, 1].
+    spec : PatternSpec
+    calibration : RigCalibration or None
+        From calibration.yaml, if the capture holds one.
+    ground_truth : dict or None
+        'depth' (H, W) float32 mm, 'points' (H, W, 3) float32 mm camera frame, 'mask' (H, W) bool.
+    meta : dict
+    path : Path or None
+        Where it was read from.
+    """
+
+    frames: np.ndarray
+    spec: PatternSpec
+    calibration: RigCalibration | None = None
+    ground_truth: dict | None = None
+    meta: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def camera_size(self) -> tuple[int, int]:
+        """(width, height), px."""
+        return (int(self.frames.shape[2]), int(self.frames.shape[1]))
+
+
+# ------------------------------------------------------------------ checks
+def check_frames(frames: np.ndarray, spec: PatternSpec, *, source: str = "capture") -> None:
+    """Raise FacescanError if `frames` (K, H, W) in [0, 1] cannot be a capture of `spec`.
+
+    Checks the count, that white is brighter than black, black or saturated
+    captures, and that every Gray (pattern, inverse) pair is complementary.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise FacescanError(f"{source}: frames must be a (K, H, W) stack of grayscale images, got shape {frames.shape}")
+    if len(frames) != spec.n_frames:
+        raise FacescanError(
+            f"{source}: {len(frames)} frames but the pattern spec ({spec.name or 'unnamed'}, projector "
+            f"{spec.projector_width}x{spec.projector_height}) has {spec.n_frames}: frames are missing or the "
+            "pattern spec does not belong to this capture")
+    if not np.isfinite(frames).all():
+        raise FacescanError(f"{source}: frames contain NaN or infinite values")
+    white = frames[spec.white_index].astype(np.float32)
+    black = frames[spec.black_index].astype(np.float32)
+    contrast = white - black
+    if float(white.mean()) <= float(black.mean()):
+        raise FacescanError(
+            f"{source}: the white frame (#{spec.white_index}, mean {white.mean():.3f}) is not brighter than the black "
+            f"frame (#{spec.black_index}, mean {black.mean():.3f}): the frames are out of order or the projector "
+            "was off")
+    lit = contrast > LIT_THRESHOLD
+    if lit.mean() < MIN_LIT_FRACTION:
+        raise FacescanError(
+            f"{source}: the capture is black: only {lit.mean():.2%} of the pixels brighten under the white frame "
+            f"(max white - black {contrast.max():.4f}); check the projector, the lens cap and the exposure")
+    saturated = (white >= SATURATION_LEVEL) & lit
+    if saturated.sum() > MAX_SATURATED_FRACTION * lit.sum() or float((black >= SATURATION_LEVEL).mean()) > 0.5:
+        raise FacescanError(
+            f"{source}: the capture is saturated ({saturated.sum() / lit.sum():.0%} of the lit pixels are at full "
+            "scale in the white frame): shorten the exposure or dim the projector")
+    # A fixed subsample of the lit pixels is plenty for a median and keeps the check cheap.
+    flat = np.flatnonzero(lit)
+    sample = flat[:: max(1, len(flat) // 100_000)]
+    c = contrast.ravel()[sample]
+    w_plus_b = (white + black).ravel()[sample]
+    for axis in ("columns", "rows"):
+        for bit, (i, j) in enumerate(spec.gray_pairs(axis)):
+            mismatch = np.abs(frames[i].ravel()[sample] + frames[j].ravel()[sample] - w_plus_b) / c
+            med = float(np.median(mismatch))
+            if med > MAX_PAIR_MISMATCH:
+                raise FacescanError(
+                    f"{source}: frames #{i} and #{j} should be the Gray {axis} bit {bit} pattern and its inverse, "
+                    f"but they are not complementary (median |pattern + inverse - white - black| = {med:.2f} of the "
+                    "white-black contrast): frames are out of order, missing or from another capture")
+
+
+def _natural_key(path: Path):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def _read_png(path: Path) -> np.ndarray:
+    """(H, W) float32 in [0, 1] from an 8- or 16-bit grayscale (or colour, averaged) image."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FacescanError(f"{path} could not be read as an image: the file is missing, truncated or not a PNG")
+    if img.ndim == 3:
+        img = img[..., :3].mean(axis=2).astype(img.dtype)
+    if img.dtype == np.uint8:
+        return img.astype(np.float32) / 255.0
+    if img.dtype == np.uint16:
+        return img.astype(np.float32) / 65535.0
+    raise FacescanError(f"{path} has pixel type {img.dtype}; expected 8- or 16-bit grayscale")
+
+
+def _stack(paths: list[Path], source: str) -> np.ndarray:
+    images = []
+    for p in paths:
+        if not p.is_file():
+            raise FacescanError(f"{source}: frame {p.name} is missing: the capture is incomplete")
+        images.append(_read_png(p))
+    sizes = {im.shape for im in images}
+    if len(sizes) > 1:
+        first = images[0].shape
+        odd = next(p.name for p, im in zip(paths, images) if im.shape != first)
+        raise FacescanError(f"{source}: frames have different sizes ({paths[0].name} is {first[1]}x{first[0]}, "
+                            f"{odd} is not): every frame must come from the same camera at one resolution")
+    return np.stack(images)
+
+
+def _resolve_spec(patterns) -> PatternSpec | None:
+    if patterns is None or isinstance(patterns, PatternSpec):
+        return patterns
+    if isinstance(patterns, dict):
+        return PatternSpec.from_dict(patterns)
+    return parse_patterns(str(patterns))
+
+
+# ------------------------------------------------------------------ reading
+def read_capture(directory: str | Path, *, patterns=None, check: bool = True) -> Capture:
+    """Load a capture directory (see module docstring).
+
+    Parameters
+    ----------
+    directory : path
+        A facescan capture directory, or a folder of frames from another tool
+        (then `patterns` is required).
+    patterns : PatternSpec, str or None
+        The pattern set, e.g. ``"opencv-graycode:1024x768"``; required when the
+        folder has no capture.json, and if given for a facescan capture it must
+        equal the stored spec.
+    check : bool
+        Run `check_frames` (default True).
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FacescanError(f"no capture at {directory}: not a directory")
+    given = _resolve_spec(patterns)
+    index = directory / CAPTURE_JSON
+    source = str(directory)
+    if index.is_file():
+        try:
+            doc = json.loads(index.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise FacescanError(f"{index} is not valid JSON ({error}): the capture index is corrupt") from None
+        if doc.get("format") != CAPTURE_FORMAT:
+            raise FacescanError(f"{index} has format {doc.get('format')!r}, expected {CAPTURE_FORMAT!r}")
+        if doc.get("format_version") != CAPTURE_VERSION:
+            raise FacescanError(f"{index} has format_version {doc.get('format_version')!r}; this facescan reads "
+                                f"version {CAPTURE_VERSION}")
+        spec = PatternSpec.from_dict(doc.get("patterns"))
+        if given is not None and given != spec:
+            raise FacescanError(f"{source}: the capture was taken with pattern set {spec.to_dict()['name'] or spec} "
+                                f"but {patterns!r} was given: drop --patterns or use the capture's own")
+        names = doc.get("frames")
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise FacescanError(f"{index} lacks the 'frames' list of file names")
+        if len(names) != spec.n_frames:
+            raise FacescanError(f"{source}: capture.json lists {len(names)} frames but its pattern spec has "
+                                f"{spec.n_frames}: the pattern spec does not match the frames")
+        roles = doc.get("frame_roles")
+        if roles is not None and list(roles) != spec.frame_names():
+            bad = next(k for k, (a, b) in enumerate(zip(roles, spec.frame_names())) if a != b) \
+                if len(roles) == spec.n_frames else min(len(roles), spec.n_frames)
+            raise FacescanError(f"{source}: frame #{bad} is recorded as {roles[bad] if bad < len(roles) else 'nothing'!r} "
+                                f"but the spec expects {spec.frame_names()[bad]!r} there: frames are out of order")
+        frames = _stack([directory / n for n in names], source)
+        gamma = float(doc.get("camera", {}).get("gamma", 1.0))
+        if gamma != 1.0:
+            frames = np.power(frames, gamma, dtype=np.float32)
+        cam = doc.get("camera", {})
+        if "width" in cam and "height" in cam and (int(cam["width"]), int(cam["height"])) != \
+                (frames.shape[2], frames.shape[1]):
+            raise FacescanError(f"{source}: capture.json says the camera is {cam['width']}x{cam['height']} but the "
+                                f"frames are {frames.shape[2]}x{frames.shape[1]}: wrong size")
+        meta = dict(doc.get("meta", {}))
+    else:
+        if given is None:
+            raise FacescanError(
+                f"{source} has no {CAPTURE_JSON}: it is not a facescan capture. If it holds frames from another "
+                "tool, name their pattern set, e.g. --patterns opencv-graycode:1024x768")
+        paths = sorted((p for p in directory.iterdir() if p.suffix.lower() == ".png"), key=_natural_key)
+        if len(paths) != given.n_frames:
+            raise FacescanError(
+                f"{source}: {len(paths)} PNG frames but pattern set {given.name or 'given'} has {given.n_frames} "
+                f"({2 * given.column_bits} column + {2 * given.row_bits} row Gray images, white, black"
+                f"{', phase' if given.phase_steps else ''}): frames are missing or the pattern set is wrong")
+        spec = given
+        frames = _stack(paths, source)
+        meta = {"source": source, "files": [p.name for p in paths]}
+    if check:
+        check_frames(frames, spec, source=source)
+    calibration = None
+    if (directory / CALIBRATION_FILE).is_file():
+        calibration = load_calibration(directory / CALIBRATION_FILE)
+        check_calibration(calibration, frames.shape[2], frames.shape[1], spec)
+    ground_truth = None
+    if (directory / GROUND_TRUTH_FILE).is_file():
+        ground_truth = _read_ground_truth(directory / GROUND_TRUTH_FILE, frames.shape[1:])
+    return Capture(frames, spec, calibration, ground_truth, meta, directory)
+
+
+def check_calibration(calib: RigCalibration, width: int, height: int, spec: PatternSpec) -> None:
+    """Raise FacescanError if `calib` is not for a `width` x `height` camera and `spec`'s projector."""
+    calib.check_camera_size(width, height)
+    calib.check_projector_size(spec.projector_width, spec.projector_height)
+
+
+def _read_ground_truth(path: Path, shape: tuple[int, int]) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            gt = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as error:
+        raise FacescanError(f"{path} could not be read ({error}): the ground truth is corrupt") from None
+    H, W = shape
+    expected = {"depth": (H, W), "points": (H, W, 3), "mask": (H, W)}
+    for key, shp in expected.items():
+        if key not in gt:
+            raise FacescanError(f"{path} lacks '{key}': ground truth needs depth, points and mask")
+        if gt[key].shape != shp:
+            raise FacescanError(f"{path}: '{key}' has shape {gt[key].shape}, the frames need {shp}")
+    gt["mask"] = gt["mask"].astype(bool)
+    return gt
+
+
+# ------------------------------------------------------------------ writing
+def write_capture(directory: str | Path, frames: np.ndarray, spec: PatternSpec, *,
+                  calibration: RigCalibration | None = None, ground_truth: dict | None = None,
+                  meta: dict | None = None, bit_depth: int = 16, overwrite: bool = False) -> Path:
+    """Write a capture directory atomically (a temporary sibling directory, then rename).
+
+    Parameters
+    ----------
+    frames : (K, H, W) float
+        Linear camera images in [0, 1] (clipped), K = spec.n_frames.
+    spec : PatternSpec
+    calibration : RigCalibration, optional
+        Saved as calibration.yaml; must match the frame size and the projector.
+    ground_truth : dict, optional
+        'depth' (H, W) mm, 'points' (H, W, 3) mm, 'mask' (H, W) bool.
+    meta : dict, optional
+        JSON-serialisable facts (rig, subject, exposure...).
+    bit_depth : {16, 8}
+    overwrite : bool
+        Replace an existing capture at `directory` (otherwise refuse, so nothing is lost).
+    """
+    directory = Path(directory)
+    frames = np.asarray(frames, dtype=np.float32)
+    if frames.ndim != 3 or len(frames) != spec.n_frames:
+        raise FacescanError(f"write_capture needs {spec.n_frames} frames (K, H, W) for this spec, got shape "
+                            f"{frames.shape}")
+    if not np.isfinite(frames).all():
+        raise FacescanError("write_capture: frames contain NaN or infinite values")
+    if bit_depth not in (8, 16):
+        raise FacescanError(f"bit_depth must be 8 or 16, got {bit_depth}")
+    K, H, W = frames.shape
+    if calibration is not None:
+        check_calibration(calibration, W, H, spec)
+    if directory.exists() and any(directory.iterdir()) and not overwrite:
+        raise FacescanError(f"{directory} exists and is not empty: choose a new folder or pass overwrite=True")
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.partial-", dir=directory.parent))
+    try:
+        scale, dtype = (65535.0, np.uint16) if bit_depth == 16 else (255.0, np.uint8)
+        names = [f"frame_{k:03d}.png" for k in range(K)]
+        for name, img in zip(names, frames):
+            q = np.rint(np.clip(img, 0.0, 1.0) * scale).astype(dtype)
+            if not cv2.imwrite(str(tmp / name), q):
+                raise FacescanError(f"could not write {tmp / name}")
+        doc = {"format": CAPTURE_FORMAT, "format_version": CAPTURE_VERSION, "patterns": spec.to_dict(),
+               "camera": {"width": W, "height": H, "bit_depth": bit_depth}, "frames": names,
+               "frame_roles": spec.frame_names(), "meta": dict(meta or {})}
+        (tmp / CAPTURE_JSON).write_text(json.dumps(doc, indent=1))
+        if calibration is not None:
+            save_calibration(calibration, tmp / CALIBRATION_FILE)
+        if ground_truth is not None:
+            gt = {"depth": np.asarray(ground_truth["depth"], np.float32),
+                  "points": np.asarray(ground_truth["points"], np.float32),
+                  "mask": np.asarray(ground_truth["mask"], bool)}
+            for key, shp in (("depth", (H, W)), ("points", (H, W, 3)), ("mask", (H, W))):
+                if gt[key].shape != shp:
+                    raise FacescanError(f"ground truth '{key}' has shape {gt[key].shape}, frames need {shp}")
+            np.savez_compressed(tmp / GROUND_TRUTH_FILE, **gt)
+        if directory.exists():
+            old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
+            directory.rename(old)
+            tmp.rename(directory)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return directory
