@@ -1,0 +1,273 @@
+"""Coded-light decoding: from a camera frame stack to the projector pixel each camera pixel sees.
+
+`decode(frames, spec)` is vectorized over the image (numpy, no per-pixel
+Python loop). Per axis (columns, then rows if coded):
+
+1. Shadow test: white - black must exceed `min_shadow` (the projector reaches the pixel).
+2. Gray bits: bit k = pattern_k > inverse_k; its contrast |pattern_k - inverse_k|
+   must exceed ``max(min_contrast, noise_k * sigma)`` where sigma is the noise of
+   a pattern-inverse difference, estimated from the data itself: on lit pixels
+   pattern + inverse = white + black exactly for any linear optics (blur
+   included), so the spread of that sum is pure noise.
+   With phase shifting one weak bit is tolerated: only one Gray bit changes at a
+   stripe border, a weak bit is a border bit, and a border error is off by one
+   stripe, which the phase repairs.
+3. Phase (if projected): phi = atan2(sum I_n sin(2 pi n / N), sum I_n cos(2 pi n / N)),
+   modulation B = (2 / N) |sum I_n e^(i 2 pi n / N)| must exceed both
+   ``min_modulation * (white - black) / 2`` and the noise floor. The period index
+   comes from the Gray code, ``n = round((x_gray - P phi / 2 pi) / P)`` (see
+   `acquisition.patterns` for why P = 2 * stripe makes that robust), so
+   off-by-one Gray stripes at borders are fixed by the phase; a pixel whose Gray
+   and phase estimates disagree by more than `max_gray_phase_residual` stripes
+   is rejected.
+4. Isolated outliers: a pixel needs at least `min_neighbours` of its 8
+   neighbours valid and within `outlier_tol_px` projector pixels of it.
+
+Coordinates follow OpenCV: projector pixel centres at integers. Gray code alone
+gives the stripe centre (for stripe 1: the integer column that OpenCV's
+``GrayCodePattern.getProjPixel`` returns); with phase the coordinate is sub-pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from acquisition.patterns import PatternSpec, gray_decode
+from facescan.errors import FacescanError
+
+# Bits of `Decoded.diagnostics['reason']`: why a pixel is invalid (0 = valid).
+REASON_SHADOW = 1          # white - black too small: not lit by the projector
+REASON_CONTRAST = 2        # a Gray pair (pattern vs inverse) indistinguishable from noise
+REASON_MODULATION = 4      # phase images too flat
+REASON_INCONSISTENT = 8    # Gray code and phase disagree
+REASON_RANGE = 16          # decoded outside the projector
+REASON_OUTLIER = 32        # disagrees with its neighbours
+REASON_NAMES = {REASON_SHADOW: "shadow", REASON_CONTRAST: "contrast", REASON_MODULATION: "modulation",
+                REASON_INCONSISTENT: "gray_phase_inconsistent", REASON_RANGE: "out_of_range",
+                REASON_OUTLIER: "outlier"}
+
+
+@dataclass
+class Decoded:
+    """Per-camera-pixel projector coordinates.
+
+    Attributes
+    ----------
+    proj_x, proj_y : (H, W) float32
+        Projector column and row, px (pixel centres at integers), NaN where
+        invalid on that axis; proj_y is all NaN if the rows were not coded.
+    valid : (H, W) bool
+        Column decoded, and row decoded too when the spec codes rows.
+    valid_x, valid_y : (H, W) bool
+        Per axis (valid_y all False without row code).
+    texture : (H, W) float32
+        Linear intensity in [0, 1] (the white frame, by default).
+    spec : PatternSpec
+    diagnostics : dict
+        'shadow' (H, W) white - black; 'contrast_x'/'contrast_y' (H, W) weakest
+        Gray pair contrast; with phase 'modulation_x'/'modulation_y' and
+        'residual_x'/'residual_y' (Gray minus phase, in stripes) and
+        'gray_fixed_x'/'gray_fixed_y' (the phase moved the Gray stripe);
+        'reason' (H, W) uint8 bit mask (REASON_*); 'noise_sigma' (float, one
+        frame's noise); 'contrast_threshold'; 'counts' {reason name: pixels}.
+    """
+
+    proj_x: np.ndarray
+    proj_y: np.ndarray
+    valid: np.ndarray
+    valid_x: np.ndarray
+    valid_y: np.ndarray
+    texture: np.ndarray
+    spec: PatternSpec
+    diagnostics: dict = field(default_factory=dict)
+
+    @property
+    def valid_fraction(self) -> float:
+        return float(self.valid.mean())
+
+
+def _as_float_frames(frames) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.dtype == np.uint8:
+        return frames.astype(np.float32) / 255.0
+    if frames.dtype == np.uint16:
+        return frames.astype(np.float32) / 65535.0
+    return frames.astype(np.float32, copy=False)
+
+
+def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, max_samples: int = 200_000) -> float:
+    """Standard deviation of one frame's noise, from pattern + inverse - white - black on lit pixels.
+
+    That sum is zero for linear optics, so its spread (robust: 1.4826 MAD) is
+    the noise of four frames: sigma = spread / 2. Returns 0 without lit pixels.
+    """
+    flat = np.flatnonzero(lit)
+    if flat.size == 0:
+        return 0.0
+    sample = flat[:: max(1, flat.size // max_samples)]
+    wb = frames[spec.white_index].ravel()[sample] + frames[spec.black_index].ravel()[sample]
+    pairs = spec.gray_pairs("columns")[:4]
+    r = np.concatenate([frames[i].ravel()[sample] + frames[j].ravel()[sample] - wb for i, j in pairs])
+    return float(1.4826 * np.median(np.abs(r - np.median(r))) / 2.0)
+
+
+def _gray_axis(frames, spec, axis, lit, threshold, tolerate_one_weak):
+    """Gray index per pixel, its weakest-pair contrast and whether the bits are trustworthy."""
+    pairs = spec.gray_pairs(axis)
+    H, W = lit.shape
+    code = np.zeros((H, W), dtype=np.int64)
+    weakest = np.full((H, W), np.inf, dtype=np.float32)
+    n_weak = np.zeros((H, W), dtype=np.int16)
+    for i, j in pairs:
+        diff = frames[i] - frames[j]
+        code <<= 1
+        code |= diff > 0
+        mag = np.abs(diff)
+        np.minimum(weakest, mag, out=weakest)
+        n_weak += mag < threshold
+    ok = n_weak <= (1 if tolerate_one_weak else 0)
+    return gray_decode(code), weakest, ok
+
+
+def _phase_axis(frames, indices):
+    """Wrapped phase fraction in [0, 1) and modulation B (same units as frames) from N steps."""
+    N = len(indices)
+    angles = 2 * np.pi * np.arange(N) / N
+    S = np.zeros(frames.shape[1:], dtype=np.float32)
+    C = np.zeros(frames.shape[1:], dtype=np.float32)
+    for a, k in zip(angles, indices):
+        S += np.float32(np.sin(a)) * frames[k]
+        C += np.float32(np.cos(a)) * frames[k]
+    frac = np.arctan2(S, C) * np.float32(1 / (2 * np.pi))
+    frac = np.where(frac < 0, frac + 1, frac)
+    frac = np.where(frac >= 1, frac - 1, frac)   # float32 rounding of -tiny + 1
+    modulation = np.float32(2.0 / N) * np.hypot(S, C)
+    return frac.astype(np.float32), modulation.astype(np.float32)
+
+
+def _neighbour_support(x, valid, tol):
+    """Number of 8-neighbours that are valid and within `tol` projector px of the pixel."""
+    H, W = valid.shape
+    xp = np.pad(np.where(valid, x, np.nan), 1, constant_values=np.nan)
+    count = np.zeros((H, W), dtype=np.int8)
+    with np.errstate(invalid="ignore"):
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr == 0 and dc == 0:
+                    continue
+                sl = (slice(1 + dr, 1 + dr + H), slice(1 + dc, 1 + dc + W))
+                count += np.abs(xp[sl] - x) <= tol
+    return count
+
+
+def decode(frames, spec: PatternSpec, *, min_shadow: float = 0.02, min_contrast: float = 0.01,
+           noise_k: float = 3.0, min_modulation: float = 0.15, max_gray_phase_residual: float = 0.75,
+           outlier_tol_px: float | None = None, min_neighbours: int = 2, texture: str = "white") -> Decoded:
+    """Decode a frame stack into projector coordinates (see module docstring for each test).
+
+    Parameters
+    ----------
+    frames : (K, H, W) float32 in [0, 1] (uint8 / uint16 are scaled)
+        Camera images in `spec` order, linear.
+    spec : PatternSpec
+    min_shadow : float
+        Minimum white - black (full scale = 1).
+    min_contrast : float
+        Minimum |pattern - inverse| regardless of the noise estimate.
+    noise_k : float
+        Gray contrast must exceed noise_k times the noise of a difference of two frames.
+    min_modulation : float
+        Phase modulation B relative to the full swing (white - black) / 2.
+    max_gray_phase_residual : float
+        Largest accepted |Gray centre - phase position|, in stripes (0.5 + slack).
+    outlier_tol_px : float or None
+        Neighbour agreement tolerance, projector px (default: the stripe width, at least 2).
+    min_neighbours : int
+        Required agreeing neighbours (0 disables the outlier test).
+    texture : {'white', 'phase-mean', 'white-minus-black'}
+
+    Returns
+    -------
+    Decoded
+    """
+    frames = _as_float_frames(frames)
+    if frames.ndim != 3 or len(frames) != spec.n_frames:
+        raise FacescanError(f"decode needs a (K, H, W) stack with K = {spec.n_frames} for this pattern spec, "
+                            f"got shape {frames.shape}")
+    if texture not in ("white", "phase-mean", "white-minus-black"):
+        raise FacescanError(f"texture must be 'white', 'phase-mean' or 'white-minus-black', got {texture!r}")
+    if texture == "phase-mean" and not spec.phase_steps:
+        raise FacescanError("texture='phase-mean' needs phase-shift frames; this pattern spec has none")
+    H, W = frames.shape[1:]
+    white, black = frames[spec.white_index], frames[spec.black_index]
+    shadow = white - black
+    lit = shadow > min_shadow
+    sigma = estimate_noise(frames, spec, lit)
+    threshold = max(min_contrast, noise_k * np.sqrt(2.0) * sigma)
+    tol = float(outlier_tol_px) if outlier_tol_px is not None else float(max(2, spec.stripe))
+    reason = np.where(lit, 0, REASON_SHADOW).astype(np.uint8)
+    diagnostics: dict = {"shadow": shadow, "noise_sigma": sigma, "contrast_threshold": float(threshold)}
+
+    coords, valids = {}, {}
+    for axis, tag, size in (("columns", "x", spec.projector_width), ("rows", "y", spec.projector_height)):
+        if axis == "rows" and not spec.rows:
+            coords[tag] = np.full((H, W), np.nan, np.float32)
+            valids[tag] = np.zeros((H, W), bool)
+            continue
+        phase_idx = spec.phase_indices(axis)
+        index, weakest, bits_ok = _gray_axis(frames, spec, axis, lit, threshold, bool(phase_idx))
+        diagnostics[f"contrast_{tag}"] = weakest
+        axis_reason = np.where(bits_ok, 0, REASON_CONTRAST).astype(np.uint8)
+        s = spec.stripe
+        centre = (index * s).astype(np.float32) + np.float32((s - 1) / 2)
+        if phase_idx:
+            P = spec.period
+            frac, modulation = _phase_axis(frames, phase_idx)
+            u_frac = frac * np.float32(P)
+            period_index = np.rint((centre - u_frac) / np.float32(P))
+            coord = period_index * np.float32(P) + u_frac
+            residual = (centre - coord) / np.float32(s)
+            mod_floor = max(noise_k * sigma * np.sqrt(2.0 / len(phase_idx)), 1e-6)
+            mod_ok = (modulation >= min_modulation * 0.5 * shadow) & (modulation >= mod_floor)
+            axis_reason |= np.where(mod_ok, 0, REASON_MODULATION).astype(np.uint8)
+            axis_reason |= np.where(np.abs(residual) <= max_gray_phase_residual, 0,
+                                    REASON_INCONSISTENT).astype(np.uint8)
+            diagnostics[f"modulation_{tag}"] = modulation
+            diagnostics[f"residual_{tag}"] = residual
+            diagnostics[f"gray_fixed_{tag}"] = np.floor((coord + 0.5) / s).astype(np.int64) != index
+        else:
+            coord = centre
+        coord = coord.astype(np.float32)
+        axis_reason |= np.where((coord >= -0.5) & (coord < size - 0.5), 0, REASON_RANGE).astype(np.uint8)
+        reason |= axis_reason
+        coords[tag] = coord
+        valids[tag] = (axis_reason == 0) & lit
+
+    if min_neighbours > 0:
+        # Each axis is judged on its own coordinate, so a pixel valid only in x keeps x.
+        for tag in ("x", "y"):
+            if valids[tag].any():
+                support = _neighbour_support(coords[tag], valids[tag], tol)
+                isolated = valids[tag] & (support < min_neighbours)
+                reason |= np.where(isolated, REASON_OUTLIER, 0).astype(np.uint8)
+                valids[tag] = valids[tag] & ~isolated
+
+    valid = valids["x"] & (valids["y"] if spec.rows else True)
+    proj_x = np.where(valids["x"], coords["x"], np.nan).astype(np.float32)
+    proj_y = np.where(valids["y"], coords["y"], np.nan).astype(np.float32)
+    if texture == "white":
+        tex = white.copy()
+    elif texture == "white-minus-black":
+        tex = np.clip(shadow, 0, 1)
+    else:
+        tex = np.mean(frames[spec.phase_indices("columns")], axis=0)
+    diagnostics["reason"] = reason
+    diagnostics["counts"] = {name: int(np.count_nonzero(reason & bit)) for bit, name in REASON_NAMES.items()}
+    return Decoded(proj_x, proj_y, valid, valids["x"], valids["y"], tex.astype(np.float32), spec, diagnostics)
+
+
+def reason_names(code: int) -> list[str]:
+    """Names of the REASON_* bits set in `code`."""
+    return [name for bit, name in REASON_NAMES.items() if code & bit]
