@@ -1,0 +1,161 @@
+"""The timing report: where a streamed run's time went, per stage, against budget and against the paper.
+
+`summarize(records)` turns the JSON-lines records of `acquisition.pipeline`
+into numbers (per-stage median and p95, overruns, throughput, latency);
+`write_report(log_path, out_dir)` adds a bar chart (PNG), an HTML page and a
+JSON file. `facescan report timing RUN.jsonl --out DIR` calls it.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+from facescan.errors import FacescanError
+
+# The paper's end-to-end figures (Sec. VI), seconds, mapped onto our stage names.
+PAPER_STAGE_SECONDS = {
+    "capture": None,           # the paper reports acquisition and reconstruction together
+    "decode": 0.90,            # "3D surface acquisition and reconstruction"
+    "surface": 0.33 + 0.08,    # smoothing + subsampling
+    "mask": 0.10 + 0.08,       # geodesic mask + cropping
+    "geodesics": 1.60,         # parallel parametric FMM
+    "embedding": 2.08,         # 40 SMACOF iterations
+    "signature": None,
+    "match": 0.005,            # canonical form comparison
+}
+PAPER_TOTAL_SECONDS = 5.0
+
+
+def read_log(path: str | Path) -> list[dict]:
+    """The records of a JSON-lines run log; a torn last line (a run killed mid-write) is ignored."""
+    path = Path(path)
+    if not path.is_file():
+        raise FacescanError(f"no run log at {path}")
+    records = []
+    lines = path.read_text(encoding="utf-8").splitlines()
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if number == len(lines):
+                break
+            raise FacescanError(f"{path}:{number} is not a JSON record: the log is corrupt") from None
+    if not any(r.get("type") == "stage" for r in records):
+        raise FacescanError(f"{path} holds no stage timing records: is it a 'facescan stream --log' file?")
+    return records
+
+
+def summarize(records: list[dict]) -> dict:
+    """Per-stage and per-run statistics of one or more runs in `records`."""
+    runs = {}
+    for record in records:
+        if record.get("type") == "run":
+            runs[record["run"]] = {"mode": record["mode"], "machine": record.get("machine", {}),
+                                   "budgets_s": record.get("budgets_s", {}), "stages": record.get("stages", [])}
+    for record in records:
+        if record.get("type") == "summary" and record["run"] in runs:
+            runs[record["run"]].update(scans=record["scans"], ok=record["ok"], seconds=record["seconds"],
+                                       throughput_scans_per_s=record["throughput_scans_per_s"])
+    stage_order = []
+    for run in runs.values():
+        stage_order += [s for s in run["stages"] if s not in stage_order]
+    stages = {}
+    for name in stage_order or sorted({r["stage"] for r in records if r.get("type") == "stage"}):
+        rows = [r for r in records if r.get("type") == "stage" and r["stage"] == name and r["status"] == "ok"]
+        seconds = np.array([r["seconds"] for r in rows]) if rows else np.array([np.nan])
+        budget = next((r["budget_s"] for r in rows), None)
+        stages[name] = {"n": len(rows), "median_s": float(np.median(seconds)), "p95_s": float(np.percentile(seconds, 95)),
+                        "max_s": float(np.max(seconds)), "budget_s": budget,
+                        "overruns": int(sum(r["overrun"] for r in rows)),
+                        "within_budget_on_median": bool(budget is not None and np.median(seconds) <= budget),
+                        "paper_s": PAPER_STAGE_SECONDS.get(name)}
+    scans = [r for r in records if r.get("type") == "scan"]
+    latency = np.array([s["latency_s"] for s in scans if s["status"] == "ok"]) if scans else np.array([])
+    return {
+        "runs": runs, "stages": stages,
+        "scans": len(scans), "failed_scans": sum(s["status"] != "ok" for s in scans),
+        "latency_median_s": float(np.median(latency)) if latency.size else None,
+        "latency_p95_s": float(np.percentile(latency, 95)) if latency.size else None,
+        "processing_median_s": float(sum(v["median_s"] for k, v in stages.items() if k != "capture")),
+        "paper_total_s": PAPER_TOTAL_SECONDS,
+    }
+
+
+def plot_stage_bars(summary: dict, path: Path) -> Path:
+    """Horizontal bars: median and p95 per stage, budget ticks, the paper's time where it has one."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary["stages"])
+    stats = [summary["stages"][n] for n in names]
+    y = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(8, 0.55 * len(names) + 1.5))
+    ax.barh(y - 0.2, [s["median_s"] for s in stats], 0.4, label="median", color="#3b7dd8")
+    ax.barh(y + 0.2, [s["p95_s"] for s in stats], 0.4, label="p95", color="#9cc0ee")
+    for i, s in enumerate(stats):
+        if s["budget_s"] is not None:
+            ax.plot([s["budget_s"]] * 2, [i - 0.45, i + 0.45], color="#d62728", lw=2,
+                    label="budget" if i == 0 else None)
+        if s["paper_s"]:
+            ax.plot(s["paper_s"], i, marker="D", color="#444", ls="none",
+                    label="paper (2007)" if not any(t["paper_s"] for t in stats[:i]) else None)
+    ax.set_yticks(y, names)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("seconds per scan (log scale)")
+    ax.set_title("Stage times against budget")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(log_path: str | Path, out_dir: str | Path) -> dict:
+    """Write timing.json, timing.png and timing.html for the run log at `log_path`; returns the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(read_log(log_path))
+    summary["log"] = str(log_path)
+    (out_dir / "timing.json").write_text(json.dumps(summary, indent=2))
+    plot_stage_bars(summary, out_dir / "timing.png")
+    (out_dir / "timing.html").write_text(_html(summary))
+    return summary
+
+
+def _html(summary: dict) -> str:
+    def fmt(value, unit=" s"):
+        return "&ndash;" if value is None else f"{value:.3f}{unit}"
+
+    rows = "".join(
+        f"<tr class='{'over' if not s['within_budget_on_median'] else ''}'><td>{html.escape(n)}</td><td>{s['n']}</td>"
+        f"<td>{fmt(s['median_s'])}</td><td>{fmt(s['p95_s'])}</td><td>{fmt(s['budget_s'])}</td>"
+        f"<td>{s['overruns']}</td><td>{fmt(s['paper_s'])}</td></tr>"
+        for n, s in summary["stages"].items())
+    runs = "".join(
+        f"<tr><td>{html.escape(k)}</td><td>{r['mode']}</td><td>{r.get('scans', '?')}</td><td>{r.get('ok', '?')}</td>"
+        f"<td>{fmt(r.get('seconds'))}</td><td>{fmt(r.get('throughput_scans_per_s'), ' scans/s')}</td></tr>"
+        for k, r in summary["runs"].items())
+    machine = next(iter(summary["runs"].values()), {}).get("machine", {})
+    machine_rows = "".join(f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in machine.items())
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>facescan timing report</title>
+<style>body{{font-family:sans-serif;margin:2em;max-width:60em}} table{{border-collapse:collapse;margin:1em 0}}
+td,th{{border:1px solid #ccc;padding:.3em .7em;text-align:right}} td:first-child{{text-align:left}}
+tr.over td{{background:#fde2e2}}</style></head><body>
+<h1>facescan timing report</h1>
+<p>Log: <code>{html.escape(summary.get('log', ''))}</code>. {summary['scans']} scans, {summary['failed_scans']} failed.
+Latency median {fmt(summary['latency_median_s'])}, p95 {fmt(summary['latency_p95_s'])};
+processing (all stages but capture) {fmt(summary['processing_median_s'])} on the median, against the paper's
+about {summary['paper_total_s']:.0f} s end to end.</p>
+<h2>Stages</h2><table><tr><th>stage</th><th>n</th><th>median</th><th>p95</th><th>budget</th><th>overruns</th><th>paper</th></tr>{rows}</table>
+<img src="timing.png" alt="stage times against budget">
+<h2>Runs</h2><table><tr><th>run</th><th>mode</th><th>scans</th><th>ok</th><th>wall time</th><th>throughput</th></tr>{runs}</table>
+<h2>Machine</h2><table>{machine_rows}</table></body></html>
+"""
