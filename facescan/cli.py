@@ -25,6 +25,8 @@ COMMAND_MODULES = (
     "recognition.sphere_cli",   # sweep
     "acquisition.cli",          # reconstruct
     "calibration.cli",          # calibrate
+    "acquisition.rig_cli",      # rig probe, report timing
+    "sim.firmware_cli",         # sim firmware
 )
 
 GROUPS = {
