@@ -317,3 +317,190 @@ def _save(fig, path: str | Path) -> Path:
 def finite_or_none(value: float) -> float | None:
     """JSON has no inf/nan: map them to null."""
     return None if value is None or not math.isfinite(value) else float(value)
+
+
+# ---------------------------------------------------------------------------- a whole dataset
+DATASET_FORMAT = "facescan-dataset"
+
+
+def load_dataset_manifest(dataset_dir) -> dict:
+    """The dataset's manifest.json (format 'facescan-dataset'), checked; FacescanError if it is not one."""
+    import json
+    path = Path(dataset_dir) / "manifest.json"
+    if not path.is_file():
+        raise FacescanError(f"{dataset_dir} is not a facescan dataset: no manifest.json (make one with facescan sim dataset)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise FacescanError(f"{path} is not valid JSON ({error})") from None
+    if manifest.get("format") != DATASET_FORMAT or not isinstance(manifest.get("scans"), list):
+        raise FacescanError(f"{path} is not a {DATASET_FORMAT} manifest")
+    return manifest
+
+
+def select_scans(manifest: dict, *, max_subjects: int | None = None, max_expressions: int | None = None) -> list[dict]:
+    """Manifest scan entries, limited to the first subjects and the first expressions of each (neutral kept)."""
+    scans = manifest["scans"]
+    subjects = sorted({int(s["subject"]) for s in scans})
+    if max_subjects is not None:
+        subjects = subjects[:max_subjects]
+    keep, per_subject = [], {}
+    for scan in scans:
+        subject = int(scan["subject"])
+        if subject not in subjects:
+            continue
+        if scan.get("expression", "neutral") != "neutral":
+            per_subject[subject] = per_subject.get(subject, 0) + 1
+            if max_expressions is not None and per_subject[subject] > max_expressions:
+                continue
+        keep.append(scan)
+    return keep
+
+
+def form_cache_path(cache_dir, scan_file: str, *, method: str, radius: float, n_points: int) -> Path:
+    """Where the canonical form of one scan is cached: one file per (scan, method, radius, N)."""
+    space = "crop" if method == "rigid" else method
+    r = "" if method in ("r3", "rigid", "r2") else f"_R{'inf' if math.isinf(radius) else f'{radius:g}'}"
+    return Path(cache_dir) / f"{Path(scan_file).stem}.{space}{r}_n{n_points}.npz"
+
+
+def _canonize_job(job: tuple) -> tuple:
+    """Worker: canonize one scan (or load its cached form). Returns (index, cache path or None, error or None)."""
+    index, scan_path, cache_path, method, radius, n_points = job
+    from recognition.canonical import CanonicalForm
+    cache_path = Path(cache_path)
+    if cache_path.is_file():
+        try:
+            CanonicalForm.load(cache_path)
+            return index, str(cache_path), None
+        except FacescanError:
+            cache_path.unlink(missing_ok=True)  # a stale or broken cache entry is recomputed
+    try:
+        from acquisition.surface import read_ply
+        from recognition.canonize import canonize
+        form = canonize(read_ply(scan_path), space=method, radius=radius, n_points=n_points)
+        form.meta["scan_file"] = Path(scan_path).name
+        form.save(cache_path)
+        return index, str(cache_path), None
+    except FacescanError as error:
+        return index, None, str(error)
+
+
+def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: float, n_points: int = 2500,
+                     cache_dir=None, processes: int = 2, progress: bool = True) -> tuple[list, list]:
+    """Canonize every scan once (cached under `cache_dir`, default DATASET/.forms), in parallel.
+
+    Returns
+    -------
+    forms : list of CanonicalForm or None (None where canonization failed)
+    failures : list of {file, error}
+    """
+    from multiprocessing import get_context
+
+    from recognition.canonical import CanonicalForm
+    dataset_dir = Path(dataset_dir)
+    cache_dir = Path(cache_dir) if cache_dir else dataset_dir / ".forms"
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for i, scan in enumerate(scans):
+        cached = form_cache_path(cache_dir, scan["file"], method=method, radius=radius, n_points=n_points)
+        if method == "rigid":  # an R^3 form carries its crop: reuse it rather than cropping again
+            r3 = form_cache_path(cache_dir, scan["file"], method="r3", radius=math.inf, n_points=n_points)
+            cached = r3 if r3.is_file() else cached
+        jobs.append((i, str(dataset_dir / scan["file"]), str(cached), method, radius, n_points))
+    results = [None] * len(jobs)
+    todo = [job for job in jobs if not Path(job[2]).is_file()]
+    done = [(job[0], job[2], None) for job in jobs if Path(job[2]).is_file()]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs), initial=len(done), desc=f"canonize ({method})", unit="scan")
+    outcomes = list(done)
+    if todo:
+        if processes > 1 and len(todo) > 1:
+            with get_context("spawn").Pool(processes) as pool:
+                for outcome in pool.imap_unordered(_canonize_job, todo):
+                    outcomes.append(outcome)
+                    if bar:
+                        bar.update()
+        else:
+            for job in todo:
+                outcomes.append(_canonize_job(job))
+                if bar:
+                    bar.update()
+    if bar:
+        bar.close()
+    failures = []
+    for index, path, error in outcomes:
+        if error is None:
+            results[index] = CanonicalForm.load(path)
+        else:
+            failures.append(dict(file=scans[index]["file"], error=error))
+    return results, failures
+
+
+def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, mds_max_scans: int = 300,
+                   title: str = "") -> tuple[dict, dict]:
+    """Signatures, probe-vs-gallery dissimilarities and the summary for canonical forms of a dataset.
+
+    The neutral scan of each subject is the gallery; every other scan is a probe.
+    A probe whose canonization failed counts as a rank-1 error (it is listed in ``failed_probes``).
+
+    Returns
+    -------
+    summary : dict (see `summarize`, plus failed_probes, seconds_per_signature, seconds_per_match)
+    extra : dict with the arrays (scores, genuine, impostor) for plotting several systems together
+    """
+    import time
+    from recognition.matchers import dissimilarity_matrix
+    labels = [ScanLabel.from_manifest(s) for s in scans]
+    ok = [i for i, f in enumerate(forms) if f is not None]
+    gallery_idx = [i for i in ok if labels[i].strength == "neutral" or labels[i].expression == "neutral"]
+    probe_idx = [i for i in ok if i not in set(gallery_idx)]
+    failed_probes = [scans[i]["file"] for i, f in enumerate(forms) if f is None and labels[i].expression != "neutral"]
+    if not gallery_idx or not probe_idx:
+        raise FacescanError("the dataset needs a neutral (gallery) scan and at least one expressive probe that canonize")
+    start = time.perf_counter()
+    signatures = {i: matcher.signature(forms[i]) for i in ok}
+    t_signature = (time.perf_counter() - start) / len(ok)
+    gallery_signatures = [signatures[i] for i in gallery_idx]
+    probe_signatures = [signatures[i] for i in probe_idx]
+    start = time.perf_counter()
+    scores = dissimilarity_matrix(matcher, probe_signatures, gallery_signatures)
+    t_match = (time.perf_counter() - start) / scores.size
+    probes, gallery = [labels[i] for i in probe_idx], [labels[i] for i in gallery_idx]
+    summary = summarize(scores, probes, gallery)
+    if failed_probes:  # count unrecognisable probes against the system, not out of the statistics
+        n = summary["n_probes"] + len(failed_probes)
+        summary["rank1_error"] = (summary["rank1_error"] * summary["n_probes"] + len(failed_probes)) / n
+        summary["n_probes"] = n
+    summary["failed_probes"] = failed_probes
+    summary["seconds_per_signature"] = t_signature
+    summary["seconds_per_match"] = t_match
+    canonize_seconds = [f.meta.get("timings", {}).get("total") for i, f in enumerate(forms) if f is not None]
+    canonize_seconds = [s for s in canonize_seconds if s is not None]
+    summary["seconds_per_face"] = (float(np.median(canonize_seconds)) if canonize_seconds else 0.0) + t_signature
+    p_subj = np.array([p.subject for p in probes])
+    g_subj = np.array([g.subject for g in gallery])
+    genuine, impostor = genuine_impostor(scores, p_subj, g_subj)
+    extra = dict(scores=scores, genuine=genuine, impostor=impostor, cmc=np.array(summary["cmc"]))
+    if plots_dir is not None:
+        plots_dir = Path(plots_dir)
+        name = title or getattr(matcher, "name", "matcher")
+        plot_roc({name: (genuine, impostor)}, plots_dir / f"roc_{name}.png", title=f"ROC: {name}")
+        plot_cmc({name: summary["cmc"]}, plots_dir / f"cmc_{name}.png", title=f"CMC: {name}")
+        # Fig. 6 wants all-vs-all: keep whole subjects until the matrix would get too costly.
+        chosen, subjects_seen = [], []
+        for i in ok:
+            if labels[i].subject not in subjects_seen:
+                if len(chosen) + sum(1 for j in ok if labels[j].subject == labels[i].subject) > mds_max_scans:
+                    continue
+                subjects_seen.append(labels[i].subject)
+            if labels[i].subject in subjects_seen:
+                chosen.append(i)
+        chosen_signatures = [signatures[i] for i in chosen]
+        all_vs_all = dissimilarity_matrix(matcher, chosen_signatures, chosen_signatures)
+        plot_mds_map(all_vs_all, [labels[i] for i in chosen], plots_dir / f"mds_{name}.png",
+                     title=f"{name}: {len(subjects_seen)} subjects, {len(chosen)} scans")
+        summary["plots"] = sorted(str(p) for p in plots_dir.glob(f"*_{name}.png"))
+    return summary, extra
