@@ -1,0 +1,656 @@
+"""The simulated coded-light rig: a camera, a projector and a subject mesh in a real Mitsuba 3 scene.
+
+The world frame of the scene *is* the camera frame in OpenCV axes (x right,
+y down, z forward, mm). The camera sits at the origin looking down +z; the
+projector sits `baseline_mm` to its right and is aimed at the point
+(0, 0, `convergence_mm`) on the camera axis. `RigGeometry.calibration()` gives
+the exact `RigCalibration` of that arrangement, and the conventions below are
+what make it exact (each is checked by a test that renders a known point):
+
+- Mitsuba's ``look_at`` builds local axes (left, up, forward); an OpenCV
+  rotation is therefore ``M[:3, :3] @ diag(-1, -1, 1)``.
+- ``fov`` is the full angle along ``fov_axis``; pixels are square, so
+  ``f = size / (2 tan(fov / 2))`` along that axis.
+- Mitsuba pixel ``i`` covers [i, i + 1) with its centre at i + 0.5, OpenCV puts
+  that centre at i: ``cx = W / 2 - 0.5``. The projector follows the same rule
+  for its texels (a half-texel slip here is a depth bias of almost a mm).
+- The projector bitmap is not flipped: row 0 is the top, column 0 the left,
+  as seen from the projector looking out.
+
+Rendering is linear in the projected image and the camera is monochrome, so
+three patterns travel in one render as the R, G and B channels of the
+projector bitmap (the subject's albedo is gray, the same in every channel):
+a 46-pattern scan costs 16 renders. Every render of one scan uses the same
+sampler seed, so each camera pixel integrates the same sub-pixel positions in
+every frame, as a real pixel integrates the same area; noise that differs from
+frame to frame is the camera model's job (`sim.camera_model`).
+
+Radiance units: the projector's scale is set so that a white projector pixel
+on a white (albedo 1) Lambertian surface facing it at `convergence_mm` gives
+radiance 1.0; an ambient level ``a`` gives radiance ``a * albedo`` on an
+unoccluded surface.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from acquisition.surface import Surface
+from calibration.model import RigCalibration
+from facescan.errors import FacescanError
+
+PREFERRED_VARIANT = "llvm_ad_rgb"
+FALLBACK_VARIANT = "scalar_rgb"
+# Debian's libllvm19; the machine's default LLVM 15 crashes drjit 1.x kernels.
+LLVM_CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so",
+                   "/usr/lib/llvm-19/lib/libLLVM.so.1", "/usr/lib/llvm-19/lib/libLLVM-19.so")
+# Skin rendered "glossy": a rough dielectric coat (IOR of skin's outer layer) over the diffuse albedo.
+SKIN_IOR = 1.4
+SKIN_ROUGHNESS = 0.35
+# Camera rays for the ground truth start this far before the camera centre is irrelevant; shadow
+# rays toward the projector stop this fraction short of it.
+SHADOW_RAY_SLACK = 1e-4
+
+_MITSUBA = {}
+
+
+def load_mitsuba(variant: str | None = None):
+    """Import Mitsuba 3 with a vectorized variant, falling back to ``scalar_rgb`` with a warning.
+
+    Parameters
+    ----------
+    variant : str, optional
+        Force a variant ('llvm_ad_rgb' or 'scalar_rgb'). By default the LLVM
+        variant is tried first; `DRJIT_LIBLLVM_PATH` is pinned to Debian's
+        libllvm19 when that library exists and the variable is unset.
+
+    Returns
+    -------
+    module
+        The `mitsuba` module with the variant set.
+    """
+    wanted = variant or PREFERRED_VARIANT
+    if wanted in _MITSUBA:
+        mi = _MITSUBA[wanted]
+        if mi.variant() != wanted:
+            mi.set_variant(wanted)
+        return mi
+    if "DRJIT_LIBLLVM_PATH" not in os.environ:
+        for candidate in LLVM_CANDIDATES:
+            if Path(candidate).exists():
+                os.environ["DRJIT_LIBLLVM_PATH"] = candidate
+                break
+    try:
+        import mitsuba as mi
+    except ImportError as error:
+        raise FacescanError(f"the simulated rig needs Mitsuba 3 ({error}); install it with `pip install mitsuba`") from None
+    try:
+        mi.set_variant(wanted)
+    except (ImportError, AttributeError, RuntimeError) as error:
+        if variant is not None:
+            raise FacescanError(f"Mitsuba variant {variant!r} is not available here ({error})") from None
+        warnings.warn(f"Mitsuba variant {wanted} is unavailable ({error}); rendering with {FALLBACK_VARIANT}, "
+                      "about 3x slower (install Debian's libllvm19 or set DRJIT_LIBLLVM_PATH)", RuntimeWarning,
+                      stacklevel=2)
+        wanted = FALLBACK_VARIANT
+        mi.set_variant(wanted)
+    _MITSUBA[wanted] = mi
+    return mi
+
+
+def opencv_rotation(mi_transform) -> np.ndarray:
+    """(3, 3) float64 rotation, OpenCV local axes -> world, of a Mitsuba ``look_at`` transform."""
+    M = np.array(mi_transform.matrix, dtype=np.float64).reshape(4, 4)
+    return M[:3, :3] @ np.diag([-1.0, -1.0, 1.0])
+
+
+def pinhole_matrix(width: int, height: int, fov_deg: float, fov_axis: str) -> np.ndarray:
+    """(3, 3) float64 OpenCV intrinsics of a Mitsuba pinhole of `fov_deg` along `fov_axis` ('x' or 'y')."""
+    along = width if fov_axis == "x" else height
+    f = along / (2.0 * math.tan(math.radians(fov_deg) / 2.0))
+    return np.array([[f, 0.0, width / 2.0 - 0.5], [0.0, f, height / 2.0 - 0.5], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class RigGeometry:
+    """Where the camera and the projector are and what they see.
+
+    Attributes
+    ----------
+    camera_size : (int, int)
+        (width, height), px.
+    camera_fov_deg : float
+        Full vertical field of view, degrees (vertical so the face fits at any aspect).
+    projector_size : (int, int)
+        (width, height), px.
+    projector_fov_deg : float
+        Full horizontal field of view of the projector, degrees.
+    baseline_mm : float
+        Projector centre at (baseline_mm, 0, 0) in the camera frame (to the camera's right).
+    convergence_mm : float
+        Both optical axes pass through (0, 0, convergence_mm).
+    """
+
+    camera_size: tuple = (640, 480)
+    camera_fov_deg: float = 28.0
+    projector_size: tuple = (1024, 768)
+    projector_fov_deg: float = 36.0
+    baseline_mm: float = 200.0
+    convergence_mm: float = 680.0
+
+    def __post_init__(self):
+        for name in ("camera_size", "projector_size"):
+            size = tuple(int(v) for v in getattr(self, name))
+            if len(size) != 2 or min(size) < 8 or max(size) > 8192:
+                raise FacescanError(f"rig {name} must be (width, height) between 8 and 8192 px, got {getattr(self, name)}")
+            object.__setattr__(self, name, size)
+        for name in ("camera_fov_deg", "projector_fov_deg"):
+            if not 1.0 <= float(getattr(self, name)) <= 120.0:
+                raise FacescanError(f"rig {name} must be between 1 and 120 degrees, got {getattr(self, name)}")
+        if not 10.0 <= self.baseline_mm <= 2000.0:
+            raise FacescanError(f"rig baseline must be 10-2000 mm, got {self.baseline_mm}")
+        if not 100.0 <= self.convergence_mm <= 10000.0:
+            raise FacescanError(f"rig convergence distance must be 100-10000 mm, got {self.convergence_mm}")
+
+    @property
+    def projector_center(self) -> np.ndarray:
+        """(3,) float64, mm, camera frame."""
+        return np.array([self.baseline_mm, 0.0, 0.0])
+
+    @property
+    def target(self) -> np.ndarray:
+        """(3,) float64, mm: the point both optical axes pass through."""
+        return np.array([0.0, 0.0, self.convergence_mm])
+
+    def camera_matrix(self) -> np.ndarray:
+        return pinhole_matrix(*self.camera_size, self.camera_fov_deg, "y")
+
+    def projector_matrix(self) -> np.ndarray:
+        return pinhole_matrix(*self.projector_size, self.projector_fov_deg, "x")
+
+    def projector_rotation(self) -> np.ndarray:
+        """(3, 3) float64: projector OpenCV axes -> camera frame (columns: right, down, forward)."""
+        forward = self.target - self.projector_center
+        forward /= np.linalg.norm(forward)
+        down = np.array([0.0, 1.0, 0.0])
+        right = np.cross(down, forward)
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        return np.stack([right, down, forward], axis=1)
+
+    def calibration(self) -> RigCalibration:
+        """The exact calibration of this rig (no distortion; X_proj = R X_cam + T)."""
+        R_world_proj = self.projector_rotation()
+        R = R_world_proj.T
+        T = -R @ self.projector_center
+        return RigCalibration(
+            camera_matrix=self.camera_matrix(), camera_dist=np.zeros(5), camera_size=self.camera_size,
+            projector_matrix=self.projector_matrix(), projector_dist=np.zeros(5), projector_size=self.projector_size,
+            R=R, T=T, meta={"source": "sim.mitsuba_rig exact", "baseline_mm": float(self.baseline_mm),
+                            "convergence_mm": float(self.convergence_mm)},
+        )
+
+    def with_camera_size(self, width: int, height: int) -> "RigGeometry":
+        return replace(self, camera_size=(int(width), int(height)))
+
+
+@dataclass
+class GroundTruth:
+    """What each camera pixel really sees, by a ray cast through its centre on the rendered mesh.
+
+    Attributes
+    ----------
+    depth : (H, W) float32, mm along camera z; NaN where `mask` is False
+    points : (H, W, 3) float32, mm, camera frame; NaN where `mask` is False
+    mask : (H, W) bool, the pixel centre's ray hits the mesh
+    lit : (H, W) bool, the hit point is inside the projector's image, faces camera and
+        projector from the same side and has an unoccluded line to the projector centre
+    label : (H, W) int16, the hit triangle's label (see `SimulatedRig.set_mesh`), -1 where none
+    normals : (H, W, 3) float32, unit geometric normal facing the camera; NaN where `mask` is False
+    """
+
+    depth: np.ndarray
+    points: np.ndarray
+    mask: np.ndarray
+    lit: np.ndarray
+    label: np.ndarray
+    normals: np.ndarray
+    label_names: tuple = ()
+
+    def save(self, path: str | Path) -> Path:
+        """Write ground_truth.npz (depth, points, mask as the capture contract says; lit, label extra)."""
+        path = Path(path)
+        np.savez_compressed(path, depth=self.depth, points=self.points, mask=self.mask, lit=self.lit,
+                            label=self.label, label_names=np.array(self.label_names, dtype=str))
+        return path
+
+
+class SimulatedRig:
+    """A Mitsuba scene of the rig, loaded once; render any projector image on any mesh.
+
+    Parameters
+    ----------
+    geometry : RigGeometry, optional
+        Camera, projector and their placement (default: a face scanner at 0.6-0.7 m).
+    spp : int
+        Samples per camera pixel (stratified, box filter over the pixel).
+    skin : {'diffuse', 'glossy'}
+        Lambertian albedo, or the albedo under a rough dielectric coat.
+    max_depth : int
+        Mitsuba path depth: 2 is direct light only, 3 adds one interreflection.
+    projector_supersample : int
+        The projector bitmap given to Mitsuba has this many texels per projector
+        pixel per axis (filled by `sim.camera_model.ProjectorResponse`); 1 means
+        crisp pixels with nearest filtering.
+    variant : str, optional
+        Mitsuba variant (default llvm_ad_rgb, falling back to scalar_rgb).
+
+    Attributes
+    ----------
+    calibration : RigCalibration
+        The exact calibration of the rig.
+    """
+
+    def __init__(self, geometry: RigGeometry | None = None, *, spp: int = 16, skin: str = "diffuse",
+                 max_depth: int = 2, projector_supersample: int = 1, projector_blur_px: float = 0.0,
+                 projector_black_level: float = 0.0, projector_gamma: float = 1.0, variant: str | None = None):
+        from sim.camera_model import ProjectorResponse
+
+        self.geometry = geometry or RigGeometry()
+        if int(spp) < 1 or int(spp) > 4096:
+            raise FacescanError(f"spp must be 1-4096 samples per pixel, got {spp}")
+        if skin not in ("diffuse", "glossy"):
+            raise FacescanError(f"skin must be 'diffuse' or 'glossy', got {skin!r}")
+        if int(max_depth) < 2:
+            raise FacescanError(f"max_depth must be >= 2 (2 = direct light only), got {max_depth}")
+        self.spp = int(spp)
+        self.skin = skin
+        self.max_depth = int(max_depth)
+        self.projector_response = ProjectorResponse(black_level=projector_black_level, gamma=projector_gamma,
+                                                    blur_px=projector_blur_px, supersample=projector_supersample)
+        self.calibration = self.geometry.calibration()
+        self._mi = load_mitsuba(variant)
+        self._scene = None
+        self._params = None
+        self._ambient_scene = None
+        self._mesh_key = None
+        self._labels = None
+        self._label_names = ()
+
+    # ------------------------------------------------------------------ scene
+    @property
+    def variant(self) -> str:
+        return self._mi.variant()
+
+    @property
+    def vectorized(self) -> bool:
+        return not self.variant.startswith("scalar")
+
+    def _bitmap_shape(self) -> tuple:
+        s = self.projector_response.supersample
+        Wp, Hp = self.geometry.projector_size
+        return (Hp * s, Wp * s, 3)
+
+    def _sensor_dict(self, spp: int) -> dict:
+        mi = self._mi
+        W, H = self.geometry.camera_size
+        return {
+            "type": "perspective", "fov": float(self.geometry.camera_fov_deg), "fov_axis": "y",
+            "near_clip": 1.0, "far_clip": 1e5,
+            "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, -1, 0]),
+            "film": {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"},
+                     "pixel_format": "rgb", "sample_border": False},
+            "sampler": {"type": "stratified", "sample_count": int(spp), "jitter": False},
+        }
+
+    def _bsdf_dict(self, albedo_texture: dict) -> dict:
+        if self.skin == "diffuse":
+            inner = {"type": "diffuse", "reflectance": albedo_texture}
+        else:
+            inner = {"type": "roughplastic", "diffuse_reflectance": albedo_texture, "int_ior": SKIN_IOR,
+                     "ext_ior": 1.0, "alpha": SKIN_ROUGHNESS, "distribution": "ggx", "nonlinear": True}
+        # Two-sided: an open mesh seen from behind (a neck cut, the mouth socket) is still a surface.
+        return {"type": "twosided", "bsdf": inner}
+
+    def _make_mesh(self, surface: Surface, texture: np.ndarray | None, uv: np.ndarray | None):
+        mi = self._mi
+        V, F = surface.vertices, surface.faces
+        has_uv = texture is not None
+        mesh = mi.Mesh("subject", len(V), len(F), has_vertex_normals=True, has_vertex_texcoords=has_uv)
+        params = mi.traverse(mesh)
+        params["vertex_positions"] = mi.Float(np.ascontiguousarray(V, dtype=np.float32).ravel())
+        params["faces"] = mi.UInt32(np.ascontiguousarray(F, dtype=np.uint32).ravel())
+        if has_uv:
+            params["vertex_texcoords"] = mi.Float(np.ascontiguousarray(uv, dtype=np.float32).ravel())
+        params.update()
+        if not has_uv:
+            albedo = np.full(len(V), 0.5, np.float32) if surface.albedo is None else surface.albedo
+            mesh.add_attribute("vertex_albedo", 3, np.repeat(np.clip(albedo, 0, 1).astype(np.float32), 3).tolist())
+        mesh.recompute_vertex_normals()
+        return mesh
+
+    def _albedo_texture(self, texture: np.ndarray | None) -> dict:
+        if texture is None:
+            return {"type": "mesh_attribute", "name": "vertex_albedo"}
+        image = np.repeat(np.clip(texture, 0, 1).astype(np.float32)[..., None], 3, axis=2)
+        return {"type": "bitmap", "data": self._mi.TensorXf(image), "raw": True, "filter_type": "bilinear",
+                "wrap_mode": "clamp"}
+
+    def set_mesh(self, mesh: Surface, *, labels: np.ndarray | None = None, label_names=(),
+                 texture: np.ndarray | None = None, uv: np.ndarray | None = None) -> None:
+        """Put a mesh (camera frame, mm) in front of the rig; the scene is rebuilt once per mesh.
+
+        Parameters
+        ----------
+        mesh : Surface
+            Vertices (n, 3) mm in the camera frame, faces (m, 3); `mesh.albedo`
+            (n,) in [0, 1] is the per-vertex reflectance (0.5 if None).
+        labels : (m,) int, optional
+            A label per triangle (e.g. the face model's region), reported per pixel
+            in the ground truth; `label_names` names them.
+        texture : (h, w) float, optional
+            A printed texture (e.g. a calibration board) in [0, 1] used instead
+            of the per-vertex albedo, looked up through `uv`.
+        uv : (n, 2) float, optional
+            Texture coordinates per vertex, (0, 0) = texture's top-left... as
+            Mitsuba's bitmap convention (u right, v down the rows).
+        """
+        if not isinstance(mesh, Surface):
+            raise FacescanError(f"set_mesh takes a Surface (vertices, faces, albedo), got {type(mesh).__name__}")
+        if mesh.n_faces == 0:
+            raise FacescanError("the mesh has no triangles: nothing to render")
+        if not np.isfinite(mesh.vertices).all():
+            raise FacescanError("the mesh has non-finite vertex coordinates")
+        if (texture is None) != (uv is None):
+            raise FacescanError("a printed texture needs per-vertex uv coordinates and vice versa")
+        if texture is not None:
+            texture = np.asarray(texture, dtype=np.float32)
+            uv = np.asarray(uv, dtype=np.float32)
+            if texture.ndim != 2 or uv.shape != (mesh.n_vertices, 2):
+                raise FacescanError(f"texture must be (h, w) and uv (n, 2); got {texture.shape} and {uv.shape}")
+        if labels is not None:
+            labels = np.asarray(labels, dtype=np.int16).reshape(-1)
+            if labels.shape != (mesh.n_faces,):
+                raise FacescanError(f"labels must give one value per triangle ({mesh.n_faces}), got {labels.shape}")
+        z = mesh.vertices[:, 2]
+        if z.max() <= 0:
+            raise FacescanError("the mesh is behind the camera (all z <= 0 mm in the camera frame): "
+                                "place it in front, e.g. with sim.mitsuba_rig.place_face")
+        mi = self._mi
+        subject = self._make_mesh(mesh, texture, uv)
+        bsdf = mi.load_dict(self._bsdf_dict(self._albedo_texture(texture)))
+        subject.set_bsdf(bsdf)
+        g = self.geometry
+        blank = np.zeros(self._bitmap_shape(), np.float32)
+        filter_type = "nearest" if self.projector_response.supersample == 1 else "bilinear"
+        projector = {
+            "type": "projector", "fov": float(g.projector_fov_deg), "fov_axis": "x",
+            "scale": float(g.convergence_mm) ** 2,
+            "to_world": mi.ScalarTransform4f().look_at(origin=g.projector_center.tolist(),
+                                                       target=g.target.tolist(), up=[0, -1, 0]),
+            "irradiance": {"type": "bitmap", "data": mi.TensorXf(blank), "raw": True,
+                           "filter_type": filter_type, "wrap_mode": "clamp"},
+        }
+        integrator = ({"type": "direct", "emitter_samples": 1, "bsdf_samples": 0} if self.max_depth == 2
+                      else {"type": "path", "max_depth": self.max_depth})
+        self._scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": self._sensor_dict(self.spp),
+                                    "projector": projector, "subject": subject})
+        self._params = mi.traverse(self._scene)
+        self._subject = subject
+        self._bsdf = bsdf
+        self._ambient_scene = None
+        self._labels = labels
+        self._label_names = tuple(label_names)
+        self._vertices64 = mesh.vertices.astype(np.float32).astype(np.float64)
+        self._faces = mesh.faces
+
+    def _require_mesh(self):
+        if self._scene is None:
+            raise FacescanError("no mesh in the rig yet: call set_mesh(surface) first")
+
+    # ------------------------------------------------------------------ rendering
+    def _check_images(self, images) -> np.ndarray:
+        images = np.asarray(images, dtype=np.float32)
+        if images.ndim == 2:
+            images = images[None]
+        Wp, Hp = self.geometry.projector_size
+        if images.ndim != 3 or images.shape[1:] != (Hp, Wp):
+            raise FacescanError(f"projector images must be (Hp, Wp) = ({Hp}, {Wp}) or a stack (K, {Hp}, {Wp}), "
+                                f"got shape {images.shape}: the patterns were made for another projector")
+        if not np.isfinite(images).all():
+            raise FacescanError("projector images hold NaN or infinite values")
+        return images
+
+    def render_triplet(self, bitmap: np.ndarray, *, seed: int = 0, spp: int | None = None) -> np.ndarray:
+        """Render one (h, w, 3) projector bitmap already through the projector response; (H, W, 3) float32 radiance."""
+        mi = self._mi
+        self._params["projector.irradiance.data"] = mi.TensorXf(np.ascontiguousarray(bitmap, dtype=np.float32))
+        self._params.update()
+        image = mi.render(self._scene, seed=int(seed), spp=int(spp or self.spp))
+        return np.array(image, dtype=np.float32)
+
+    def render(self, images: np.ndarray, *, seed: int = 0, spp: int | None = None, progress=None) -> np.ndarray:
+        """Render projector images on the current mesh.
+
+        Parameters
+        ----------
+        images : (Hp, Wp) or (K, Hp, Wp) float, the ideal projector images in [0, 1]
+            (row 0 top, column 0 left as seen from the projector).
+        seed : int
+            Sampler seed, used for every render of the call (see the module docstring).
+        spp : int, optional
+            Samples per pixel (default: the rig's).
+        progress : callable, optional
+            Called with the number of images done after each render.
+
+        Returns
+        -------
+        (K, H, W) float32
+            Linear radiance per camera pixel (1.0 = white on albedo 1 facing the projector at convergence).
+        """
+        self._require_mesh()
+        images = self._check_images(images)
+        W, H = self.geometry.camera_size
+        out = np.empty((len(images), H, W), np.float32)
+        response = self.projector_response
+        for start in range(0, len(images), 3):
+            chunk = images[start:start + 3]
+            bitmap = np.zeros(self._bitmap_shape(), np.float32)
+            for c in range(len(chunk)):
+                bitmap[..., c] = response.emit(chunk[c])
+            rendered = self.render_triplet(bitmap, seed=seed, spp=spp)
+            out[start:start + len(chunk)] = np.moveaxis(rendered[..., :len(chunk)], -1, 0)
+            if progress is not None:
+                progress(start + len(chunk))
+        return out
+
+    def render_pattern(self, image: np.ndarray, *, seed: int = 0, spp: int | None = None) -> np.ndarray:
+        """Render a single projector image (Hp, Wp); (H, W) float32 linear radiance."""
+        return self.render(image, seed=seed, spp=spp)[0]
+
+    def render_frames(self, mesh: Surface | None, patterns, *, seed: int = 0, spp: int | None = None,
+                      progress=None) -> np.ndarray:
+        """(K, H, W) float32 radiance of every pattern of `patterns` (a PatternSpec or a (K, Hp, Wp) stack) on `mesh`.
+
+        `mesh` None renders on the mesh already set.
+        """
+        if mesh is not None:
+            self.set_mesh(mesh)
+        if hasattr(patterns, "to_dict"):
+            from acquisition.patterns import generate_patterns
+            Wp, Hp = self.geometry.projector_size
+            spec_size = tuple(int(v) for v in (patterns.projector if hasattr(patterns, "projector") else (Wp, Hp)))
+            if spec_size != (Wp, Hp):
+                raise FacescanError(f"the pattern spec is for a {spec_size[0]}x{spec_size[1]} projector but the rig's "
+                                    f"projector is {Wp}x{Hp}")
+            patterns = generate_patterns(patterns)
+        return self.render(patterns, seed=seed, spp=spp, progress=progress)
+
+    def render_ambient(self, *, seed: int = 0, spp: int | None = None) -> np.ndarray:
+        """(H, W) float32 radiance of the mesh under a uniform environment of radiance 1 (no projector light)."""
+        self._require_mesh()
+        mi = self._mi
+        if self._ambient_scene is None:
+            self._ambient_scene = mi.load_dict({
+                "type": "scene", "integrator": {"type": "direct", "hide_emitters": True},
+                "sensor": self._sensor_dict(self.spp),
+                "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
+                "subject": self._subject,
+            })
+        image = mi.render(self._ambient_scene, seed=int(seed), spp=int(spp or self.spp))
+        return np.array(image, dtype=np.float32)[..., 0]
+
+    # ------------------------------------------------------------------ ground truth
+    def camera_rays(self) -> np.ndarray:
+        """(H, W, 3) float64 unit directions of the rays through every pixel centre, camera frame."""
+        W, H = self.geometry.camera_size
+        K = self.calibration.camera_matrix
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def ground_truth(self) -> GroundTruth:
+        """Exact per-pixel depth, points, mask and projector visibility, by ray casting the rendered mesh."""
+        self._require_mesh()
+        W, H = self.geometry.camera_size
+        d = self.camera_rays().reshape(-1, 3)
+        if self.vectorized:
+            t, n, prim = self._cast_vectorized(d)
+        else:
+            t, n, prim = self._cast_scalar(d)
+        hit = np.isfinite(t)
+        points = d * t[:, None]
+        # Geometric normals toward the camera (the mesh may be wound either way).
+        flip = np.einsum("ij,ij->i", n, d) > 0
+        n[flip] *= -1
+        lit = hit & self._lit(points, n, hit)
+        label = np.full(H * W, -1, np.int16)
+        if self._labels is not None:
+            label[hit] = self._labels[prim[hit]]
+        nan = np.float32(np.nan)
+        points32 = np.where(hit[:, None], points, nan).astype(np.float32)
+        normals32 = np.where(hit[:, None], n, nan).astype(np.float32)
+        return GroundTruth(depth=points32[:, 2].reshape(H, W).copy(), points=points32.reshape(H, W, 3),
+                           mask=hit.reshape(H, W), lit=lit.reshape(H, W), label=label.reshape(H, W),
+                           normals=normals32.reshape(H, W, 3), label_names=self._label_names)
+
+    def _cast_vectorized(self, d: np.ndarray):
+        mi = self._mi
+        ray = mi.Ray3f(o=mi.Point3f(0.0, 0.0, 0.0), d=mi.Vector3f(*(d[:, i].astype(np.float32) for i in range(3))))
+        si = self._scene.ray_intersect(ray)
+        valid = np.array(si.is_valid(), dtype=bool)
+        t = np.where(valid, np.array(si.t, dtype=np.float64), np.inf)
+        n = np.stack([np.array(si.n[i], dtype=np.float64) for i in range(3)], axis=1)
+        prim = np.array(si.prim_index, dtype=np.int64)
+        t[~valid] = np.nan
+        return self._refine_t(t, d, prim, valid), n, prim
+
+    def _cast_scalar(self, d: np.ndarray):
+        # Fallback variant only: one ray per call (slow, but exact and off the hot path).
+        mi = self._mi
+        t = np.full(len(d), np.nan)
+        n = np.zeros((len(d), 3))
+        prim = np.zeros(len(d), np.int64)
+        for i, di in enumerate(d):
+            si = self._scene.ray_intersect(mi.Ray3f(mi.Point3f(0, 0, 0), mi.Vector3f(*di)))
+            if si.is_valid():
+                t[i], n[i], prim[i] = si.t, np.array(si.n), si.prim_index
+        valid = np.isfinite(t)
+        return self._refine_t(t, d, prim, valid), n, prim
+
+    def _refine_t(self, t, d, prim, valid):
+        """Re-intersect hit triangles in float64 (Mitsuba's float32 t carries ~0.02 mm at 700 mm)."""
+        V = np.asarray(self._vertices64)
+        F = self._faces
+        tri = V[F[prim[valid]]]
+        e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+        normal = np.cross(e1, e2)
+        dv = d[valid]
+        denom = np.einsum("ij,ij->i", dv, normal)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t64 = np.einsum("ij,ij->i", tri[:, 0], normal) / denom
+        good = np.isfinite(t64) & (np.abs(t64 - t[valid]) < 0.5)
+        out = t.copy()
+        idx = np.flatnonzero(valid)
+        out[idx[good]] = t64[good]
+        return out
+
+    def _lit(self, points: np.ndarray, normals: np.ndarray, hit: np.ndarray) -> np.ndarray:
+        calib = self.calibration
+        Xp = points @ calib.R.T + calib.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = Xp[:, :2] / Xp[:, 2:3] * np.diag(calib.projector_matrix)[:2] + calib.projector_matrix[:2, 2]
+        Wp, Hp = calib.projector_size
+        inside = hit & (Xp[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < Wp - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < Hp - 0.5)
+        to_proj = self.geometry.projector_center - points
+        facing = np.einsum("ij,ij->i", np.nan_to_num(normals), to_proj) > 0  # normals already face the camera
+        candidates = np.flatnonzero(inside & facing)
+        lit = np.zeros(len(points), bool)
+        if candidates.size == 0:
+            return lit
+        unoccluded = self._unoccluded(points[candidates], normals[candidates])
+        lit[candidates[unoccluded]] = True
+        return lit
+
+    def _unoccluded(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        mi = self._mi
+        target = self.geometry.projector_center
+        # Start a hair off the surface (toward the camera side) so the ray does not hit its own triangle.
+        origin = points + normals * 1e-2
+        direction = target - origin
+        dist = np.linalg.norm(direction, axis=1)
+        direction /= dist[:, None]
+        if self.vectorized:
+            ray = mi.Ray3f(o=mi.Point3f(*(origin[:, i].astype(np.float32) for i in range(3))),
+                           d=mi.Vector3f(*(direction[:, i].astype(np.float32) for i in range(3))))
+            ray.maxt = mi.Float((dist * (1 - SHADOW_RAY_SLACK)).astype(np.float32))
+            return ~np.array(self._scene.ray_test(ray), dtype=bool)
+        out = np.zeros(len(points), bool)
+        for i in range(len(points)):
+            ray = mi.Ray3f(mi.Point3f(*origin[i]), mi.Vector3f(*direction[i]))
+            ray.maxt = float(dist[i] * (1 - SHADOW_RAY_SLACK))
+            out[i] = not self._scene.ray_test(ray)
+        return out
+
+
+# ---------------------------------------------------------------------- placing a face
+MODEL_TO_CAMERA = np.diag([1.0, -1.0, -1.0])  # model +y up, +z out of the face -> camera y down, facing -z
+
+
+def rotation_from_euler_deg(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """(3, 3) rotation in the camera frame: yaw about y (down), pitch about x (right), roll about z."""
+    a, b, c = np.radians([yaw, pitch, roll])
+    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    Rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    Rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+    return Rz @ Rx @ Ry
+
+
+def place_face(vertices: np.ndarray, *, anchor: np.ndarray, nose_tip: np.ndarray, distance_mm: float = 640.0,
+               pose_deg: tuple = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """Move face-model vertices into the camera frame, the face looking at the camera.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, mm, face-model axes (+y up, +z out of the face)
+    anchor : (3,) float, mm, model axes: the point put on the camera axis (e.g. the face's centre)
+    nose_tip : (3,) float, mm, model axes: put at depth `distance_mm`
+    distance_mm : float
+        Camera-to-nose-tip depth along the camera axis.
+    pose_deg : (yaw, pitch, roll), degrees, head rotation about the anchor
+
+    Returns
+    -------
+    (n, 3) float64, mm, camera frame
+    """
+    R = rotation_from_euler_deg(*pose_deg) @ MODEL_TO_CAMERA
+    anchor = np.asarray(anchor, dtype=np.float64)
+    local = (np.asarray(vertices, dtype=np.float64) - anchor) @ R.T
+    nose = (np.asarray(nose_tip, dtype=np.float64) - anchor) @ R.T
+    return local + np.array([0.0, 0.0, distance_mm - nose[2]])
