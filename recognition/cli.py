@@ -257,38 +257,15 @@ def format_result(result: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- demo
-DEMO_EXPRESSIONS = ("smile_broad", "jaw_open_half", "surprise")
+DEMO_EXPRESSIONS = 3  # the first three of the standard set: a mild smile, a frown, a slightly open jaw
 
 
-def build_demo_dataset(out_dir: str | Path, *, n_subjects: int = 3, expressions=DEMO_EXPRESSIONS, seed: int = 7) -> Path:
-    """A tiny virtual-scanner dataset (neutral + `expressions` per subject) in the facescan-dataset layout."""
-    import numpy as np
-
-    from acquisition.surface import write_ply
-    from sim.albedo import subject_albedo
-    from sim.face_model import FaceModel
-    from sim.range_scanner import scan_face
-    from sim.subjects import EXPRESSION_MODEL, draw_subject, standard_expressions
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    model = FaceModel.load()
-    table = {e.name: e for e in standard_expressions()}
-    chosen = [table["neutral"]] + [table[name] for name in expressions]
-    rng = np.random.default_rng(seed)
-    scans = []
-    for s in range(n_subjects):
-        subject = draw_subject(1000 + s)
-        albedo = subject_albedo(model, subject.seed)
-        for e, expression in enumerate(chosen):
-            grid = scan_face(model.shape(subject.identity, expression.weights), model.triangles, albedo, rng=rng)
-            name = f"s{s:03d}_e{e:02d}.ply"
-            write_ply(grid.to_surface(), out_dir / name)
-            scans.append(dict(file=name, subject=s, subject_seed=subject.seed, twin_of=None, expression=expression.name,
-                              weights=expression.weights, mouth_open=expression.mouth_open, strength=expression.strength))
-    manifest = dict(format="facescan-dataset", format_version=1, expression_model=EXPRESSION_MODEL,
-                    albedo="subject", scanner="sim.range_scanner defaults", scans=scans)
-    (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    return out_dir
+def build_demo_dataset(out_dir: str | Path, *, n_subjects: int = 3, n_expressions: int = DEMO_EXPRESSIONS,
+                       seed: int = 7) -> Path:
+    """A tiny virtual-scanner dataset (neutral + `n_expressions` per subject), via `sim.dataset`."""
+    from sim.dataset import generate_dataset
+    generate_dataset(out_dir, subjects=n_subjects, twins=0, expressions=n_expressions, seed=seed, force=True)
+    return Path(out_dir)
 
 
 def run_demo(out_dir: str | Path, *, n_subjects: int = 3, method: str = "r3", matcher: str | None = None,
@@ -300,7 +277,7 @@ def run_demo(out_dir: str | Path, *, n_subjects: int = 3, method: str = "r3", ma
     from recognition.gallery import Gallery
     out_dir = Path(out_dir)
     dataset = build_demo_dataset(out_dir / "dataset", n_subjects=n_subjects)
-    echo(f"simulated {n_subjects} subjects x {1 + len(DEMO_EXPRESSIONS)} scans in {dataset}")
+    echo(f"simulated {n_subjects} subjects x {1 + DEMO_EXPRESSIONS} scans in {dataset}")
     from recognition import evaluation
     manifest = evaluation.load_dataset_manifest(dataset)
     forms, failures = evaluation.canonize_dataset(dataset, manifest["scans"], method=method, radius=math.inf,

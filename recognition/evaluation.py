@@ -320,22 +320,10 @@ def finite_or_none(value: float) -> float | None:
 
 
 # ---------------------------------------------------------------------------- a whole dataset
-DATASET_FORMAT = "facescan-dataset"
-
-
 def load_dataset_manifest(dataset_dir) -> dict:
-    """The dataset's manifest.json (format 'facescan-dataset'), checked; FacescanError if it is not one."""
-    import json
-    path = Path(dataset_dir) / "manifest.json"
-    if not path.is_file():
-        raise FacescanError(f"{dataset_dir} is not a facescan dataset: no manifest.json (make one with facescan sim dataset)")
-    try:
-        manifest = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise FacescanError(f"{path} is not valid JSON ({error})") from None
-    if manifest.get("format") != DATASET_FORMAT or not isinstance(manifest.get("scans"), list):
-        raise FacescanError(f"{path} is not a {DATASET_FORMAT} manifest")
-    return manifest
+    """The dataset's manifest.json, validated by `sim.dataset.load_manifest` (FacescanError if it is not one)."""
+    from sim.dataset import load_manifest
+    return load_manifest(dataset_dir)
 
 
 def select_scans(manifest: dict, *, max_subjects: int | None = None, max_expressions: int | None = None) -> list[dict]:
