@@ -31,6 +31,7 @@ import numpy as np
 
 from acquisition.surface import write_ply
 from facescan.errors import FacescanError
+from facescan.settings import data_file
 from sim.albedo import shared_albedo, subject_albedo
 from sim.range_scanner import Pose, ScannerConfig, scan_face
 from sim.subjects import EXPRESSION_MODEL, N_PROBE_EXPRESSIONS, Expression, Subject, draw_subject, \
@@ -189,7 +190,8 @@ def generate_dataset(out_dir, *, subjects: int, twins: int = 0, expressions: int
         raise FacescanError(f"--albedo must be one of {ALBEDO_MODES}, got {albedo!r}")
     out_dir = Path(out_dir)
     _check_out_dir(out_dir, force)
-    from sim.face_model import FaceModel
+    from sim.face_model import MODEL_FILE, FaceModel
+    data_file(MODEL_FILE)  # the settings' message naming FACESCAN_DATA, even when a model is already cached
     model = FaceModel.load()
     plan = plan_subjects(subjects, twins, seed)
     expression_set = select_expressions(expressions)
