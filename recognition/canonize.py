@@ -157,7 +157,8 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
         converged = bool(getattr(embedding, "converged", False))
         stored_space = "r3" if space == "s3" and math.isinf(radius) else ("r2" if space == "s2" and math.isinf(radius) else space)
         meta.update(stress_kind=str(getattr(embedding, "stress_kind", "normalized")),
-                    stress_raw=_finite(getattr(embedding, "raw_stress", None)))
+                    stress_raw=_finite(getattr(embedding, "raw_stress", None)),
+                    stress_d=_finite(getattr(embedding, "stress_d", None)))
     timer.timings["total"] = time.perf_counter() - start
     meta.update(converged=converged, timings=dict(timer.timings))
     return CanonicalForm(points=points, faces=crop_surface.faces, space=stored_space, radius=radius,

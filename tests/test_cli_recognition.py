@@ -1,0 +1,149 @@
+"""Recognition CLI end to end on a tiny simulated dataset, with real canonization, a real gallery, and bad input."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.surface import Surface, read_ply, write_ply
+from facescan.cli import main
+from recognition.canonical import CanonicalForm
+
+PROJECT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory, data_dir):
+    """2 subjects x (neutral + 1 expression), scanned by the virtual scanner, evaluated once (forms cached)."""
+    from sim.dataset import generate_dataset
+    root = tmp_path_factory.mktemp("tiny")
+    dataset = root / "dataset"
+    generate_dataset(dataset, subjects=2, twins=0, expressions=1, seed=3, progress=False)
+    return root, dataset
+
+
+def run(argv, capsys):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny):
+    root, dataset = tiny
+    plots = root / "plots"
+    from recognition.cli import run_eval
+    result = run_eval(dataset, method="r3", cache=root / "forms", processes=2, plots=plots, progress=False)
+    return root, dataset, result
+
+
+def test_eval_json_has_the_contract_keys_and_plots(evaluated):
+    root, _, result = evaluated
+    for key in ("method", "matcher", "n_subjects", "n_probes", "rank1_error", "eer", "rank1_error_open",
+                "rank1_error_closed", "twin_errors", "seconds_per_face", "expression_model", "dataset", "by_strength"):
+        assert key in result, key
+    assert result["n_subjects"] == 2 and result["n_probes"] == 2 and result["method"] == "r3"
+    assert 0.0 <= result["rank1_error"] <= 1.0 and 0.0 <= result["eer"] <= 1.0
+    assert result["expression_model"] == "ict-linear"
+    assert not result["canonization_failures"]
+    pngs = sorted(p.name.split("_")[0] for p in (root / "plots").glob("*.png"))
+    assert pngs == ["cmc", "mds", "roc"]
+    forms = sorted((root / "forms").glob("*.npz"))
+    assert len(forms) == 4
+    form = CanonicalForm.load(forms[0])
+    assert {"clean", "landmarks", "crop", "geodesics", "embed", "total"} <= set(form.meta["timings"])
+    assert form.space == "r3" and 1000 < form.n_points < 4000
+
+
+def test_eval_cli_reuses_the_cache(evaluated, capsys):
+    root, dataset, result = evaluated
+    before = {p: p.stat().st_mtime_ns for p in (root / "forms").glob("*.npz")}
+    code, out, _ = run(["eval", "--dataset", dataset, "--method", "r3", "--cache", root / "forms", "--json"], capsys)
+    assert code == 0
+    again = json.loads(out)
+    assert again["rank1_error"] == result["rank1_error"] and again["eer"] == result["eer"]
+    assert {p: p.stat().st_mtime_ns for p in (root / "forms").glob("*.npz")} == before
+
+
+def test_canonize_enroll_identify_verify(evaluated, capsys, tmp_path):
+    root, dataset, _ = evaluated
+    form_path = tmp_path / "s000_e00.npz"
+    code, out, _ = run(["canonize", dataset / "s000_e00.ply", "--out", form_path, "--json"], capsys)
+    assert code == 0 and form_path.is_file()
+    summary = json.loads(out)
+    assert summary["space"] == "r3" and summary["timings"]["total"] > 0
+    gallery = tmp_path / "gallery.sqlite"
+    neutral_1 = sorted((root / "forms").glob("s001_e00.*.npz"))[0]
+    assert run(["enroll", "--gallery", gallery, "--name", "zero", form_path], capsys)[0] == 0
+    assert run(["enroll", "--gallery", gallery, "--name", "one", neutral_1], capsys)[0] == 0
+    code, _, err = run(["enroll", "--gallery", gallery, "--name", "one", neutral_1], capsys)
+    assert code == 2 and "--replace" in err
+    assert run(["enroll", "--gallery", gallery, "--name", "one", neutral_1, "--replace"], capsys)[0] == 0
+
+    code, out, _ = run(["identify", "--gallery", gallery, dataset / "s000_e01.ply", "--json"], capsys)  # full pipeline
+    assert code == 0
+    ranked = json.loads(out)["matches"]
+    assert [m["name"] for m in ranked][0] == "zero" and len(ranked) == 2
+    assert ranked[0]["score"] <= ranked[1]["score"]
+
+    probe_1 = sorted((root / "forms").glob("s001_e01.*.npz"))[0]
+    scores = {m["name"]: m["score"] for m in json.loads(run(["identify", "--gallery", gallery, probe_1, "--json"], capsys)[1])["matches"]}
+    between = 0.5 * (scores["one"] + scores["zero"])
+    code, out, _ = run(["verify", "--gallery", gallery, "--name", "one", probe_1, "--threshold", between, "--json"], capsys)
+    assert code == 0 and json.loads(out)["accepted"] is True
+    code, out, _ = run(["verify", "--gallery", gallery, "--name", "zero", probe_1, "--threshold", between, "--json"], capsys)
+    assert code == 1 and json.loads(out)["accepted"] is False
+    code, _, err = run(["verify", "--gallery", gallery, "--name", "zero", probe_1], capsys)
+    assert code == 2 and "--threshold" in err
+
+
+def test_cli_refuses_a_file_that_is_not_a_gallery(evaluated, capsys, tmp_path):
+    root, _, _ = evaluated
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(os.urandom(2048))
+    before = junk.read_bytes()
+    form = sorted((root / "forms").glob("*.npz"))[0]
+    for argv in (["identify", "--gallery", junk, form], ["enroll", "--gallery", junk, "--name", "x", form]):
+        code, _, err = run(argv, capsys)
+        assert code == 2 and "not a facescan gallery" in err
+    assert junk.read_bytes() == before
+
+
+def bad_scans(source: Surface):
+    nan = source.copy()
+    nan.vertices[::50] = np.nan
+    metres = Surface(source.vertices / 1000.0, source.faces, source.albedo)
+    keep = np.arange(40)
+    few_faces = source.faces[(source.faces < 40).all(axis=1)]
+    few = Surface(source.vertices[keep], few_faces if len(few_faces) else np.array([[0, 1, 2]]))
+    flat = Surface(np.column_stack([np.mgrid[0:200:2, 0:200:2].reshape(2, -1).T, np.full(10000, 600.0)]),
+                   source.faces[:0])
+    return {"nan": (nan, "nan"), "metres": (metres, "metre|mm|millimet"), "few": (few, "point|vert"),
+            "no-face": (flat, "face")}
+
+
+@pytest.mark.parametrize("case", ["nan", "metres", "few", "no-face"])
+def test_canonize_bad_scans_give_clear_errors_and_no_output(tiny, capsys, tmp_path, case):
+    _, dataset = tiny
+    surface, pattern = bad_scans(read_ply(dataset / "s000_e00.ply"))[case]
+    path = write_ply(surface, tmp_path / f"{case}.ply")
+    out = tmp_path / f"{case}.npz"
+    code, _, err = run(["canonize", path, "--out", out], capsys)
+    assert code == 2, err
+    import re
+    assert re.search(pattern, err, re.IGNORECASE), err
+    assert not out.exists()
+
+
+def test_missing_model_names_the_setting(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    env = dict(os.environ, FACESCAN_DATA=str(empty))
+    process = subprocess.run([sys.executable, "-m", "facescan", "demo", "--out", str(tmp_path / "demo")],
+                             cwd=PROJECT, env=env, capture_output=True, text=True, timeout=120)
+    assert process.returncode == 2
+    assert "FACESCAN_DATA" in process.stderr and "Traceback" not in process.stderr
