@@ -73,20 +73,27 @@ def geodesics_stage(crop_surface: Surface) -> np.ndarray:
     return all_pairs(crop_surface)
 
 
-def embed_stage(distances: np.ndarray, *, space: str = "r3", radius: float = math.inf, iterations: int | None = 40,
+def embed_stage(distances: np.ndarray, *, space: str = "r3", radius: float = math.inf, iterations: int | None = None,
                 tol: float | None = None, anchor: int | None = None, init: np.ndarray | None = None):
-    """Embed geodesic distances (n, n) mm into `space`; returns the embedder's `Embedding`."""
+    """Embed geodesic distances (n, n) mm into `space`; returns the embedder's `Embedding`.
+
+    `iterations` / `tol` left at None keep each embedder's own default (SMACOF: 40 iterations,
+    the paper's budget; the sphere optimizers: run to their convergence tolerance).
+    """
+    options = {k: v for k, v in dict(iterations=iterations, tol=tol, init=init).items() if v is not None}
     if space in ("r3", "r2") or (space in ("s3", "s2") and math.isinf(radius)):
         # R -> inf is the Euclidean limit of the spheres (the sweep's right end).
         from recognition.smacof import embed_euclidean
         dim = 2 if space in ("r2", "s2") else 3
-        return embed_euclidean(distances, dim=dim, iterations=iterations, tol=tol, init=init)
+        return embed_euclidean(distances, dim=dim, **options)
     if space == "s3":
         from recognition.spherical import embed_s3
-        return embed_s3(distances, radius=radius, iterations=iterations, tol=tol, init=init)
+        return embed_s3(distances, radius=radius, **options)
     if space == "s2":
         from recognition.spherical import embed_s2
-        return embed_s2(distances, radius=radius, anchor=anchor, iterations=iterations, tol=tol, init=init)
+        if anchor is None:
+            raise FacescanError("an S^2 embedding needs the nose tip as its anchor, and the crop has none")
+        return embed_s2(distances, radius=radius, anchor=int(anchor), **options)
     raise FacescanError(f"unknown embedding space {space!r}; expected one of r3, s3, s2, r2")
 
 
@@ -104,7 +111,7 @@ def crop_scan(surface: Surface, *, n_points: int = 2500, timer: StageTimer | Non
 
 
 def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None, n_points: int = 2500,
-             iterations: int | None = 40, tol: float | None = None, clean_options: dict | None = None,
+             iterations: int | None = None, tol: float | None = None, clean_options: dict | None = None,
              crop_options: dict | None = None) -> CanonicalForm:
     """The canonical form of a face scan.
 
@@ -119,7 +126,8 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
     n_points : int
         Target number of points of the remeshed crop.
     iterations, tol : int or None, float or None
-        Optimizer budget (the paper: 40 SMACOF iterations) or a convergence tolerance.
+        Optimizer budget or convergence tolerance; None keeps the embedder's default
+        (SMACOF: the paper's 40 iterations; S^3/S^2: run to convergence).
 
     Returns
     -------
@@ -153,7 +161,7 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
                               tol=tol, anchor=crop_landmarks.get("nose_tip"))
         points = np.asarray(embedding.points, dtype=np.float64)
         stress = float(getattr(embedding, "stress", math.nan))
-        used = int(getattr(embedding, "iterations", iterations or 0))
+        used = int(getattr(embedding, "iterations", 0))
         converged = bool(getattr(embedding, "converged", False))
         stored_space = "r3" if space == "s3" and math.isinf(radius) else ("r2" if space == "s2" and math.isinf(radius) else space)
         meta.update(stress_kind=str(getattr(embedding, "stress_kind", "normalized")),

@@ -86,12 +86,12 @@ def _add_form_options(p) -> None:
                    help="embedding space of the canonical form (rigid: the crop itself)")
     p.add_argument("--radius", type=float, help="sphere radius, mm (s3/s2; default 75)")
     p.add_argument("--points", type=int, default=2500, help="points of the remeshed crop")
-    p.add_argument("--iterations", type=int, default=40, help="embedding iterations")
+    p.add_argument("--iterations", type=int, help="embedding iterations (default: SMACOF 40, spheres to convergence)")
 
 
 # ----------------------------------------------------------------------------- helpers
 def load_form(path: str | Path, *, space: str = "r3", radius: float | None = None, n_points: int = 2500,
-              iterations: int = 40):
+              iterations: int | None = None):
     """A CanonicalForm from a .npz form file or by canonizing a .ply scan."""
     from recognition.canonical import CanonicalForm
     path = Path(path)
