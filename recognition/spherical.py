@@ -1,0 +1,387 @@
+"""Spherical multidimensional scaling: canonical forms in S^3 and canonical-image domains on S^2.
+
+Both work on the unit sphere with the input distances divided by the radius R
+(paper Sec. IV-B, V); results are scaled back to |x| = R, mm.
+
+Objectives (delta = input distance / R, d_ij = arc length between unit vectors x_i, x_j):
+
+- S^3 (`embed_s3`): the normalized stress of the paper's eq. 12,
+  sigma = A / B, A = sum_{i<j} (d_ij - delta_ij)^2, B = sum_{i<j} d_ij^2.
+- S^2 (`embed_s2`): the raw stress (eq. 3 with the S^2 distance of eq. 16),
+  A in mm^2 after scaling by R^2, one point (the nose tip) fixed at the north pole.
+
+Distances and gradient, derived here (the printed eqs. 11, 14, 15 have typos).
+With c = <x_i, x_j> and u = x_j - c x_i (the component of x_j tangent at x_i),
+|u| = sin d_ij, so d_ij = atan2(|u|, c): accurate for tiny and for near-antipodal
+arcs alike (arccos is not near d = 0, where c rounds to 1). The derivative of
+d_ij with respect to x_i along the sphere is the unit tangent vector -u / |u|
+(moving x_i away from x_j), so it stays bounded as d -> 0 and d -> pi. Hence
+the Riemannian gradients at x_k
+
+    grad A = 2 sum_j (d_kj - delta_kj) (-u_kj / |u_kj|)
+    grad B = 2 sum_j d_kj (-u_kj / |u_kj|)
+    grad sigma = (grad A - sigma grad B) / B.
+
+The optimizer is L-BFGS (scipy) on unconstrained y in R^(n x m) with x = y / |y|:
+the chain rule through the normalization is the tangent projection divided by |y|,
+so the Euclidean gradient in y is (I - x x^T) grad / |y|. The objective and
+gradient are one fused numba pass over all pairs (parallel over points).
+
+Initialization: S^3 from the R^3 canonical form mapped by the exponential map at
+the pole, x = (sin(|p|/R) p/|p|, cos(|p|/R)) with p centred; S^2 by the
+azimuthal equidistant map around the anchor: colatitude = geodesic distance from
+the anchor / R, azimuth from a 2D MDS of the face centred on the anchor.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numba as nb
+import numpy as np
+from scipy.optimize import minimize
+
+from facescan.errors import FacescanError
+from recognition.smacof import Embedding, check_distance_matrix, embed_euclidean
+
+# Default stopping rule: relative decrease of the objective per L-BFGS iteration.
+DEFAULT_TOL = 1e-6
+DEFAULT_ITERATIONS = 300
+# Iterations of the R^3 / R^2 SMACOF that makes the initialization when none is given.
+INIT_SMACOF_ITERATIONS = 60
+
+
+def embed_s3(D, *, radius: float, iterations: int = DEFAULT_ITERATIONS, tol: float | None = DEFAULT_TOL,
+             init=None) -> Embedding:
+    """Embed distances into the 3-sphere of radius R by minimizing the normalized stress (eq. 12).
+
+    Parameters
+    ----------
+    D : (n, n) float, mm
+        Symmetric finite geodesic distances with zero diagonal.
+    radius : float, mm
+        Sphere radius R > 0 (finite; R -> inf is `recognition.smacof.embed_euclidean`).
+    iterations : int
+        Maximum L-BFGS iterations.
+    tol : float or None
+        Stop when the relative decrease of sigma over an iteration falls below `tol`
+        (None: run until `iterations` or until L-BFGS finds no descent).
+    init : (n, 3) float mm (an R^3 form, mapped onto the sphere) or (n, 4) float (points on
+        or near the sphere, projected), or None (R^3 SMACOF, then mapped).
+
+    Returns
+    -------
+    Embedding
+        ``points`` (n, 4) float64 mm with |x| = R; ``space`` 's3'; ``stress_d`` is the
+        minimized eq. 12; ``stress`` the same residual normalized by sum delta^2.
+    """
+    D = check_distance_matrix(D)
+    radius = _check_radius(radius)
+    n = len(D)
+    if init is None:
+        init = embed_euclidean(D, dim=3, iterations=INIT_SMACOF_ITERATIONS, tol=1e-5).points
+    init = np.asarray(init, dtype=np.float64)
+    if init.shape == (n, 3) and np.isfinite(init).all():
+        X0 = exp_map_at_pole(init, radius=radius)
+    elif init.shape == (n, 4) and np.isfinite(init).all():
+        X0 = _unit_rows(init)
+    else:
+        raise FacescanError(f"init must be a finite (n, 3) R^3 form or (n, 4) S^3 points for n = {n}, "
+                            f"got shape {init.shape}")
+    return _optimize(D, X0, radius=radius, normalized=True, anchor=None, iterations=iterations, tol=tol,
+                     space="s3")
+
+
+def embed_s2(D, *, radius: float, anchor: int, iterations: int = DEFAULT_ITERATIONS,
+             tol: float | None = DEFAULT_TOL, init=None) -> Embedding:
+    """Embed distances into the 2-sphere of radius R, raw stress, `anchor` fixed at the north pole.
+
+    Parameters
+    ----------
+    D : (n, n) float, mm
+        Symmetric finite geodesic distances with zero diagonal.
+    radius : float, mm
+        Sphere radius R > 0, finite.
+    anchor : int
+        Index of the point held at the north pole (0, 0, R) (the nose tip).
+    iterations, tol : as in `embed_s3`.
+    init : (n, 2) float mm (a planar map, centred on the anchor and mapped azimuthally
+        equidistantly), (n, 3) float (points on or near the sphere, projected), or None.
+
+    Returns
+    -------
+    Embedding
+        ``points`` (n, 3) float64 mm with |x| = R, points[anchor] = (0, 0, R); ``space`` 's2';
+        ``raw_stress`` (mm^2) is the minimized objective.
+    """
+    D = check_distance_matrix(D)
+    radius = _check_radius(radius)
+    n = len(D)
+    if isinstance(anchor, bool) or not isinstance(anchor, (int, np.integer)) or not 0 <= anchor < n:
+        raise FacescanError(f"anchor must be a point index in 0..{n - 1} (the nose tip of this surface), "
+                            f"got {anchor!r}")
+    anchor = int(anchor)
+    if init is None:
+        init = embed_euclidean(D, dim=2, iterations=INIT_SMACOF_ITERATIONS, tol=1e-5).points
+    init = np.asarray(init, dtype=np.float64)
+    if init.shape == (n, 2) and np.isfinite(init).all():
+        X0 = azimuthal_map(init, D[anchor], anchor=anchor, radius=radius)
+    elif init.shape == (n, 3) and np.isfinite(init).all():
+        X0 = _rotate_to_pole(_unit_rows(init), anchor)
+    else:
+        raise FacescanError(f"init must be a finite (n, 2) planar map or (n, 3) S^2 points for n = {n}, "
+                            f"got shape {init.shape}")
+    return _optimize(D, X0, radius=radius, normalized=False, anchor=anchor, iterations=iterations, tol=tol,
+                     space="s2")
+
+
+def exp_map_at_pole(points, *, radius: float) -> np.ndarray:
+    """Map a centred R^m form onto the unit sphere S^m in R^(m+1) by the exponential map at the pole.
+
+    Parameters
+    ----------
+    points : (n, m) float, mm (centred here by the mean)
+    radius : float, mm
+
+    Returns
+    -------
+    (n, m + 1) float64 unit vectors; distances from the centroid are preserved as arcs (x R).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    p = p - p.mean(axis=0)
+    r = np.linalg.norm(p, axis=1)
+    angle = r / radius
+    with np.errstate(invalid="ignore", divide="ignore"):
+        direction = np.where(r[:, None] > 0, p / r[:, None], 0.0)
+    return np.column_stack([np.sin(angle)[:, None] * direction, np.cos(angle)])
+
+
+def azimuthal_map(plane, from_anchor, *, anchor: int, radius: float) -> np.ndarray:
+    """Azimuthal equidistant map around the anchor: (n, 3) unit vectors, anchor at the north pole.
+
+    Parameters
+    ----------
+    plane : (n, 2) float, mm
+        A planar map of the face; only the azimuth of p - p[anchor] is used.
+    from_anchor : (n,) float, mm
+        Geodesic distance of each point from the anchor (colatitude x R).
+    """
+    p = np.asarray(plane, dtype=np.float64)
+    p = p - p[anchor]
+    azimuth = np.arctan2(p[:, 1], p[:, 0])
+    colatitude = np.minimum(np.asarray(from_anchor, dtype=np.float64) / radius, math.pi)
+    X = np.column_stack([np.sin(colatitude) * np.cos(azimuth), np.sin(colatitude) * np.sin(azimuth),
+                         np.cos(colatitude)])
+    X[anchor] = (0.0, 0.0, 1.0)
+    return X
+
+
+def sphere_stress(D, points, *, radius: float) -> tuple[float, float, float]:
+    """(raw mm^2, stress = raw / sum delta^2, stress_d = raw / sum d^2) of points on a sphere of radius R.
+
+    points : (n, m) float, mm; projected onto the sphere |x| = radius first.
+    """
+    D = check_distance_matrix(D)
+    radius = _check_radius(radius)
+    X = np.ascontiguousarray(_unit_rows(points).T)
+    A, B = _sphere_value(X, D / radius)
+    return A * radius ** 2, A / _half_sum_sq(D / radius), A / B if B > 0 else math.inf
+
+
+# ----------------------------------------------------------------------------- internals
+
+def _check_radius(radius):
+    try:
+        value = float(radius)
+    except (TypeError, ValueError):
+        raise FacescanError(f"radius must be a number in mm, got {radius!r}") from None
+    if not value > 0:
+        raise FacescanError(f"the sphere radius must be > 0 mm, got {radius!r}")
+    if not math.isfinite(value):
+        raise FacescanError("an infinite radius is the Euclidean embedding: use recognition.smacof.embed_euclidean "
+                            "(dim=3 for S^3's limit R^3, dim=2 for S^2's limit R^2)")
+    return value
+
+
+def _unit_rows(X):
+    X = np.asarray(X, dtype=np.float64)
+    norms = np.linalg.norm(X, axis=1)
+    if not (norms > 0).all():
+        raise FacescanError("init points on the sphere must be non-zero vectors")
+    return X / norms[:, None]
+
+
+def _rotate_to_pole(X, anchor):
+    """Rotate unit vectors (n, 3) so that X[anchor] is the north pole (Rodrigues)."""
+    a = X[anchor]
+    pole = np.array([0.0, 0.0, 1.0])
+    v = np.cross(a, pole)
+    s = np.linalg.norm(v)
+    c = float(a @ pole)
+    if s < 1e-12:
+        return X if c > 0 else X * np.array([1.0, -1.0, -1.0])
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    R = np.eye(3) + K + K @ K * ((1 - c) / s ** 2)
+    Y = X @ R.T
+    Y[anchor] = pole
+    return Y
+
+
+def _half_sum_sq(D):
+    return 0.5 * float(np.einsum("ij,ij->", D, D))
+
+
+def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space):
+    if not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        raise FacescanError(f"iterations must be a non-negative integer, got {iterations!r}")
+    if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        raise FacescanError(f"tol must be a positive number or None, got {tol!r}")
+    started = time.perf_counter()
+    n, m = X0.shape
+    Dn = np.ascontiguousarray(D / radius)
+    denom = _half_sum_sq(Dn)
+    columns = np.empty((m, n))
+    grad_a = np.empty((m, n))
+    grad_b = np.empty((m, n))
+    anchor_value = -1 if anchor is None else anchor
+    evaluations = [0]
+    # L-BFGS-B's ftol test is (f_k - f_k+1) / max(|f_k|, |f_k+1|, 1): relative only for f >= 1,
+    # so the objective is scaled to 1 at the start point.
+    scale = [1.0]
+
+    def objective(y):
+        Y = y.reshape(m, n)
+        norms = np.sqrt(np.einsum("kn,kn->n", Y, Y))
+        np.divide(Y, norms, out=columns)
+        A, B = _sphere_value_grad(columns, Dn, grad_a, grad_b)
+        evaluations[0] += 1
+        if normalized:
+            f = A / B
+            g = (grad_a - f * grad_b) / B
+        else:
+            f = A
+            g = grad_a.copy()
+        # Chain rule through x = y / |y|: tangent projection, divided by |y|.
+        g -= columns * np.einsum("kn,kn->n", g, columns)
+        g /= norms
+        if anchor_value >= 0:
+            g[:, anchor_value] = 0.0
+        return f * scale[0], g.ravel() * scale[0]
+
+    y0 = np.ascontiguousarray(X0.T).ravel()
+    f0, _ = objective(y0)
+    scale[0] = 1.0 / f0 if f0 > 0 else 1.0
+    history = [_history_row(f0, columns, Dn, normalized, radius, denom)]
+
+    def record(intermediate_result):
+        # The callback's x is the accepted iterate; `columns` may hold a later line-search
+        # trial, so recompute from it.
+        Y = intermediate_result.x.reshape(m, n)
+        U = Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))
+        A, B = _sphere_value(np.ascontiguousarray(U), Dn)
+        f = A / B if normalized else A
+        history.append(_history_row(f, U, Dn, normalized, radius, denom, A=A))
+
+    options = {"maxiter": int(iterations), "maxcor": 20, "gtol": 0.0,
+               "ftol": tol if tol is not None else 1e-15}
+    result = minimize(objective, y0, jac=True, method="L-BFGS-B", callback=record, options=options)
+    Y = result.x.reshape(m, n)
+    U = (Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))).T.copy()
+    if anchor is not None:
+        U[anchor] = (0.0, 0.0, 1.0)
+    A, B = _sphere_value(np.ascontiguousarray(U.T), Dn)
+    iterations_done = int(result.nit)
+    # With the scaled objective L-BFGS's ftol is (nearly) our relative rule; check it on the history too.
+    converged = False
+    if tol is not None and len(history) >= 2:
+        previous, last = history[-2][1 if normalized else 0], history[-1][1 if normalized else 0]
+        converged = bool(previous > 0 and (previous - last) / previous < tol) or \
+            (result.status == 0 and iterations_done < iterations)
+    raw = A * radius ** 2
+    return Embedding(points=U * radius, stress=A / denom, raw_stress=raw, stress_d=A / B if B > 0 else math.inf,
+                     iterations=iterations_done, converged=converged,
+                     history=np.array([(h[0], h[2]) for h in history], dtype=np.float64),
+                     space=space, radius=radius,
+                     meta={"objective": "normalized stress (eq. 12)" if normalized else "raw stress (eq. 3, 16)",
+                           "method": "L-BFGS on x = y/|y|", "tol": tol, "evaluations": evaluations[0],
+                           "optimizer_message": str(result.message), "anchor": anchor,
+                           "seconds": time.perf_counter() - started})
+
+
+def _history_row(f, columns, Dn, normalized, radius, denom, A=None):
+    """(raw mm^2, objective, stress normalized by sum delta^2)."""
+    if A is None:
+        A, _ = _sphere_value(np.ascontiguousarray(columns), Dn)
+    return A * radius ** 2, f, A / denom
+
+
+@nb.njit(cache=True, parallel=True)
+def _sphere_value_grad(X, Dn, grad_a, grad_b):
+    """A = sum_{i<j} (d - delta)^2, B = sum_{i<j} d^2 and their Riemannian gradients (see module doc).
+
+    X : (m, n) unit vectors as columns; grad_a, grad_b : (m, n) outputs.
+    """
+    m, n = X.shape
+    pa = np.zeros(n)
+    pb = np.zeros(n)
+    for i in nb.prange(n):
+        ga = np.zeros(m)
+        gb = np.zeros(m)
+        sa = 0.0
+        sb = 0.0
+        for j in range(n):
+            if j == i:
+                continue
+            c = 0.0
+            for k in range(m):
+                c += X[k, i] * X[k, j]
+            s2 = 0.0
+            for k in range(m):
+                t = X[k, j] - c * X[k, i]
+                s2 += t * t
+            s = math.sqrt(s2)
+            d = math.atan2(s, c)
+            e = d - Dn[i, j]
+            sa += e * e
+            sb += d * d
+            if s > 1e-300:
+                # d(d_ij)/dx_i = -u / |u|, u = x_j - c x_i.
+                fa = -2.0 * e / s
+                fb = -2.0 * d / s
+                for k in range(m):
+                    t = X[k, j] - c * X[k, i]
+                    ga[k] += fa * t
+                    gb[k] += fb * t
+        for k in range(m):
+            grad_a[k, i] = ga[k]
+            grad_b[k, i] = gb[k]
+        pa[i] = sa
+        pb[i] = sb
+    return 0.5 * pa.sum(), 0.5 * pb.sum()
+
+
+@nb.njit(cache=True, parallel=True)
+def _sphere_value(X, Dn):
+    """(A, B) over i < j for unit vectors X (m, n) as columns."""
+    m, n = X.shape
+    pa = np.zeros(n)
+    pb = np.zeros(n)
+    for i in nb.prange(n):
+        sa = 0.0
+        sb = 0.0
+        for j in range(i + 1, n):
+            c = 0.0
+            for k in range(m):
+                c += X[k, i] * X[k, j]
+            s2 = 0.0
+            for k in range(m):
+                t = X[k, j] - c * X[k, i]
+                s2 += t * t
+            d = math.atan2(math.sqrt(s2), c)
+            e = d - Dn[i, j]
+            sa += e * e
+            sb += d * d
+        pa[i] = sa
+        pb[i] = sb
+    return pa.sum(), pb.sum()
