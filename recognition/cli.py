@@ -115,6 +115,12 @@ def _matcher(name: str | None, form):
     return get_matcher(name or default_matcher(_form_method(form)))
 
 
+def _matrix_of(matcher):
+    """The matcher's batch scoring, (probes, gallery) -> (P, G)."""
+    from recognition.matchers import dissimilarity_matrix
+    return lambda probes, gallery: dissimilarity_matrix(matcher, probes, gallery)
+
+
 def _form_args(args) -> dict:
     return dict(space=args.space, radius=args.radius, n_points=args.points, iterations=args.iterations)
 
@@ -171,7 +177,7 @@ def cmd_identify(args) -> int:
     with Gallery.open(args.gallery) as gallery:  # open first: a bad gallery fails before the slow part
         form = load_form(args.input, **_form_args(args))
         matcher = _matcher(args.matcher, form)
-        ranked = gallery.identify(matcher.signature(form), dissimilarity=matcher.dissimilarity, top=args.top)
+        ranked = gallery.identify(matcher.signature(form), matrix=_matrix_of(matcher), top=args.top)
     if args.json:
         _print_json(dict(matcher=matcher.name, matches=[dict(rank=i + 1, name=m.name, score=m.score)
                                                         for i, m in enumerate(ranked)]))
@@ -298,7 +304,7 @@ def run_demo(out_dir: str | Path, *, n_subjects: int = 3, method: str = "r3", ma
                 row.update(identified="(canonization failed)", correct=False, score=float("nan"))
             else:
                 m = _matcher(matcher, form)
-                best = gallery.identify(m.signature(form), dissimilarity=m.dissimilarity, top=1)[0]
+                best = gallery.identify(m.signature(form), matrix=_matrix_of(m), top=1)[0]
                 row.update(identified=best.name, correct=best.name == row["subject"], score=best.score)
             rows.append(row)
     echo(f"\n{'probe':<16} {'expression':<16} {'identified as':<14} {'score':>10}")

@@ -427,12 +427,39 @@ def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: flo
     return results, failures
 
 
+def cross_validated_scores(matcher_name: str, signatures: dict, labels: list[ScanLabel], probe_idx: list[int],
+                           gallery_idx: list[int], *, folds: int = 3) -> np.ndarray:
+    """(P, G) scores of a trainable matcher, never trained on the subjects it scores.
+
+    Subjects are split into `folds` groups; for each group a fresh matcher is fitted on every scan
+    of the other groups' subjects, then scores that group's probes against the whole gallery.
+    """
+    from recognition.matchers import dissimilarity_matrix, get_matcher
+    subjects = np.unique([labels[i].subject for i in probe_idx + gallery_idx])
+    if subjects.size < folds + 1:
+        raise FacescanError(f"a trained matcher needs more subjects than folds ({subjects.size} subjects, {folds} folds)")
+    fold_of = {int(s): k % folds for k, s in enumerate(subjects)}
+    scores = np.empty((len(probe_idx), len(gallery_idx)))
+    gallery_signatures = [signatures[i] for i in gallery_idx]
+    for fold in range(folds):
+        train = [i for i in signatures if fold_of.get(labels[i].subject, -1) != fold]
+        rows = [r for r, i in enumerate(probe_idx) if fold_of[labels[i].subject] == fold]
+        if not rows:
+            continue
+        matcher = get_matcher(matcher_name)
+        matcher.fit([signatures[i] for i in train], [labels[i].subject for i in train])
+        scores[rows] = dissimilarity_matrix(matcher, [signatures[probe_idx[r]] for r in rows], gallery_signatures)
+    return scores
+
+
 def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, mds_max_scans: int = 300,
-                   title: str = "") -> tuple[dict, dict]:
+                   title: str = "", folds: int = 3) -> tuple[dict, dict]:
     """Signatures, probe-vs-gallery dissimilarities and the summary for canonical forms of a dataset.
 
     The neutral scan of each subject is the gallery; every other scan is a probe.
     A probe whose canonization failed counts as a rank-1 error (it is listed in ``failed_probes``).
+    A trainable matcher (``matcher.trainable``, e.g. 'lda:...') is scored by subject-disjoint
+    cross-validation (`cross_validated_scores`), never fitted on the subjects it is tested on.
 
     Returns
     -------
@@ -454,7 +481,11 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
     gallery_signatures = [signatures[i] for i in gallery_idx]
     probe_signatures = [signatures[i] for i in probe_idx]
     start = time.perf_counter()
-    scores = dissimilarity_matrix(matcher, probe_signatures, gallery_signatures)
+    trained = bool(getattr(matcher, "trainable", False))
+    if trained:
+        scores = cross_validated_scores(matcher.name, signatures, labels, probe_idx, gallery_idx, folds=folds)
+    else:
+        scores = dissimilarity_matrix(matcher, probe_signatures, gallery_signatures)
     t_match = (time.perf_counter() - start) / scores.size
     probes, gallery = [labels[i] for i in probe_idx], [labels[i] for i in gallery_idx]
     summary = summarize(scores, probes, gallery)
@@ -463,6 +494,7 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
         summary["rank1_error"] = (summary["rank1_error"] * summary["n_probes"] + len(failed_probes)) / n
         summary["n_probes"] = n
     summary["failed_probes"] = failed_probes
+    summary["training"] = f"subject-disjoint {folds}-fold cross-validation" if trained else "none"
     summary["seconds_per_signature"] = t_signature
     summary["seconds_per_match"] = t_match
     canonize_seconds = [f.meta.get("timings", {}).get("total") for i, f in enumerate(forms) if f is not None]
@@ -487,8 +519,13 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
             if labels[i].subject in subjects_seen:
                 chosen.append(i)
         chosen_signatures = [signatures[i] for i in chosen]
+        if trained:  # the picture only: fitted on everything it shows (stated in its title)
+            matcher.fit([signatures[i] for i in ok], [labels[i].subject for i in ok])
+            name_note = " (metric fitted on these scans)"
+        else:
+            name_note = ""
         all_vs_all = dissimilarity_matrix(matcher, chosen_signatures, chosen_signatures)
         plot_mds_map(all_vs_all, [labels[i] for i in chosen], plots_dir / f"mds_{name}.png",
-                     title=f"{name}: {len(subjects_seen)} subjects, {len(chosen)} scans")
+                     title=f"{name}: {len(subjects_seen)} subjects, {len(chosen)} scans{name_note}")
         summary["plots"] = sorted(str(p) for p in plots_dir.glob(f"*_{name}.png"))
     return summary, extra

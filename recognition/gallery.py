@@ -238,22 +238,27 @@ class Gallery:
                 for name, shape, blob, meta in rows]
 
     def identify(self, probe: Signature, *, dissimilarity: Dissimilarity | None = None,
-                 top: int | None = None) -> list[Match]:
+                 matrix: Callable | None = None, top: int | None = None) -> list[Match]:
         """1:N: every enrolled person ranked by dissimilarity to `probe` (closest first).
 
         A person's score is the smallest dissimilarity over their signatures of the probe's
-        matcher. `dissimilarity` defaults to that matcher's (``recognition.matchers``).
+        matcher. `dissimilarity` defaults to that matcher's (``recognition.matchers``);
+        `matrix(probes, gallery) -> (P, G)` scores the whole gallery at once instead (matchers
+        that normalize a probe's scores over the gallery, e.g. an unfitted fusion, need it).
         """
         enrolled = self.signatures(probe.matcher)
         if not enrolled:
             have = ", ".join(self.matchers()) or "none"
             raise FacescanError(f"no signatures for matcher {probe.matcher!r} in {self.path} (it has: {have}); "
                                 "enroll with that matcher or identify with one it has")
-        dissimilarity = dissimilarity or _matcher_dissimilarity(probe.matcher)
+        if matrix is not None:
+            scores = np.asarray(matrix([probe], [s for _, s in enrolled]), dtype=np.float64).reshape(-1)
+        else:
+            dissimilarity = dissimilarity or _matcher_dissimilarity(probe.matcher)
+            scores = [float(dissimilarity(probe, signature)) for _, signature in enrolled]
         best: dict[str, float] = {}
-        for name, signature in enrolled:
-            score = float(dissimilarity(probe, signature))
-            best[name] = min(score, best.get(name, math.inf))
+        for (name, _), score in zip(enrolled, scores):
+            best[name] = min(float(score), best.get(name, math.inf))
         ranked = sorted((Match(name, score) for name, score in best.items()), key=lambda m: (m.score, m.name))
         return ranked if top is None else ranked[: max(int(top), 0)]
 
