@@ -64,31 +64,64 @@ class ProjectorResponse:
 
         Returns
         -------
-        (Hp * s, Wp * s) float32, relative irradiance (1 = full white), s = `supersample`
+        (Hp * s, Wp * s) float32, relative irradiance (1 = full white), s = `supersample`.
+        For a pattern constant along rows or columns (Gray code, phase shift)
+        this is a read-only broadcast view of the 1-D profile.
         """
-        values = np.clip(np.asarray(pattern, dtype=np.float32), 0.0, 1.0)
-        if self.gamma != 1.0:
-            values = values ** np.float32(self.gamma)
-        if self.black_level:
-            values = np.float32(self.black_level) + np.float32(1.0 - self.black_level) * values
+        pattern = np.asarray(pattern, dtype=np.float32)
+        if pattern.ndim != 2:
+            raise FacescanError(f"a projector pattern must be a 2-D (Hp, Wp) image, got shape {pattern.shape}")
+        Hp, Wp = pattern.shape
         s = int(self.supersample)
+        # Separable patterns: work on the 1-D profile, the same numbers at a fraction of the cost.
+        if (pattern == pattern[:1]).all():
+            profile = self._response(pattern[:1])
+            return np.broadcast_to(self._resample(profile, s, axis=1), (Hp * s, Wp * s))
+        if (pattern == pattern[:, :1]).all():
+            profile = self._response(pattern[:, :1])
+            return np.broadcast_to(self._resample(profile, s, axis=0), (Hp * s, Wp * s))
+        values = self._response(pattern)
         if s > 1:
             values = np.repeat(np.repeat(values, s, axis=0), s, axis=1)
         if self.blur_px > 0:
             values = gaussian_blur(values, self.blur_px * s)
         return np.ascontiguousarray(values, dtype=np.float32)
 
+    def _response(self, values: np.ndarray) -> np.ndarray:
+        """Black level and response curve, elementwise (float32)."""
+        values = np.clip(values, 0.0, 1.0)
+        if self.gamma != 1.0:
+            values = values ** np.float32(self.gamma)
+        if self.black_level:
+            values = np.float32(self.black_level) + np.float32(1.0 - self.black_level) * values
+        return values.astype(np.float32)
+
+    def _resample(self, profile: np.ndarray, s: int, *, axis: int) -> np.ndarray:
+        """A (1, n) or (n, 1) profile supersampled by `s` along `axis` and blurred (1-D Gaussian)."""
+        if s > 1:
+            profile = np.repeat(profile, s, axis=axis)
+        if self.blur_px > 0:
+            flat = profile.reshape(1, -1) if axis == 1 else profile.reshape(-1, 1)
+            blurred = gaussian_blur(np.ascontiguousarray(flat), self.blur_px * s, axes=(axis,))
+            profile = blurred.reshape(profile.shape)
+        return profile.astype(np.float32)
+
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
-    """(h, w) float32 image blurred by a separable Gaussian of `sigma` px, borders replicated."""
+def gaussian_blur(image: np.ndarray, sigma: float, *, axes=(0, 1)) -> np.ndarray:
+    """(h, w) float32 image blurred by a Gaussian of `sigma` px along `axes`, borders replicated."""
     import cv2
 
     radius = max(1, int(np.ceil(4.0 * sigma)))
-    return cv2.GaussianBlur(image, (2 * radius + 1, 2 * radius + 1), sigmaX=float(sigma), sigmaY=float(sigma),
-                            borderType=cv2.BORDER_REPLICATE)
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    kernel = np.exp(-0.5 * (x / sigma) ** 2)
+    kernel = (kernel / kernel.sum()).astype(np.float32)
+    identity = np.ones(1, np.float32)
+    kx = kernel if 1 in axes else identity
+    ky = kernel if 0 in axes else identity
+    return cv2.sepFilter2D(np.asarray(image, np.float32), -1, kx, ky, borderType=cv2.BORDER_REPLICATE)
 
 
 @dataclass(frozen=True)

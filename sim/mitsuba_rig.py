@@ -258,7 +258,7 @@ class SimulatedRig:
     """
 
     def __init__(self, geometry: RigGeometry | None = None, *, spp: int = 16, skin: str = "diffuse",
-                 max_depth: int = 2, projector_supersample: int = 1, projector_blur_px: float = 0.0,
+                 max_depth: int = 2, projector_supersample: int = 2, projector_blur_px: float = 0.5,
                  projector_black_level: float = 0.0, projector_gamma: float = 1.0, variant: str | None = None):
         from sim.camera_model import ProjectorResponse
 
@@ -461,9 +461,9 @@ class SimulatedRig:
         response = self.projector_response
         for start in range(0, len(images), 3):
             chunk = images[start:start + 3]
-            bitmap = np.zeros(self._bitmap_shape(), np.float32)
-            for c in range(len(chunk)):
-                bitmap[..., c] = response.emit(chunk[c])
+            channels = [response.emit(image) for image in chunk]
+            channels += [np.broadcast_to(np.float32(0), channels[0].shape)] * (3 - len(chunk))
+            bitmap = np.stack(channels, axis=-1)
             rendered = self.render_triplet(bitmap, seed=seed, spp=spp)
             out[start:start + len(chunk)] = np.moveaxis(rendered[..., :len(chunk)], -1, 0)
             if progress is not None:
@@ -619,38 +619,212 @@ class SimulatedRig:
         return out
 
 
-# ---------------------------------------------------------------------- placing a face
-MODEL_TO_CAMERA = np.diag([1.0, -1.0, -1.0])  # model +y up, +z out of the face -> camera y down, facing -z
+    # ------------------------------------------------------------------ camera frames
+    def ambient_image(self, *, seed: int = 0) -> np.ndarray:
+        """(H, W) float32 ambient radiance at level 1 for the current mesh, rendered once and cached."""
+        key = (id(self._scene), int(seed))
+        if getattr(self, "_ambient_cache", (None,))[0] != key:
+            self._ambient_cache = (key, self.render_ambient(seed=seed))
+        return self._ambient_cache[1]
+
+    def capture(self, patterns, *, camera, ambient: float = 0.0, seed: int = 0, first_index: int = 0,
+                progress=None) -> np.ndarray:
+        """Camera frames of projector images: render, add ambient light, expose through `camera`.
+
+        Parameters
+        ----------
+        patterns : PatternSpec or (K, Hp, Wp) / (Hp, Wp) float
+        camera : sim.camera_model.CameraModel
+        ambient : float
+            Ambient radiance level (fraction of the projector's white at convergence).
+        seed : int
+            Seeds the render and the sensor noise; frame k's noise comes from
+            ``(seed, first_index + k)``, so frames captured one by one equal a batch.
+        first_index : int
+            Index of the first image in its sequence (for one-by-one streaming).
+
+        Returns
+        -------
+        (K, H, W) float32 in [0, 1]: code value / (2**bit_depth - 1), as a capture stores it
+        """
+        if hasattr(patterns, "to_dict"):
+            radiance = self.render_frames(None, patterns, seed=seed, progress=progress)
+        else:
+            radiance = self.render(patterns, seed=seed, progress=progress)
+        if ambient < 0 or not np.isfinite(ambient):
+            raise FacescanError(f"ambient level must be a finite number >= 0, got {ambient}")
+        if ambient:
+            radiance += np.float32(ambient) * self.ambient_image(seed=seed)[None]
+        frames = np.empty(radiance.shape, np.float32)
+        scale = np.float32(1.0 / camera.max_code)
+        for k in range(len(radiance)):
+            rng = np.random.default_rng([int(seed), int(first_index) + k])
+            frames[k] = camera.capture(radiance[k], rng=rng).astype(np.float32) * scale
+        return frames
+
+    def describe(self) -> dict:
+        """JSON-ready description of the rig (geometry, rendering and projector settings)."""
+        g = self.geometry
+        return {"renderer": "mitsuba3", "variant": self.variant, "spp": self.spp, "skin": self.skin,
+                "max_depth": self.max_depth, "camera_size": list(g.camera_size), "camera_fov_deg": g.camera_fov_deg,
+                "projector_size": list(g.projector_size), "projector_fov_deg": g.projector_fov_deg,
+                "baseline_mm": g.baseline_mm, "convergence_mm": g.convergence_mm,
+                "projector_response": self.projector_response.to_dict()}
 
 
-def rotation_from_euler_deg(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    """(3, 3) rotation in the camera frame: yaw about y (down), pitch about x (right), roll about z."""
-    a, b, c = np.radians([yaw, pitch, roll])
-    Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    Rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
-    Rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
-    return Rz @ Rx @ Ry
+# ---------------------------------------------------------------------- scanning a simulated subject
+DEFAULT_DISTANCE_MM = 640.0
+DEFAULT_AMBIENT = 0.03
 
 
-def place_face(vertices: np.ndarray, *, anchor: np.ndarray, nose_tip: np.ndarray, distance_mm: float = 640.0,
-               pose_deg: tuple = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """Move face-model vertices into the camera frame, the face looking at the camera.
+def resolve_expression(model, expression) -> tuple[str, dict]:
+    """(name, {blendshape: weight}) from None, a standard expression name or a weights dict."""
+    if expression is None:
+        return "neutral", {}
+    if isinstance(expression, str):
+        from sim.subjects import standard_expressions
 
-    Parameters
-    ----------
-    vertices : (n, 3) float, mm, face-model axes (+y up, +z out of the face)
-    anchor : (3,) float, mm, model axes: the point put on the camera axis (e.g. the face's centre)
-    nose_tip : (3,) float, mm, model axes: put at depth `distance_mm`
-    distance_mm : float
-        Camera-to-nose-tip depth along the camera axis.
-    pose_deg : (yaw, pitch, roll), degrees, head rotation about the anchor
+        table = {e.name: e for e in standard_expressions()}
+        if expression not in table:
+            raise FacescanError(f"unknown expression {expression!r}: give one of {', '.join(table)} or "
+                                "blendshape weights NAME=W")
+        return expression, dict(table[expression].weights)
+    if isinstance(expression, dict):
+        weights = {str(k): float(v) for k, v in expression.items()}
+        model.expression_weights(weights)  # validates names and ranges
+        return ("custom" if weights else "neutral"), weights
+    raise FacescanError(f"expression must be None, a name or a dict of blendshape weights, got {type(expression).__name__}")
+
+
+def subject_surface(subject_seed: int, *, expression=None, distance_mm: float = DEFAULT_DISTANCE_MM,
+                    pose_deg=(0.0, 0.0, 0.0), shift_mm=(0.0, 0.0, 0.0), albedo: str = "subject"):
+    """The subject's face mesh in the rig's camera frame.
 
     Returns
     -------
-    (n, 3) float64, mm, camera frame
+    surface : Surface
+        Whole ICT mesh (face, head, mouth and eye sockets, teeth, eyeballs), mm, camera frame.
+    labels : (m,) int16, the face-model region of each triangle
+    info : dict, JSON-ready (subject seed, expression name and weights, pose)
     """
-    R = rotation_from_euler_deg(*pose_deg) @ MODEL_TO_CAMERA
-    anchor = np.asarray(anchor, dtype=np.float64)
-    local = (np.asarray(vertices, dtype=np.float64) - anchor) @ R.T
-    nose = (np.asarray(nose_tip, dtype=np.float64) - anchor) @ R.T
-    return local + np.array([0.0, 0.0, distance_mm - nose[2]])
+    from sim.albedo import shared_albedo, subject_albedo
+    from sim.face_model import FaceModel
+    from sim.range_scanner import ScannerConfig, make_pose
+    from sim.subjects import draw_subject
+
+    model = FaceModel.load()
+    subject = draw_subject(subject_seed)
+    name, weights = resolve_expression(model, expression)
+    if albedo not in ("subject", "shared"):
+        raise FacescanError(f"albedo must be 'subject' or 'shared', got {albedo!r}")
+    if not 150.0 <= distance_mm <= 5000.0:
+        raise FacescanError(f"subject distance must be 150-5000 mm, got {distance_mm}")
+    pose = make_pose(*pose_deg, shift_mm, config=ScannerConfig(distance_mm=float(distance_mm)))
+    vertices = pose.apply(model.shape(subject.identity, weights))
+    reflectance = subject_albedo(model, subject.seed) if albedo == "subject" else shared_albedo(model)
+    surface = Surface(vertices, model.triangles, reflectance, meta={"frame": "camera", "units": "mm"})
+    # A triangle's region is its first corner's (regions meet along vertex loops).
+    labels = model.region[model.triangles[:, 0]].astype(np.int16)
+    info = {"subject_seed": int(subject.seed), "expression": name, "weights": weights, "albedo": albedo,
+            "mouth_open": float(weights.get("jawOpen", 0.0)) >= 0.3, "pose": pose.to_dict(),
+            "distance_mm": float(distance_mm), "label_names": list(model.region_names)}
+    return surface, labels, info
+
+
+def scan_subject(out_dir, *, subject_seed: int, expression=None, resolution=(640, 480), projector=(1024, 768),
+                 spp: int = 4, seed: int = 0, patterns=None, camera=None, ambient: float = DEFAULT_AMBIENT,
+                 distance_mm: float = DEFAULT_DISTANCE_MM, pose_deg=(0.0, 0.0, 0.0), albedo: str = "subject",
+                 skin: str = "diffuse", rig: SimulatedRig | None = None, overwrite: bool = False,
+                 progress=None) -> Path:
+    """Scan a simulated subject with the Mitsuba rig and write a capture directory.
+
+    Parameters
+    ----------
+    out_dir : path
+        The capture directory to write (refused if it exists and is not empty, unless `overwrite`).
+    subject_seed : int
+        Identity of the subject (`sim.subjects.draw_subject`).
+    expression : None, str or dict
+        Neutral, a standard expression name ('smile_mild', 'jaw_open_full', ...) or blendshape weights.
+    resolution, projector : (int, int)
+        Camera and projector (width, height), px.
+    spp : int
+        Samples per camera pixel.
+    seed : int
+        Render and sensor-noise seed.
+    patterns : PatternSpec, optional
+        Default `acquisition.patterns.default_spec(*projector)`.
+    camera : sim.camera_model.CameraModel, optional
+    ambient : float
+        Ambient light level (see `SimulatedRig.capture`).
+    pose_deg : (yaw, pitch, roll), degrees
+        Head rotation about the neck (`sim.range_scanner.make_pose`).
+    albedo : {'subject', 'shared'}
+        The subject's own skin texture or the one shared by all subjects.
+    skin : {'diffuse', 'glossy'}
+        Skin reflectance (used when `rig` is None).
+    rig : SimulatedRig, optional
+        A rig to reuse (its geometry must match `resolution` and `projector`; its spp and skin are used).
+
+    Returns
+    -------
+    Path of the capture directory (frames, capture.json, calibration.yaml, ground_truth.npz).
+    """
+    import time
+
+    from acquisition.capture import GROUND_TRUTH_FILE, write_capture
+    from acquisition.patterns import default_spec
+    from sim.camera_model import CameraModel
+
+    resolution = _size_pair(resolution, "camera resolution")
+    projector = _size_pair(projector, "projector resolution")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
+        raise FacescanError(f"{out_dir} exists and is not empty: choose a new capture folder, or overwrite it "
+                            "(--overwrite, overwrite=True)")
+    spec = patterns or default_spec(*projector)
+    if tuple(spec.projector_size) != projector:
+        raise FacescanError(f"the pattern spec is for a {spec.projector_width}x{spec.projector_height} projector, "
+                            f"the rig's is {projector[0]}x{projector[1]}")
+    camera = camera or CameraModel()
+    if rig is None:
+        rig = SimulatedRig(RigGeometry(camera_size=resolution, projector_size=projector), spp=spp, skin=skin)
+    elif rig.geometry.camera_size != resolution or rig.geometry.projector_size != projector:
+        raise FacescanError(f"the rig given is {rig.geometry.camera_size} / {rig.geometry.projector_size}, "
+                            f"the scan asks for camera {resolution} and projector {projector}")
+    timings = {}
+    t = time.perf_counter()
+    surface, labels, info = subject_surface(subject_seed, expression=expression, distance_mm=distance_mm,
+                                            pose_deg=pose_deg, albedo=albedo)
+    timings["subject"] = time.perf_counter() - t
+    t = time.perf_counter()
+    rig.set_mesh(surface, labels=labels, label_names=info["label_names"])
+    timings["scene"] = time.perf_counter() - t
+    t = time.perf_counter()
+    frames = rig.capture(spec, camera=camera, ambient=ambient, seed=seed, progress=progress)
+    timings["render"] = time.perf_counter() - t
+    t = time.perf_counter()
+    truth = rig.ground_truth()
+    timings["ground_truth"] = time.perf_counter() - t
+    meta = {"source": "sim.mitsuba_rig", "subject": info, "rig": rig.describe(), "camera_model": camera.to_dict(),
+            "ambient": float(ambient), "seed": int(seed), "timings_s": timings}
+    t = time.perf_counter()
+    out = write_capture(out_dir, frames, spec, calibration=rig.calibration,
+                        ground_truth={"depth": truth.depth, "points": truth.points, "mask": truth.mask},
+                        meta=meta, bit_depth=16, overwrite=overwrite)
+    # The contract's three arrays plus the projector visibility and region labels, replaced atomically.
+    tmp = out / (GROUND_TRUTH_FILE + ".partial.npz")
+    truth.save(tmp)
+    os.replace(tmp, out / GROUND_TRUTH_FILE)
+    timings["write"] = time.perf_counter() - t
+    return out
+
+
+def _size_pair(value, what: str) -> tuple:
+    try:
+        w, h = (int(v) for v in value)
+    except (TypeError, ValueError):
+        raise FacescanError(f"{what} must be (width, height), got {value!r}") from None
+    if not (8 <= w <= 8192 and 8 <= h <= 8192):
+        raise FacescanError(f"{what} must be between 8x8 and 8192x8192 px, got {w}x{h}")
+    return (w, h)
