@@ -2,8 +2,8 @@
 
 It stands in for the coded-light rig when building large databases: one
 frontal pinhole camera, a z-buffer rasterizer (numba) and an exact ray-plane
-intersection per pixel, so a scan takes a few tens of milliseconds instead of
-a Mitsuba render per pattern. The output is the same data type the
+intersection per pixel, so a 640 x 480 scan takes about 70 ms of CPU instead
+of a Mitsuba render per pattern. The output is the same data type the
 coded-light path gives (`acquisition.surface.RangeGrid`, then
 `RangeGrid.to_surface()`).
 
@@ -15,7 +15,7 @@ is 640 x 480 with ``fx = fy = 700 px``; the head is placed so the mean face's
 nose tip is 600 mm in front of the camera, which samples the face at about
 0.86 mm per pixel at the nose tip and 0.9-1.0 mm on the cheeks (the model's
 own edges are ~3 mm, so finer sampling would only interpolate flat
-triangles), about 35-40 k valid pixels on the head and neck: enough for a
+triangles), about 45-50 k valid pixels on the head and neck: plenty for a
 2500-point canonical form, cheap for preprocessing. ``ScannerConfig.with_resolution``
 keeps the field of view and scales the focal length with the width.
 
@@ -41,8 +41,14 @@ Defect model (all on by default; ``defects=False`` gives the ideal z-buffer)
   ``specular_deg = 25`` degrees of the ray (the highlight and the cornea) are
   dropped, and the rest of the eyeball is kept with probability
   ``eyeball_keep = 0.5`` (speckled partial loss).
-- Spikes: ``Poisson(spike_rate = 8)`` outliers per scan, pixels moved along
-  their ray by +-U(3, 25) mm (interreflections, decoding errors).
+- Spikes: ``Poisson(spike_rate = 8)`` single-pixel outliers per scan, moved
+  along their ray by +-U(2, 3.5) pixel footprints (1.7-3 mm at the default
+  0.86 mm/pixel, 9-15 sigma of the noise): decoding errors that stay
+  connected in the mesh, because `RangeGrid.to_surface` cuts only edges
+  longer than 4 median edges (a larger single-pixel jump would just vanish).
+- Outlier blobs: ``Poisson(blob_rate = 1)`` clusters of radius U(1, 2.5)
+  pixels per scan, moved towards the camera by U(5, 20) mm
+  (interreflections, hair): they become small islands floating off the face.
 - Holes: ``Poisson(hole_rate = 1.5)`` small round holes per scan, radius
   U(1, 3.5) pixels, at random valid pixels (dust, saturation, occlusion of
   the projector).
@@ -92,8 +98,10 @@ class ScannerConfig:
     specular_deg: float = 25.0
     eyeball_keep: float = 0.5
     spike_rate: float = 8.0
-    spike_min_mm: float = 3.0
-    spike_max_mm: float = 25.0
+    spike_footprints: tuple = (2.0, 3.5)
+    blob_rate: float = 1.0
+    blob_radius_px: tuple = (1.0, 2.5)
+    blob_shift_mm: tuple = (5.0, 20.0)
     hole_rate: float = 1.5
     hole_radius_px: tuple = (1.0, 3.5)
     light_cone_deg: float = 30.0
@@ -268,19 +276,16 @@ def _random_light(rng: np.random.Generator, cone_deg: float) -> np.ndarray:
     return np.array([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), -np.cos(theta)])
 
 
-def _drop_holes(valid: np.ndarray, rng: np.random.Generator, config: ScannerConfig) -> int:
-    """Punch Poisson(hole_rate) round holes into `valid` (H, W) in place; returns how many."""
-    n_holes = int(rng.poisson(config.hole_rate))
+def _random_disks(valid: np.ndarray, count: int, radius_px: tuple, rng: np.random.Generator) -> list:
+    """`count` disks (H, W) bool centred on random valid pixels, radii U(*radius_px) pixels."""
     candidates = np.flatnonzero(valid)
-    if n_holes == 0 or candidates.size == 0:
-        return 0
-    centres = rng.choice(candidates, size=n_holes)
-    radii = rng.uniform(*config.hole_radius_px, size=n_holes)
-    rows, cols = np.divmod(centres, config.width)
-    rr, cc = np.ogrid[: config.height, : config.width]
-    for r, c, rad in zip(rows, cols, radii):  # a handful of holes, each vectorized over the image
-        valid &= (rr - r) ** 2 + (cc - c) ** 2 > rad ** 2
-    return n_holes
+    if count == 0 or candidates.size == 0:
+        return []
+    rows, cols = np.divmod(rng.choice(candidates, size=count), valid.shape[1])
+    radii = rng.uniform(*radius_px, size=count)
+    rr, cc = np.ogrid[: valid.shape[0], : valid.shape[1]]
+    # A handful of disks, each vectorized over the image.
+    return [(rr - r) ** 2 + (cc - c) ** 2 <= rad ** 2 for r, c, rad in zip(rows, cols, radii)]
 
 
 def scan_face(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, *, rng: np.random.Generator,
@@ -339,7 +344,7 @@ def scan_face(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, *, rn
 
     keep = np.ones(len(hits.pixel), dtype=bool)
     depth_noise = np.zeros(len(hits.pixel))
-    counts = {"grazing": 0, "cavity": 0, "specular": 0, "spikes": 0, "holes": 0}
+    counts = {"grazing": 0, "cavity": 0, "specular": 0, "spikes": 0, "blobs": 0, "holes": 0}
     if defects:
         grazing = hits.cos_incidence < np.cos(np.radians(config.grazing_deg))
         cavity = np.zeros_like(keep) if no_return is None else np.asarray(no_return, bool)[corners].any(1)
@@ -349,13 +354,26 @@ def scan_face(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, *, rn
         keep &= ~(grazing | cavity | eye_lost)
         counts.update(grazing=int(grazing.sum()), cavity=int((cavity & ~grazing).sum()),
                       specular=int((eye_lost & ~cavity & ~grazing).sum()))
+        image_keep = np.zeros(H * W, dtype=bool)
+        image_keep[hits.pixel[keep]] = True
+        holes = _random_disks(image_keep.reshape(H, W), int(rng.poisson(config.hole_rate)), config.hole_radius_px, rng)
+        for hole in holes:
+            keep &= ~hole.ravel()[hits.pixel]
         depth_noise = rng.normal(0.0, config.depth_noise_mm, size=len(keep))
         kept = np.flatnonzero(keep)
         n_spikes = min(int(rng.poisson(config.spike_rate)), kept.size)
         spikes = rng.choice(kept, size=n_spikes, replace=False)
+        footprint = hits.point[spikes, 2] / config.focal_px  # mm per pixel at the spike's depth
         depth_noise[spikes] += rng.choice([-1.0, 1.0], size=n_spikes) * rng.uniform(
-            config.spike_min_mm, config.spike_max_mm, size=n_spikes)
-        counts["spikes"] = n_spikes
+            *config.spike_footprints, size=n_spikes) * footprint
+        # Blobs: clusters of kept pixels pulled towards the camera (after the spikes, so they may cover one).
+        image_keep[:] = False
+        image_keep[hits.pixel[keep]] = True
+        blobs = _random_disks(image_keep.reshape(H, W), int(rng.poisson(config.blob_rate)), config.blob_radius_px, rng)
+        for blob in blobs:
+            in_blob = blob.ravel()[hits.pixel] & keep
+            depth_noise[in_blob] = -rng.uniform(*config.blob_shift_mm)
+        counts.update(spikes=n_spikes, blobs=len(blobs), holes=len(holes))
         shade = shade + rng.normal(0.0, config.texture_noise, size=len(shade))
 
     grid_points = np.full((H * W, 3), np.nan)
@@ -364,11 +382,8 @@ def scan_face(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, *, rn
     valid[hits.pixel[keep]] = True
     texture = np.zeros(H * W, dtype=np.float32)
     texture[hits.pixel] = np.clip(shade, 0.0, 1.0)
-    valid = valid.reshape(H, W)
-    if defects:
-        counts["holes"] = _drop_holes(valid, rng, config)
     grid_points = grid_points.reshape(H, W, 3)
-    grid_points[~valid] = np.nan
+    valid = valid.reshape(H, W)
     meta = {
         "source": "sim.range_scanner",
         "frame": "camera",

@@ -13,10 +13,9 @@ TWIN_SIGMA * N(0, 1)`` on every identity mode, with ``TWIN_SIGMA = 0.3``.
 Every mode is perturbed (real twins differ a little everywhere, not in one
 feature), and a third of a standard deviation keeps the faces near-identical:
 measured on the narrow face area (vertices 0..6705, 20 pairs), the mean vertex
-distance between twins is about 0.6 mm against about 2.8 mm between unrelated
-subjects (see `benchmarks`-style numbers in the sim helper's report and
-`tests/test_sim_subjects.py`). That is above the scanner's 0.2 mm depth noise,
-so twins are distinguishable, but far below strangers.
+distance between twins is 1.24 mm (0.70-1.97) against 5.63 mm (3.88-9.24)
+between unrelated subjects. That is well above the scanner's 0.2 mm depth
+noise, so twins are distinguishable, but far below strangers.
 
 Expressions
 -----------

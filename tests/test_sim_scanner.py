@@ -1,5 +1,7 @@
 """The virtual range scanner: geometry against the ideal z-buffer, the defect model, landmarks in the scan frame."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,9 +12,9 @@ from sim.range_scanner import NOSE_TIP_MODEL, ScannerConfig, make_pose, random_p
 CONFIG = ScannerConfig().with_resolution(320, 240)
 
 
-def _scan(model, vertices, seed, *, pose=None, defects=True):
+def _scan(model, vertices, seed, *, pose=None, defects=True, config=CONFIG):
     return scan_face(vertices, model.triangles, np.full(len(vertices), 0.5), rng=np.random.default_rng(seed),
-                     config=CONFIG, pose=pose, no_return=model.region_mask(*CAVITY_REGIONS),
+                     config=config, pose=pose, no_return=model.region_mask(*CAVITY_REGIONS),
                      specular=model.region_mask(*SPECULAR_REGIONS), defects=defects)
 
 
@@ -40,19 +42,37 @@ def test_scan_is_reproducible_from_the_rng(face_model, mean_face):
 def test_depth_noise_is_along_the_ray_with_the_configured_sigma(face_model, mean_face):
     pose = random_pose(np.random.default_rng(1), config=CONFIG)
     ideal = _scan(face_model, mean_face, 2, pose=pose, defects=False)
-    noisy = _scan(face_model, mean_face, 2, pose=pose, defects=True)
+    noisy = _scan(face_model, mean_face, 2, pose=pose, config=replace(CONFIG, blob_rate=0.0))
     both = ideal.valid & noisy.valid
     p, q = ideal.points[both], noisy.points[both]
     ray = p / np.linalg.norm(p, axis=1, keepdims=True)
     along = np.einsum("ij,ij->i", q - p, ray)
     across = np.linalg.norm((q - p) - along[:, None] * ray, axis=1)
     assert across.max() < 1e-6  # noise moves points along their ray only
-    spikes = np.abs(along) > 2.0
-    assert 1 <= spikes.sum() <= max(3, 1e-3 * both.sum())  # a few spikes, not many
-    assert spikes.sum() == noisy.meta["defect_counts"]["spikes"]
+    spikes = np.abs(along) > 1.2  # 6 sigma: Gaussian noise alone never gets there
+    counts = noisy.meta["defect_counts"]
+    assert 1 <= spikes.sum() <= counts["spikes"] <= max(3, 1e-3 * both.sum())  # a few spikes, not many
     sigma = along[~spikes].std()
     assert 0.8 * CONFIG.depth_noise_mm < sigma < 1.2 * CONFIG.depth_noise_mm
     assert np.abs(along[~spikes]).max() < 6 * CONFIG.depth_noise_mm
+    # Spikes stay connected in the mesh (they are what preprocessing must remove).
+    surface = noisy.to_surface()
+    spike_pixels = {tuple(rc) for rc in np.argwhere(both)[spikes]}
+    meshed = {tuple(rc) for rc in surface.pixel} & spike_pixels
+    assert len(meshed) >= 0.5 * len(spike_pixels)
+
+
+def test_outlier_blobs_float_towards_the_camera(face_model, mean_face):
+    pose = make_pose(config=CONFIG)
+    config = replace(CONFIG, spike_rate=0.0, blob_rate=3.0)
+    ideal = _scan(face_model, mean_face, 12, pose=pose, defects=False)
+    noisy = _scan(face_model, mean_face, 12, pose=pose, config=config)
+    both = ideal.valid & noisy.valid
+    dz = noisy.points[both][:, 2] - ideal.points[both][:, 2]
+    assert noisy.meta["defect_counts"]["blobs"] >= 1
+    moved = dz < -4.0
+    assert 1 <= moved.sum() <= 30 * noisy.meta["defect_counts"]["blobs"]
+    assert dz[moved].min() > -config.blob_shift_mm[1] - 1.0
 
 
 def test_grazing_pixels_are_dropped(face_model, mean_face):
