@@ -69,6 +69,8 @@ class Embedding:
         Sphere radius in mm; ``math.inf`` for Euclidean spaces.
     meta : dict
         Optimizer details (objective, method, tolerance, timings).
+    stress_kind : str
+        Says which normalization `stress` uses.
     """
 
     points: np.ndarray
@@ -81,6 +83,7 @@ class Embedding:
     space: str
     radius: float = math.inf
     meta: dict = field(default_factory=dict)
+    stress_kind: str = "normalized: sum (d - delta)^2 / sum delta^2"
 
 
 def embed_euclidean(D, *, dim: int = 3, iterations: int = 40, tol: float | None = None, init=None,

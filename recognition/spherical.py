@@ -305,6 +305,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space):
                      space=space, radius=radius,
                      meta={"objective": "normalized stress (eq. 12)" if normalized else "raw stress (eq. 3, 16)",
                            "method": "L-BFGS on x = y/|y|", "tol": tol, "evaluations": evaluations[0],
+                           "objective_history": [float(h[1]) for h in history],
                            "optimizer_message": str(result.message), "anchor": anchor,
                            "seconds": time.perf_counter() - started})
 
