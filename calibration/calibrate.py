@@ -1,0 +1,639 @@
+"""Projector-camera calibration from board views under structured light: intrinsics, distortion, stereo pose.
+
+The pipeline, one plain function per stage:
+
+1. `observe_capture`: read a capture directory (facescan format or an OpenCV
+   Gray-code folder), decode it with `acquisition.decoding.decode`, find the
+   board in the white frame (`calibration.boards`) and each corner's projector
+   position by local homographies (`calibration.projector`). A view that
+   cannot be used raises `ViewRejected` with the reason.
+2. `calibrate_rig`: camera and projector intrinsics (`cv2.calibrateCamera` on
+   each), the stereo pose with both fixed (`cv2.stereoCalibrate`), then one
+   joint refinement of everything; corners whose residual is an outlier are
+   dropped and views whose RMS is an outlier are rejected, each with a reason.
+3. `board_geometry`: the board corners triangulated with the result (camera
+   ray against projector ray), their spacing and planarity: the check that the
+   calibration measures the world right, not only that it fits its own data.
+4. `plot_residuals`: a picture of every corner's residual, per view.
+
+`run_calibration` strings them together for the command line and writes the
+`RigCalibration` YAML atomically (nothing is overwritten when anything fails).
+
+RMS figures: `camera_rms_px` and `projector_rms_px` are each device's own
+calibration (its board poses free), `stereo_rms_px` the joint fit in which the
+projector's board poses follow the camera's through (R, T), over both devices'
+corners; all over the corners kept after outlier rejection (the figures over
+all corners are kept in the report too).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibration.boards import BoardDetection, BoardNotFoundError, BoardSpec, detect_board, neighbour_pairs
+from calibration.model import RigCalibration, save_calibration
+from calibration.projector import HALF_WINDOW_PX, ProjectorCorners, projector_corners
+from facescan.errors import FacescanError
+
+# Distortion models: name -> cv2 flags. With few views the higher terms are poorly determined and trade
+# off against the principal point, so the default keeps k1, k2 and the tangential terms and fixes k3 = 0.
+DISTORTION_MODELS = {
+    "none": cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1": cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1k2": cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
+    "k1k2p": cv2.CALIB_FIX_K3,
+    "k1k2k3p": 0,
+}
+DEFAULT_MODEL = "k1k2p"
+# "auto" (the camera's default): with few views a narrow lens's principal point and tangential terms are
+# not determined by the data (they trade off against the board poses and bend the triangulated board), so
+# below AUTO_FULL_VIEWS views the camera gets k1 k2 with its principal point at the image centre.
+AUTO_MODEL = "auto"
+AUTO_FULL_VIEWS = 5
+AUTO_FEW_VIEWS_MODEL = "k1k2:centre"
+
+MIN_VIEWS = 3                 # fewer views leave focal length and principal point undetermined
+MIN_CORNER_FRACTION = 0.5     # a view needs this fraction of its corners decoded in the projector
+MIN_CORNERS = 8               # and at least this many
+CORNER_OUTLIER_K = 4.0        # corner residual > K robust sigmas (and > the floor) is dropped
+CORNER_OUTLIER_FLOOR_PX = 0.5
+MAX_CORNER_PASSES = 6         # fit / drop rounds
+VIEW_OUTLIER_K = 3.0          # view RMS > K x the median view RMS (and > the floor) is rejected
+VIEW_OUTLIER_FLOOR_PX = 1.0
+MAX_OUT_OF_RANGE = 0.02       # lit pixels decoding outside the projector: the projector size is wrong
+_TERM = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+
+
+class ViewRejected(FacescanError):
+    """One board view cannot be used; the message is the reason."""
+
+
+@dataclass
+class ViewObservation:
+    """What calibration needs from one capture of the board.
+
+    Attributes
+    ----------
+    name : str
+        The capture's folder name (for reports).
+    detection : BoardDetection
+        Camera corners (px) and board points (mm).
+    projector : ProjectorCorners
+        The same corners in projector px (`ok` marks the decoded ones).
+    camera_size, projector_size : (int, int)
+        (width, height), px.
+    """
+
+    name: str
+    detection: BoardDetection
+    projector: ProjectorCorners
+    camera_size: tuple[int, int]
+    projector_size: tuple[int, int]
+
+
+@dataclass
+class ViewReport:
+    """Per-view outcome of the calibration.
+
+    Attributes
+    ----------
+    name : str
+    used : bool
+    reason : str
+        Why the view was rejected ('' if used).
+    n_corners, n_kept : int
+        Corners detected / kept for the final fit.
+    camera_rms_px, projector_rms_px : float
+        RMS residual of this view's kept corners in the joint fit.
+    camera_residuals, projector_residuals : (n, 2) float64, px
+        Per detected corner, reprojected minus observed, under the final fit; NaN
+        where the corner has no projector position (None for a rejected view).
+    kept : (n,) bool
+    """
+
+    name: str
+    used: bool
+    reason: str = ""
+    n_corners: int = 0
+    n_kept: int = 0
+    camera_rms_px: float = float("nan")
+    projector_rms_px: float = float("nan")
+    camera_residuals: np.ndarray | None = None
+    projector_residuals: np.ndarray | None = None
+    kept: np.ndarray | None = None
+
+    def summary(self) -> dict:
+        d = {"name": self.name, "used": self.used, "n_corners": self.n_corners, "n_kept": self.n_kept}
+        if self.used:
+            d.update(camera_rms_px=round(self.camera_rms_px, 4), projector_rms_px=round(self.projector_rms_px, 4))
+        else:
+            d["reason"] = self.reason
+        return d
+
+
+@dataclass
+class CalibrationResult:
+    """A calibration and how it was reached.
+
+    Attributes
+    ----------
+    calibration : RigCalibration
+    views : list[ViewReport]
+        One per observation given (rejected ones included), plus views rejected before calibration.
+    summary : dict
+        The JSON summary: camera_rms_px, projector_rms_px, stereo_rms_px, views_used, views_rejected, ...
+    observations : list[ViewObservation]
+        The observations used (for geometry checks and plots).
+    """
+
+    calibration: RigCalibration
+    views: list
+    summary: dict
+    observations: list = field(default_factory=list)
+
+
+# ------------------------------------------------------------------ stage 1: one view
+def observe_capture(capture_dir: str | Path, board: BoardSpec, *, patterns=None,
+                    projector_size: tuple[int, int] | None = None, half_window: int = HALF_WINDOW_PX,
+                    decode_options: dict | None = None) -> ViewObservation:
+    """Decode one capture of the board and locate its corners in camera and projector.
+
+    Parameters
+    ----------
+    capture_dir : path
+        A facescan capture directory, or an OpenCV Gray-code folder (with `patterns`).
+    board : BoardSpec
+    patterns : str, PatternSpec or None
+        The pattern set for folders without capture.json, e.g. 'opencv-graycode:1024x768'.
+    projector_size : (int, int) or None
+        Expected (width, height); must match the pattern set and the decoded codes.
+    half_window : int
+        Homography window half-size around each corner, camera px.
+    decode_options : dict or None
+        Keyword options for `acquisition.decoding.decode`.
+
+    Raises
+    ------
+    ViewRejected
+        The board is not found or too few corners decode (a per-view problem).
+    FacescanError
+        The capture is unreadable or does not match the projector (a problem with the input as a whole).
+    """
+    from acquisition.capture import read_capture
+    from acquisition.decoding import decode
+
+    capture_dir = Path(capture_dir)
+    name = capture_dir.name
+    capture = read_capture(capture_dir, patterns=patterns)
+    spec = capture.spec
+    if projector_size is not None and tuple(projector_size) != spec.projector_size:
+        raise FacescanError(f"{capture_dir}: --projector is {projector_size[0]}x{projector_size[1]} but the capture's "
+                            f"pattern set is for a {spec.projector_width}x{spec.projector_height} projector: give the "
+                            "projector's real size (and the matching --patterns)")
+    if not spec.rows:
+        raise FacescanError(f"{capture_dir}: the pattern set codes projector columns only; projector calibration "
+                            "needs rows too: capture the board with a pattern set that codes rows")
+    decoded = decode(capture.frames, spec, **(decode_options or {}))
+    camera_size = capture.camera_size
+    frames_white = capture.frames[spec.white_index]
+    del capture  # the frame stack is large; the maps below are all that is needed
+    lit = int(np.count_nonzero(decoded.diagnostics["shadow"] > 0.02))
+    out_of_range = decoded.diagnostics["counts"]["out_of_range"]
+    if lit and out_of_range > MAX_OUT_OF_RANGE * lit:
+        raise FacescanError(
+            f"{capture_dir}: {out_of_range / lit:.0%} of the lit pixels decode to projector codes outside "
+            f"{spec.projector_width}x{spec.projector_height}: the projector (and its pattern set) is larger than "
+            "--projector / --patterns say; give its real size")
+    try:
+        detection = detect_board(frames_white, board)
+    except BoardNotFoundError as error:
+        raise ViewRejected(f"{name}: board not found ({error})") from None
+    corners = projector_corners(decoded.proj_x, decoded.proj_y, decoded.valid, detection.image_points,
+                                half_window=half_window)
+    n_ok = int(corners.ok.sum())
+    if n_ok < max(MIN_CORNERS, int(np.ceil(MIN_CORNER_FRACTION * detection.n))):
+        examples = sorted({r for r in corners.reason if r})[:2]
+        raise ViewRejected(f"{name}: too few decoded corners ({n_ok} of {detection.n} have projector coordinates; "
+                           f"e.g. {'; '.join(examples) or 'none decoded'}): the board was not lit by the patterns "
+                           "or was out of the projector's view")
+    return ViewObservation(name, detection, corners, camera_size, spec.projector_size)
+
+
+# ------------------------------------------------------------------ stage 2: the rig
+def _model_flags(model: str) -> int:
+    """cv2 calibration flags of a model name: a `DISTORTION_MODELS` key, optionally with ':centre'
+    (principal point fixed at the image centre)."""
+    name, _, option = str(model).partition(":")
+    if name not in DISTORTION_MODELS or option not in ("", "centre"):
+        raise FacescanError(f"unknown distortion model {model!r}: use one of {', '.join(DISTORTION_MODELS)}, "
+                            f"optionally with ':centre' to fix the principal point at the image centre "
+                            f"(or '{AUTO_MODEL}' for the camera)")
+    return DISTORTION_MODELS[name] | (cv2.CALIB_FIX_PRINCIPAL_POINT if option else 0)
+
+
+def resolve_model(model: str, n_views: int) -> str:
+    """The model 'auto' stands for with `n_views` views; other names unchanged."""
+    if model != AUTO_MODEL:
+        return model
+    return AUTO_FEW_VIEWS_MODEL if n_views < AUTO_FULL_VIEWS else DEFAULT_MODEL
+
+
+def _f32(arrays):
+    return [np.ascontiguousarray(a, dtype=np.float32) for a in arrays]
+
+
+def _stereo_fit(obj, cam, proj, camera_size, projector_size, cam_flags, proj_flags, refine):
+    """Each device alone, then the stereo pose with fixed intrinsics, then (if `refine`) everything jointly."""
+    cam_rms, K, dc, _, _ = cv2.calibrateCamera(_f32(obj), _f32(cam), camera_size, None, None, flags=cam_flags,
+                                               criteria=_TERM)
+    proj_rms, Kp, dp, _, _ = cv2.calibrateCamera(_f32(obj), _f32(proj), projector_size, None, None,
+                                                 flags=proj_flags, criteria=_TERM)
+    out = cv2.stereoCalibrateExtended(_f32(obj), _f32(cam), _f32(proj), K, dc, Kp, dp, camera_size,
+                                      np.eye(3), np.zeros((3, 1)), flags=cv2.CALIB_FIX_INTRINSIC, criteria=_TERM)
+    stereo_rms, K, dc, Kp, dp, R, T = out[:7]
+    rvecs, tvecs = out[9], out[10]
+    if refine:
+        # cv2.stereoCalibrate takes one set of flags for both devices, so the joint refinement holds what
+        # either model holds: a fixed principal point stays at each device's own estimate, zeroed
+        # tangential or k3 terms are zeroed on both (`joint_fixed` in the summary lists them).
+        flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS | (cam_flags | proj_flags)
+        out = cv2.stereoCalibrateExtended(_f32(obj), _f32(cam), _f32(proj), K, dc, Kp, dp, camera_size, R, T,
+                                          flags=flags, criteria=_TERM)
+        stereo_rms, K, dc, Kp, dp, R, T = out[:7]
+        rvecs, tvecs = out[9], out[10]
+    return dict(camera_rms=float(cam_rms), projector_rms=float(proj_rms), stereo_rms=float(stereo_rms), K=K,
+                dc=dc.ravel(), Kp=Kp, dp=dp.ravel(), R=R, T=T.ravel(), rvecs=rvecs, tvecs=tvecs)
+
+
+def _residuals(fit, obj, cam, proj):
+    """Per-corner (reprojected - observed) residuals, px, in camera and projector, for every view."""
+    out = []
+    for v, (o, c, p) in enumerate(zip(obj, cam, proj)):
+        rv, tv = np.asarray(fit["rvecs"][v], np.float64), np.asarray(fit["tvecs"][v], np.float64).reshape(3, 1)
+        pc, _ = cv2.projectPoints(o, rv, tv, fit["K"], fit["dc"])
+        Rv = cv2.Rodrigues(rv)[0]
+        rp = cv2.Rodrigues(fit["R"] @ Rv)[0]
+        tp = fit["R"] @ tv + fit["T"].reshape(3, 1)
+        pp, _ = cv2.projectPoints(o, rp, tp, fit["Kp"], fit["dp"])
+        out.append((pc.reshape(-1, 2) - c, pp.reshape(-1, 2) - p))
+    return out
+
+
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))) if len(r) else float("nan")
+
+
+def calibrate_rig(observations: list, *, camera_model: str = AUTO_MODEL, projector_model: str = DEFAULT_MODEL,
+                  refine: bool = True, min_views: int = MIN_VIEWS, reject_outliers: bool = True,
+                  rejected: list | None = None) -> CalibrationResult:
+    """Calibrate camera, projector and their pose from board observations.
+
+    Parameters
+    ----------
+    observations : list[ViewObservation]
+    camera_model, projector_model : str
+        Distortion model names (`DISTORTION_MODELS`, optionally ':centre'); the camera's default
+        'auto' is 'k1k2:centre' below 5 views and 'k1k2p' (k3 = 0) from 5; the projector's 'k1k2p'.
+    refine : bool
+        After the stereo pose with fixed intrinsics, refine all parameters jointly.
+    min_views : int
+        Fewest usable views (>= 2; 3 recommended).
+    reject_outliers : bool
+        Drop outlier corners and reject outlier views (each reported).
+    rejected : list[ViewReport] or None
+        Views already rejected while observing (kept in the report).
+
+    Returns
+    -------
+    CalibrationResult
+
+    Raises
+    ------
+    FacescanError
+        Too few usable views, or views of different camera or projector sizes.
+    """
+    camera_model = resolve_model(camera_model, len(observations))
+    projector_model = resolve_model(projector_model, len(observations))
+    cam_flags, proj_flags = _model_flags(camera_model), _model_flags(projector_model)
+    reports = list(rejected or [])
+    if min_views < 2:
+        raise FacescanError(f"min_views must be at least 2, got {min_views}")
+    _check_sizes(observations)
+    if len(observations) < min_views:
+        raise _too_few(len(observations), min_views, reports)
+    camera_size, projector_size = observations[0].camera_size, observations[0].projector_size
+    active = list(range(len(observations)))
+    keep = [obs.projector.ok.copy() for obs in observations]
+    view_reason = {}
+    while True:
+        # Drop outlier corners until stable (a corner the board's plane or the decoder got wrong
+        # pulls every parameter; a handful at most should go).
+        for iteration in range(MAX_CORNER_PASSES):
+            obj = [observations[v].detection.object_points[keep[v]] for v in active]
+            cam = [observations[v].detection.image_points[keep[v]] for v in active]
+            proj = [observations[v].projector.points[keep[v]] for v in active]
+            fit = _stereo_fit(obj, cam, proj, camera_size, projector_size, cam_flags, proj_flags, refine)
+            if (not reject_outliers or iteration == MAX_CORNER_PASSES - 1
+                    or not _drop_outlier_corners(fit, observations, active, keep)):
+                break
+        res_kept = _residuals(fit, obj, cam, proj)
+        view_rms = np.array([np.sqrt((np.sum(rc ** 2) + np.sum(rp ** 2)) / (2 * len(rc))) for rc, rp in res_kept])
+        if not reject_outliers or len(active) <= min_views:
+            break
+        median = float(np.median(view_rms))
+        worst = int(np.argmax(view_rms))
+        if view_rms[worst] <= max(VIEW_OUTLIER_K * median, VIEW_OUTLIER_FLOOR_PX):
+            break
+        v = active.pop(worst)
+        view_reason[v] = (f"{observations[v].name}: RMS outlier ({view_rms[worst]:.2f} px against a median of "
+                          f"{median:.2f} px over the views): the board moved during the capture or is bent")
+    for v in view_reason:
+        reports.append(ViewReport(observations[v].name, False, view_reason[v], observations[v].detection.n))
+    # Per-corner residuals of every detected, decoded corner under the final fit (kept or not).
+    reports_used = _view_reports(fit, observations, active, keep)
+    reports = reports_used + reports
+    calib = _to_calibration(fit, camera_size, projector_size)
+    # Figures over every decoded corner, before outlier rejection, for an honest comparison.
+    all_cam = np.concatenate([r.camera_residuals[np.isfinite(r.projector_residuals[:, 0])] for r in reports_used])
+    all_proj = np.concatenate([r.projector_residuals[np.isfinite(r.projector_residuals[:, 0])]
+                               for r in reports_used])
+    summary = {
+        "camera_rms_px": round(fit["camera_rms"], 4),
+        "projector_rms_px": round(fit["projector_rms"], 4),
+        "stereo_rms_px": round(fit["stereo_rms"], 4),
+        "camera_joint_rms_px": round(_rms(np.concatenate([r[0] for r in res_kept])), 4),
+        "projector_joint_rms_px": round(_rms(np.concatenate([r[1] for r in res_kept])), 4),
+        "camera_joint_rms_all_corners_px": round(_rms(all_cam), 4),
+        "projector_joint_rms_all_corners_px": round(_rms(all_proj), 4),
+        "views_used": len(active),
+        "views_rejected": len(reports) - len(active),
+        "corners_used": int(sum(r.n_kept for r in reports_used)),
+        "corners_dropped": int(sum(int(np.isfinite(r.projector_residuals[:, 0]).sum()) - r.n_kept
+                                   for r in reports_used)),
+        "camera_model": camera_model, "projector_model": projector_model, "refined": bool(refine),
+        "joint_fixed": _flag_names(cam_flags | proj_flags) if refine else [],
+        "camera_size": list(camera_size), "projector_size": list(projector_size),
+        "camera_fx_px": round(float(calib.camera_matrix[0, 0]), 3),
+        "camera_fy_px": round(float(calib.camera_matrix[1, 1]), 3),
+        "projector_fx_px": round(float(calib.projector_matrix[0, 0]), 3),
+        "projector_fy_px": round(float(calib.projector_matrix[1, 1]), 3),
+        "baseline_mm": round(calib.baseline_mm, 3),
+        "views": [r.summary() for r in reports],
+    }
+    calib.meta.update({k: summary[k] for k in ("camera_rms_px", "projector_rms_px", "stereo_rms_px", "views_used",
+                                               "views_rejected", "corners_used", "camera_model", "projector_model")})
+    calib.meta["source"] = "facescan calibrate"
+    return CalibrationResult(calib, reports, summary, [observations[v] for v in active])
+
+
+_FLAG_NAMES = {cv2.CALIB_FIX_K1: "k1", cv2.CALIB_FIX_K2: "k2", cv2.CALIB_FIX_K3: "k3",
+               cv2.CALIB_ZERO_TANGENT_DIST: "p1p2", cv2.CALIB_FIX_PRINCIPAL_POINT: "principal_point"}
+
+
+def _flag_names(flags: int) -> list:
+    """Names of the terms `flags` hold fixed."""
+    return [name for bit, name in _FLAG_NAMES.items() if flags & bit]
+
+
+def _check_sizes(observations: list) -> None:
+    cams = {tuple(o.camera_size) for o in observations}
+    if len(cams) > 1:
+        listing = ", ".join(f"{o.name} {o.camera_size[0]}x{o.camera_size[1]}" for o in observations)
+        raise FacescanError(f"the views have different camera image sizes ({listing}): every view must come from "
+                            "the same camera at one resolution")
+    projs = {tuple(o.projector_size) for o in observations}
+    if len(projs) > 1:
+        listing = ", ".join(f"{o.name} {o.projector_size[0]}x{o.projector_size[1]}" for o in observations)
+        raise FacescanError(f"the views were captured for different projector sizes ({listing}): use one pattern "
+                            "set for every view")
+
+
+def _too_few(n: int, need: int, rejected: list) -> FacescanError:
+    why = "; ".join(r.reason for r in rejected) if rejected else "no views were given"
+    return FacescanError(f"too few usable board views: {n} (need at least {need}). Rejected: {why}. Capture more "
+                         "views of the board at different angles, all fully in view and lit by the patterns")
+
+
+def _drop_outlier_corners(fit, observations, active, keep) -> bool:
+    """Drop corners whose camera or projector residual is an outlier under `fit`; True if any was dropped."""
+    obj = [observations[v].detection.object_points[keep[v]] for v in active]
+    cam = [observations[v].detection.image_points[keep[v]] for v in active]
+    proj = [observations[v].projector.points[keep[v]] for v in active]
+    res = _residuals(fit, obj, cam, proj)
+    rc = np.concatenate([np.linalg.norm(r[0], axis=1) for r in res])
+    rp = np.concatenate([np.linalg.norm(r[1], axis=1) for r in res])
+    # Residual norms of 2-D Gaussian errors are Rayleigh: its median is 1.177 sigma.
+    lim_c = max(CORNER_OUTLIER_K * np.median(rc) / 1.177, CORNER_OUTLIER_FLOOR_PX)
+    lim_p = max(CORNER_OUTLIER_K * np.median(rp) / 1.177, CORNER_OUTLIER_FLOOR_PX)
+    changed = False
+    for v, r in zip(active, res):
+        bad = (np.linalg.norm(r[0], axis=1) > lim_c) | (np.linalg.norm(r[1], axis=1) > lim_p)
+        if bad.any() and keep[v].sum() - bad.sum() >= MIN_CORNERS:
+            idx = np.flatnonzero(keep[v])[bad]
+            keep[v][idx] = False
+            changed = True
+    return changed
+
+
+def _view_reports(fit, observations, active, keep) -> list:
+    reports = []
+    for i, v in enumerate(active):
+        obs = observations[v]
+        ok = obs.projector.ok
+        res = _residuals({**fit, "rvecs": [fit["rvecs"][i]], "tvecs": [fit["tvecs"][i]]},
+                         [obs.detection.object_points[ok]], [obs.detection.image_points[ok]],
+                         [obs.projector.points[ok]])[0]
+        rc = np.full((obs.detection.n, 2), np.nan)
+        rp = np.full((obs.detection.n, 2), np.nan)
+        rc[ok], rp[ok] = res
+        reports.append(ViewReport(obs.name, True, "", obs.detection.n, int(keep[v].sum()), _rms(rc[keep[v]]),
+                                  _rms(rp[keep[v]]), rc, rp, keep[v].copy()))
+    return reports
+
+
+def _to_calibration(fit, camera_size, projector_size) -> RigCalibration:
+    return RigCalibration(camera_matrix=fit["K"], camera_dist=_five(fit["dc"]), camera_size=camera_size,
+                          projector_matrix=fit["Kp"], projector_dist=_five(fit["dp"]), projector_size=projector_size,
+                          R=fit["R"], T=fit["T"])
+
+
+def _five(d: np.ndarray) -> np.ndarray:
+    """OpenCV returns 5 (or more) coefficients; keep 5 unless higher terms are non-zero."""
+    d = np.asarray(d, np.float64).ravel()
+    if d.size > 5 and not np.any(d[5:]):
+        d = d[:5]
+    return d
+
+
+# ------------------------------------------------------------------ stage 3: geometry check
+def triangulate_corners(calib: RigCalibration, camera_points: np.ndarray, projector_points: np.ndarray) -> np.ndarray:
+    """3-D corners from their camera and projector pixels: midpoint of the camera and projector rays.
+
+    Parameters
+    ----------
+    calib : RigCalibration
+    camera_points : (n, 2) float64, camera px
+    projector_points : (n, 2) float64, projector px
+
+    Returns
+    -------
+    (n, 3) float64, mm, camera frame
+    """
+    from acquisition.triangulation import camera_rays, intersect_rays
+
+    rays = camera_rays(calib, np.asarray(camera_points, np.float64).reshape(-1, 2))
+    return intersect_rays(rays, np.asarray(projector_points, np.float64).reshape(-1, 2), calib)
+
+
+def plane_rms(points: np.ndarray) -> float:
+    """RMS distance of points (n, 3) mm from their least-squares plane, mm."""
+    centred = points - points.mean(axis=0)
+    normal = np.linalg.svd(centred, full_matrices=False)[2][2]
+    return float(np.sqrt(np.mean((centred @ normal) ** 2)))
+
+
+def board_geometry(calib: RigCalibration, observation: ViewObservation, square_mm: float, *,
+                   keep: np.ndarray | None = None) -> dict:
+    """Triangulated board corners of one view: neighbour spacing, planarity and distance.
+
+    Parameters
+    ----------
+    calib : RigCalibration
+    observation : ViewObservation
+    square_mm : float
+        The board's true square size.
+    keep : (n,) bool or None
+        Corners to use (default: every decoded corner).
+
+    Returns
+    -------
+    dict with spacing_mean_mm, spacing_min_mm, spacing_max_mm, spacing_error_pct (mean vs true),
+    planarity_rms_mm, distance_mm (mean camera distance), n_corners, n_pairs.
+    """
+    ok = observation.projector.ok if keep is None else (np.asarray(keep, bool) & observation.projector.ok)
+    det = observation.detection.subset(ok)
+    points = triangulate_corners(calib, det.image_points, observation.projector.points[ok])
+    pairs = neighbour_pairs(det, square_mm)
+    spacing = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
+    return {"n_corners": int(ok.sum()), "n_pairs": int(len(pairs)),
+            "spacing_mean_mm": float(spacing.mean()), "spacing_min_mm": float(spacing.min()),
+            "spacing_max_mm": float(spacing.max()),
+            "spacing_error_pct": float(100.0 * (spacing.mean() - square_mm) / square_mm),
+            "planarity_rms_mm": plane_rms(points), "distance_mm": float(np.linalg.norm(points, axis=1).mean())}
+
+
+def geometry_report(result: CalibrationResult, square_mm: float) -> list:
+    """`board_geometry` of every used view, over its kept corners and over all decoded corners."""
+    out = []
+    reports = {r.name: r for r in result.views if r.used}
+    for obs in result.observations:
+        kept = board_geometry(result.calibration, obs, square_mm, keep=reports[obs.name].kept)
+        every = board_geometry(result.calibration, obs, square_mm)
+        kept["name"] = obs.name
+        kept["planarity_rms_all_corners_mm"] = every["planarity_rms_mm"]
+        kept["spacing_error_all_corners_pct"] = every["spacing_error_pct"]
+        out.append(kept)
+    return out
+
+
+# ------------------------------------------------------------------ stage 4: picture
+def plot_residuals(result: CalibrationResult, path: str | Path, *, scale: float | None = None) -> Path:
+    """PNG of per-corner residuals: one row per used view, camera and projector side by side.
+
+    Arrows start at each corner and point along its residual (reprojected - observed), magnified by
+    `scale` (default: so the largest arrow is a tenth of the image); dropped corners are red crosses.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    used = [r for r in result.views if r.used]
+    obs = {o.name: o for o in result.observations}
+    calib = result.calibration
+    fig, axes = plt.subplots(len(used), 2, figsize=(11, 4.2 * len(used)), squeeze=False)
+    biggest = max(np.nanmax(np.linalg.norm(np.vstack([r.camera_residuals, r.projector_residuals]), axis=1))
+                  for r in used)
+    for row, report in enumerate(used):
+        o = obs[report.name]
+        for col, (label, points, res, size) in enumerate((
+                ("camera", o.detection.image_points, report.camera_residuals, calib.camera_size),
+                ("projector", o.projector.points, report.projector_residuals, calib.projector_size))):
+            ax = axes[row, col]
+            s = scale or 0.1 * max(size) / max(biggest, 1e-9)
+            k, d = report.kept, np.isfinite(res[:, 0]) & ~report.kept
+            ax.quiver(points[k, 0], points[k, 1], s * res[k, 0], s * res[k, 1], angles="xy", scale_units="xy",
+                      scale=1, color="tab:blue", width=0.004)
+            ax.plot(points[d, 0], points[d, 1], "x", color="tab:red", ms=7, label="dropped")
+            ax.set_xlim(0, size[0])
+            ax.set_ylim(size[1], 0)
+            ax.set_aspect("equal")
+            rms = report.camera_rms_px if col == 0 else report.projector_rms_px
+            ax.set_title(f"{report.name}: {label}, RMS {rms:.3f} px (arrows x{s:.0f})", fontsize=9)
+    s = result.summary
+    fig.suptitle(f"camera {s['camera_rms_px']:.3f} px, projector {s['projector_rms_px']:.3f} px, "
+                 f"stereo {s['stereo_rms_px']:.3f} px; {s['views_used']} views used, "
+                 f"{s['views_rejected']} rejected", fontsize=11)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+# ------------------------------------------------------------------ the whole job
+def run_calibration(capture_dirs: list, board: BoardSpec, *, projector_size: tuple[int, int] | None = None,
+                    patterns=None, out: str | Path | None = None, plots: str | Path | None = None,
+                    camera_model: str = AUTO_MODEL, projector_model: str = DEFAULT_MODEL, refine: bool = True,
+                    min_views: int = MIN_VIEWS, half_window: int = HALF_WINDOW_PX, progress: bool = False
+                    ) -> CalibrationResult:
+    """Observe every capture, calibrate, check the board geometry, then write the file and plots.
+
+    Nothing is written unless calibration succeeds; the YAML is written to a
+    temporary file and renamed over `out`.
+
+    Returns
+    -------
+    CalibrationResult with summary['board_geometry'] (per view) added.
+    """
+    for model in (camera_model, projector_model):
+        if model != AUTO_MODEL:
+            _model_flags(model)   # refuse a bad name before the slow decoding
+    if not capture_dirs:
+        raise _too_few(0, min_views, [])
+    observations, rejected = [], []
+    iterator = capture_dirs
+    if progress:
+        from tqdm import tqdm
+        iterator = tqdm(capture_dirs, desc="decoding views", unit="view")
+    for d in iterator:
+        try:
+            observations.append(observe_capture(d, board, patterns=patterns, projector_size=projector_size,
+                                                half_window=half_window))
+        except ViewRejected as error:
+            rejected.append(ViewReport(Path(d).name, False, str(error)))
+    result = calibrate_rig(observations, camera_model=camera_model, projector_model=projector_model,
+                           refine=refine, min_views=min_views, rejected=rejected)
+    result.summary["board"] = board.to_text()
+    result.summary["board_geometry"] = geometry_report(result, board.square_mm)
+    result.calibration.meta["board"] = board.to_text()
+    if out is not None:
+        save_calibration(result.calibration, out)
+        result.summary["out"] = str(out)
+    if plots is not None:
+        result.summary["residuals_png"] = str(plot_residuals(result, Path(plots) / "residuals.png"))
+        summary_path = Path(plots) / "calibration_summary.json"
+        fd, tmp = tempfile.mkstemp(dir=summary_path.parent, prefix=".summary-", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            json.dump(result.summary, f, indent=1)
+        os.replace(tmp, summary_path)
+    return result
