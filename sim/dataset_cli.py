@@ -49,7 +49,8 @@ def run(args) -> int:
                                 progress=not args.quiet)
     seconds = time.perf_counter() - start
     n = len(manifest["scans"])
-    print(f"wrote {n} scans ({args.subjects} subjects, {args.twins} twin pairs, {manifest['n_expressions']} "
+    print(f"wrote {n} scans ({args.subjects} subjects, {args.twins} twin pair{'' if args.twins == 1 else 's'}, "
+          f"{manifest['n_expressions']} "
           f"expressions incl. neutral, albedo {args.albedo}) to {args.out} in {seconds:.1f} s "
           f"({seconds / n:.2f} s per scan)")
     return 0
