@@ -26,8 +26,8 @@ every frame, as a real pixel integrates the same area; noise that differs from
 frame to frame is the camera model's job (`sim.camera_model`).
 
 Radiance units: the projector's scale is set so that a white projector pixel
-on a white (albedo 1) Lambertian surface facing it at `convergence_mm` gives
-radiance 1.0; an ambient level ``a`` gives radiance ``a * albedo`` on an
+on a white (albedo 1) Lambertian surface facing it at the convergence point
+(0, 0, `convergence_mm`) gives radiance 1.0; an ambient level ``a`` gives radiance ``a * albedo`` on an
 unoccluded surface.
 """
 
@@ -391,7 +391,8 @@ class SimulatedRig:
         filter_type = "nearest" if self.projector_response.supersample == 1 else "bilinear"
         projector = {
             "type": "projector", "fov": float(g.projector_fov_deg), "fov_axis": "x",
-            "scale": float(g.convergence_mm) ** 2,
+            # Irradiance falls as 1 / distance^2 (mm): full white gives radiance 1 on albedo 1 at the target.
+            "scale": float(np.sum((g.target - g.projector_center) ** 2)),
             "to_world": mi.ScalarTransform4f().look_at(origin=g.projector_center.tolist(),
                                                        target=g.target.tolist(), up=[0, -1, 0]),
             "irradiance": {"type": "bitmap", "data": mi.TensorXf(blank), "raw": True,
@@ -452,7 +453,7 @@ class SimulatedRig:
         Returns
         -------
         (K, H, W) float32
-            Linear radiance per camera pixel (1.0 = white on albedo 1 facing the projector at convergence).
+            Linear radiance per camera pixel (1.0 = white on albedo 1 facing the projector at the convergence point).
         """
         self._require_mesh()
         images = self._check_images(images)
