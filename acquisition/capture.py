@@ -362,3 +362,120 @@ def write_capture(directory: str | Path, frames: np.ndarray, spec: PatternSpec, 
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return directory
+
+
+# ------------------------------------------------- synthetic captures (test double)
+def example_calibration(camera_size: tuple[int, int] = (640, 480), *, distortion: bool = True) -> RigCalibration:
+    """A plausible face-scanner rig: 1024x768 projector 200 mm right of the camera, converging at ~600 mm.
+
+    For tests and benchmarks that need a known calibration without the
+    Mitsuba rig. Focal lengths scale with the camera width (fx = 1.6 W).
+    """
+    import cv2 as _cv2
+
+    W, H = camera_size
+    f = 1.6 * W
+    Kc = np.array([[f, 0, W / 2 - 0.5], [0, f, H / 2 - 0.5], [0, 0, 1.0]])
+    Kp = np.array([[1600.0, 0, 511.5], [0, 1600.0, 383.5], [0, 0, 1.0]])
+    # The projector sits at +200 mm x and looks back toward the camera axis (yaw about 18 deg).
+    R = _cv2.Rodrigues(np.array([0.0, np.arctan2(200.0, 600.0), 0.0]))[0]
+    C = np.array([200.0, 0.0, 0.0])
+    dc = np.array([-0.08, 0.05, 0.0008, -0.0005, 0.0]) if distortion else np.zeros(5)
+    dp = np.array([0.03, -0.02, 0.0003, 0.0002, 0.0]) if distortion else np.zeros(5)
+    return RigCalibration(Kc, dc, (W, H), Kp, dp, (1024, 768), R, -R @ C, meta={"source": "example"})
+
+
+def _ray_sphere(rays, origin, centre, radius):
+    """Nearest positive t with |origin + t ray - centre| = radius (rays (n, 3)), inf if none."""
+    oc = origin - centre
+    a = np.einsum("ij,ij->i", rays, rays)
+    b = 2 * rays @ oc
+    c = oc @ oc - radius ** 2
+    disc = b * b - 4 * a * c
+    with np.errstate(invalid="ignore"):
+        sq = np.sqrt(disc)
+        t1 = (-b - sq) / (2 * a)
+        t2 = (-b + sq) / (2 * a)
+    t = np.where(t1 > 1e-9, t1, np.where(t2 > 1e-9, t2, np.inf))
+    return np.where(disc >= 0, t, np.inf)
+
+
+def simulate_capture(calib: RigCalibration, spec: PatternSpec, *, plane=((0.0, 0.0, 1.0), 700.0),
+                     sphere=None, albedo: float = 0.7, ambient: float = 0.03, noise: float = 0.004,
+                     supersample: int = 2, rng=None) -> Capture:
+    """Frames of an analytic scene lit by `spec` through `calib` (a test double of a camera, not a renderer).
+
+    Each camera pixel is sampled `supersample`^2 times; each sample's ray meets
+    the scene (a sphere, if given, in front of a plane), the hit point is
+    projected into the projector (with its distortion) and the pattern is read
+    there bilinearly; points the sphere hides from the projector are in shadow.
+    Intensity = albedo * (pattern + ambient) + Gaussian noise, clipped to [0, 1].
+
+    Parameters
+    ----------
+    plane : ((3,) normal, offset mm)
+        Background plane n . X = offset in the camera frame, or None.
+    sphere : ((3,) centre mm, radius mm) or None
+        The object; without it the plane is the object.
+
+    Returns
+    -------
+    Capture with ground truth (points and depth at pixel centres, mask = pixel sees the object)
+    and the calibration.
+    """
+    import cv2 as _cv2
+
+    from acquisition.patterns import generate_patterns
+    from acquisition.triangulation import camera_rays
+
+    rng = np.random.default_rng(rng)
+    W, H = calib.camera_size
+    patterns = generate_patterns(spec)
+    proj_centre = -calib.R.T @ calib.T
+    rvec = _cv2.Rodrigues(calib.R)[0]
+
+    def hit(pix):
+        rays = camera_rays(calib, pix)
+        t_plane = np.full(len(rays), np.inf)
+        if plane is not None:
+            n, d = np.asarray(plane[0], float), float(plane[1])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tp = d / (rays @ n)
+            t_plane = np.where(tp > 0, tp, np.inf)
+        t_obj = _ray_sphere(rays, np.zeros(3), np.asarray(sphere[0], float), float(sphere[1])) \
+            if sphere is not None else t_plane
+        t = np.minimum(t_plane, t_obj)
+        points = t[:, None] * rays
+        on_object = np.isfinite(t_obj) & (t_obj <= t_plane)
+        lit = np.isfinite(t)
+        if sphere is not None:
+            # A point is in shadow if the sphere lies between it and the projector.
+            to_point = points - proj_centre
+            ts = _ray_sphere(np.nan_to_num(to_point), proj_centre, np.asarray(sphere[0], float), float(sphere[1]))
+            lit &= ~(ts < 1 - 1e-6)
+        return points, on_object, lit
+
+    offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    frames = np.zeros((spec.n_frames, H, W), np.float32)
+    for dy in offsets:
+        for dx in offsets:
+            pix = np.stack([(xx + dx).ravel(), (yy + dy).ravel()], 1)
+            points, _, lit = hit(pix)
+            uv, _ = _cv2.projectPoints(np.nan_to_num(points).reshape(-1, 1, 3), rvec, calib.T,
+                                       calib.projector_matrix, calib.projector_dist)
+            uv = uv.reshape(H, W, 2).astype(np.float32)
+            uv[~lit.reshape(H, W)] = -10.0   # outside the projector: no light
+            for k in range(spec.n_frames):
+                frames[k] += _cv2.remap(patterns[k], uv[..., 0], uv[..., 1], _cv2.INTER_LINEAR,
+                                        borderMode=_cv2.BORDER_CONSTANT, borderValue=0.0)
+    frames /= supersample ** 2
+    frames = albedo * (frames + ambient) + rng.normal(0.0, noise, frames.shape).astype(np.float32)
+    frames = np.clip(frames, 0.0, 1.0).astype(np.float32)
+    pix = np.stack([xx.ravel(), yy.ravel()], 1)
+    points, on_object, _ = hit(pix)
+    points = points.reshape(H, W, 3)
+    mask = on_object.reshape(H, W) & np.isfinite(points).all(2)
+    gt = {"points": np.where(mask[..., None], points, np.nan).astype(np.float32),
+          "depth": np.where(mask, points[..., 2], np.nan).astype(np.float32), "mask": mask}
+    return Capture(frames, spec, calib, gt, {"source": "simulate_capture", "noise": noise})

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from acquisition.patterns import PatternSpec, gray_decode
@@ -97,7 +98,7 @@ def _as_float_frames(frames) -> np.ndarray:
     return frames.astype(np.float32, copy=False)
 
 
-def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, max_samples: int = 200_000) -> float:
+def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, max_samples: int = 50_000) -> float:
     """Standard deviation of one frame's noise, from pattern + inverse - white - black on lit pixels.
 
     That sum is zero for linear optics, so its spread (robust: 1.4826 MAD) is
@@ -113,10 +114,9 @@ def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, ma
     return float(1.4826 * np.median(np.abs(r - np.median(r))) / 2.0)
 
 
-def _gray_axis(frames, spec, axis, lit, threshold, tolerate_one_weak):
-    """Gray index per pixel, its weakest-pair contrast and whether the bits are trustworthy."""
-    pairs = spec.gray_pairs(axis)
-    H, W = lit.shape
+def _axis_numpy(frames, pairs, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual, shadow):
+    """Reference implementation of one axis (numpy, array at a time); same outputs as `_axis_numba`."""
+    H, W = shadow.shape
     code = np.zeros((H, W), dtype=np.int64)
     weakest = np.full((H, W), np.inf, dtype=np.float32)
     n_weak = np.zeros((H, W), dtype=np.int16)
@@ -127,24 +127,119 @@ def _gray_axis(frames, spec, axis, lit, threshold, tolerate_one_weak):
         mag = np.abs(diff)
         np.minimum(weakest, mag, out=weakest)
         n_weak += mag < threshold
-    ok = n_weak <= (1 if tolerate_one_weak else 0)
-    return gray_decode(code), weakest, ok
+    index = gray_decode(code)
+    reason = np.where(n_weak <= (1 if len(phase_idx) else 0), 0, REASON_CONTRAST).astype(np.uint8)
+    centre = (index * stripe).astype(np.float32) + np.float32((stripe - 1) / 2)
+    modulation = residual = fixed = None
+    if len(phase_idx):
+        N, P = len(phase_idx), 2 * stripe
+        S = np.zeros((H, W), dtype=np.float32)
+        C = np.zeros((H, W), dtype=np.float32)
+        for n, k in enumerate(phase_idx):
+            S += np.float32(np.sin(2 * np.pi * n / N)) * frames[k]
+            C += np.float32(np.cos(2 * np.pi * n / N)) * frames[k]
+        frac = np.arctan2(S, C) / np.float32(2 * np.pi)
+        frac = np.where(frac < 0, frac + 1, frac)
+        modulation = (np.float32(2.0 / N) * np.hypot(S, C)).astype(np.float32)
+        u_frac = (frac * np.float32(P)).astype(np.float32)
+        coord = np.rint((centre - u_frac) / np.float32(P)) * np.float32(P) + u_frac
+        residual = ((centre - coord) / np.float32(stripe)).astype(np.float32)
+        reason |= np.where((modulation >= min_modulation * 0.5 * shadow) & (modulation >= mod_floor),
+                           0, REASON_MODULATION).astype(np.uint8)
+        reason |= np.where(np.abs(residual) <= max_residual, 0, REASON_INCONSISTENT).astype(np.uint8)
+        fixed = np.floor((coord + 0.5) / stripe).astype(np.int64) != index
+    else:
+        coord = centre
+    coord = coord.astype(np.float32)
+    reason |= np.where((coord >= -0.5) & (coord < size - 0.5), 0, REASON_RANGE).astype(np.uint8)
+    return coord, reason, weakest, modulation, residual, fixed
 
 
-def _phase_axis(frames, indices):
-    """Wrapped phase fraction in [0, 1) and modulation B (same units as frames) from N steps."""
-    N = len(indices)
-    angles = 2 * np.pi * np.arange(N) / N
-    S = np.zeros(frames.shape[1:], dtype=np.float32)
-    C = np.zeros(frames.shape[1:], dtype=np.float32)
-    for a, k in zip(angles, indices):
-        S += np.float32(np.sin(a)) * frames[k]
-        C += np.float32(np.cos(a)) * frames[k]
-    frac = np.arctan2(S, C) * np.float32(1 / (2 * np.pi))
-    frac = np.where(frac < 0, frac + 1, frac)
-    frac = np.where(frac >= 1, frac - 1, frac)   # float32 rounding of -tiny + 1
-    modulation = np.float32(2.0 / N) * np.hypot(S, C)
-    return frac.astype(np.float32), modulation.astype(np.float32)
+@numba.njit(cache=True, parallel=True)
+def _axis_kernel(frames, pi, pj, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual,
+                 shadow, coord, reason, weakest, modulation, residual, fixed):
+    K, H, W = frames.shape
+    nb = pi.shape[0]
+    N = phase_idx.shape[0]
+    P = 2.0 * stripe
+    tolerated = 1 if N > 0 else 0
+    cs = np.empty(N)
+    sn = np.empty(N)
+    for n in range(N):
+        cs[n] = np.cos(2 * np.pi * n / N)
+        sn[n] = np.sin(2 * np.pi * n / N)
+    for r in numba.prange(H):
+        code = np.zeros(W, np.int64)
+        nweak = np.zeros(W, np.int32)
+        weak = np.full(W, np.inf, np.float32)
+        # Frame-major inner loops keep memory access contiguous along the row.
+        for b in range(nb):
+            fa = frames[pi[b], r]
+            fb = frames[pj[b], r]
+            for c in range(W):
+                d = fa[c] - fb[c]
+                code[c] = (code[c] << 1) | (1 if d > 0 else 0)
+                m = abs(d)
+                if m < weak[c]:
+                    weak[c] = m
+                if m < threshold:
+                    nweak[c] += 1
+        S = np.zeros(W)
+        C = np.zeros(W)
+        for n in range(N):
+            f = frames[phase_idx[n], r]
+            for c in range(W):
+                S[c] += sn[n] * f[c]
+                C[c] += cs[n] * f[c]
+        for c in range(W):
+            g = code[c]
+            shift = 1
+            while shift < 63:           # Gray -> binary (prefix XOR)
+                g ^= g >> shift
+                shift *= 2
+            centre = g * stripe + (stripe - 1) / 2.0
+            why = 0 if nweak[c] <= tolerated else 2
+            x = centre
+            if N > 0:
+                frac = np.arctan2(S[c], C[c]) / (2 * np.pi)
+                if frac < 0:
+                    frac += 1.0
+                mod = 2.0 / N * np.sqrt(S[c] * S[c] + C[c] * C[c])
+                uf = frac * P
+                x = np.rint((centre - uf) / P) * P + uf
+                res = (centre - x) / stripe
+                if mod < min_modulation * 0.5 * shadow[r, c] or mod < mod_floor:
+                    why |= 4
+                if abs(res) > max_residual:
+                    why |= 8
+                modulation[r, c] = mod
+                residual[r, c] = res
+                fixed[r, c] = np.floor((x + 0.5) / stripe) != g
+            if not (x >= -0.5 and x < size - 0.5):
+                why |= 16
+            coord[r, c] = x
+            reason[r, c] = why
+            weakest[r, c] = weak[c]
+
+
+def _axis_numba(frames, pairs, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual, shadow):
+    """One axis with the fused numba kernel (one pass over the frames)."""
+    H, W = shadow.shape
+    pi = np.array([p[0] for p in pairs], np.int64)
+    pj = np.array([p[1] for p in pairs], np.int64)
+    coord = np.empty((H, W), np.float32)
+    reason = np.empty((H, W), np.uint8)
+    weakest = np.empty((H, W), np.float32)
+    has_phase = len(phase_idx) > 0
+    modulation = np.empty((H, W), np.float32) if has_phase else np.empty((1, 1), np.float32)
+    residual = np.empty((H, W), np.float32) if has_phase else np.empty((1, 1), np.float32)
+    fixed = np.empty((H, W), np.bool_) if has_phase else np.empty((1, 1), np.bool_)
+    _axis_kernel(frames, pi, pj, np.asarray(phase_idx, np.int64), int(stripe), float(size), float(threshold),
+                 float(min_modulation), float(mod_floor), float(max_residual), shadow,
+                 coord, reason, weakest, modulation, residual, fixed)
+    if not has_phase:
+        modulation = residual = fixed = None
+    return coord, reason, weakest, modulation, residual, fixed
 
 
 def _neighbour_support(x, valid, tol):
@@ -164,7 +259,8 @@ def _neighbour_support(x, valid, tol):
 
 def decode(frames, spec: PatternSpec, *, min_shadow: float = 0.02, min_contrast: float = 0.01,
            noise_k: float = 3.0, min_modulation: float = 0.15, max_gray_phase_residual: float = 0.75,
-           outlier_tol_px: float | None = None, min_neighbours: int = 2, texture: str = "white") -> Decoded:
+           outlier_tol_px: float | None = None, min_neighbours: int = 2, texture: str = "white",
+           engine: str = "numba") -> Decoded:
     """Decode a frame stack into projector coordinates (see module docstring for each test).
 
     Parameters
@@ -187,15 +283,19 @@ def decode(frames, spec: PatternSpec, *, min_shadow: float = 0.02, min_contrast:
     min_neighbours : int
         Required agreeing neighbours (0 disables the outlier test).
     texture : {'white', 'phase-mean', 'white-minus-black'}
+    engine : {'numba', 'numpy'}
+        The fused per-pixel kernel (default) or the array-at-a-time reference; same results.
 
     Returns
     -------
     Decoded
     """
-    frames = _as_float_frames(frames)
+    frames = np.ascontiguousarray(_as_float_frames(frames))
     if frames.ndim != 3 or len(frames) != spec.n_frames:
         raise FacescanError(f"decode needs a (K, H, W) stack with K = {spec.n_frames} for this pattern spec, "
                             f"got shape {frames.shape}")
+    if engine not in ("numba", "numpy"):
+        raise FacescanError(f"engine must be 'numba' or 'numpy', got {engine!r}")
     if texture not in ("white", "phase-mean", "white-minus-black"):
         raise FacescanError(f"texture must be 'white', 'phase-mean' or 'white-minus-black', got {texture!r}")
     if texture == "phase-mean" and not spec.phase_steps:
@@ -217,30 +317,16 @@ def decode(frames, spec: PatternSpec, *, min_shadow: float = 0.02, min_contrast:
             valids[tag] = np.zeros((H, W), bool)
             continue
         phase_idx = spec.phase_indices(axis)
-        index, weakest, bits_ok = _gray_axis(frames, spec, axis, lit, threshold, bool(phase_idx))
+        mod_floor = max(noise_k * sigma * np.sqrt(2.0 / len(phase_idx)), 1e-6) if phase_idx else 0.0
+        run = _axis_numba if engine == "numba" else _axis_numpy
+        coord, axis_reason, weakest, modulation, residual, fixed = run(
+            frames, spec.gray_pairs(axis), phase_idx, spec.stripe, size, threshold, min_modulation, mod_floor,
+            max_gray_phase_residual, shadow)
         diagnostics[f"contrast_{tag}"] = weakest
-        axis_reason = np.where(bits_ok, 0, REASON_CONTRAST).astype(np.uint8)
-        s = spec.stripe
-        centre = (index * s).astype(np.float32) + np.float32((s - 1) / 2)
         if phase_idx:
-            P = spec.period
-            frac, modulation = _phase_axis(frames, phase_idx)
-            u_frac = frac * np.float32(P)
-            period_index = np.rint((centre - u_frac) / np.float32(P))
-            coord = period_index * np.float32(P) + u_frac
-            residual = (centre - coord) / np.float32(s)
-            mod_floor = max(noise_k * sigma * np.sqrt(2.0 / len(phase_idx)), 1e-6)
-            mod_ok = (modulation >= min_modulation * 0.5 * shadow) & (modulation >= mod_floor)
-            axis_reason |= np.where(mod_ok, 0, REASON_MODULATION).astype(np.uint8)
-            axis_reason |= np.where(np.abs(residual) <= max_gray_phase_residual, 0,
-                                    REASON_INCONSISTENT).astype(np.uint8)
             diagnostics[f"modulation_{tag}"] = modulation
             diagnostics[f"residual_{tag}"] = residual
-            diagnostics[f"gray_fixed_{tag}"] = np.floor((coord + 0.5) / s).astype(np.int64) != index
-        else:
-            coord = centre
-        coord = coord.astype(np.float32)
-        axis_reason |= np.where((coord >= -0.5) & (coord < size - 0.5), 0, REASON_RANGE).astype(np.uint8)
+            diagnostics[f"gray_fixed_{tag}"] = fixed
         reason |= axis_reason
         coords[tag] = coord
         valids[tag] = (axis_reason == 0) & lit

@@ -89,43 +89,115 @@ def _normalize_kernel(pixels, Kinv, d, out):
         out[i, 0], out[i, 1] = _undistort_one(xd, yd, d)
 
 
+@numba.njit(cache=True, inline="always")
+def _column_t(r0, r1, r2, u, v, R, T, K, Kinv, d):
+    """Distance factor t along camera ray r such that t*r projects (with distortion) onto projector column u.
+
+    Starts from the plane of the undistorted column at row v, then Newton's
+    method on the distorted projected column (finite-difference slope).
+    """
+    a0 = R[0, 0] * r0 + R[0, 1] * r1 + R[0, 2] * r2
+    a1 = R[1, 0] * r0 + R[1, 1] * r1 + R[1, 2] * r2
+    a2 = R[2, 0] * r0 + R[2, 1] * r1 + R[2, 2] * r2
+    w = Kinv[2, 0] * u + Kinv[2, 1] * v + Kinv[2, 2]
+    xn = (Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]) / w
+    denom = a0 - xn * a2
+    if abs(denom) < 1e-12:
+        return np.nan
+    t = -(T[0] - xn * T[2]) / denom
+    for _ in range(30):
+        z = t * a2 + T[2]
+        if not z > 0.0:
+            return np.nan
+        xd, yd = _distort((t * a0 + T[0]) / z, (t * a1 + T[1]) / z, d)
+        g = K[0, 0] * xd + K[0, 1] * yd + K[0, 2] - u
+        if abs(g) < 1e-9:
+            return t
+        dt = 1e-7 * abs(t) + 1e-9
+        z2 = (t + dt) * a2 + T[2]
+        xd2, yd2 = _distort(((t + dt) * a0 + T[0]) / z2, ((t + dt) * a1 + T[1]) / z2, d)
+        slope = (K[0, 0] * (xd2 - xd) + K[0, 1] * (yd2 - yd)) / dt
+        if slope == 0.0:
+            return np.nan
+        step = g / slope
+        t -= step
+        if abs(step) < 1e-13 * abs(t):
+            return t
+    return t
+
+
+@numba.njit(cache=True, inline="always")
+def _ray_ray_s(r0, r1, r2, u, v, R, T, Kinv, d):
+    """Closest-approach midpoint of camera ray r and the projector ray through pixel (u, v); returns (x, y, z)."""
+    w = Kinv[2, 0] * u + Kinv[2, 1] * v + Kinv[2, 2]
+    xn, yn = _undistort_one((Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]) / w,
+                            (Kinv[1, 0] * u + Kinv[1, 1] * v + Kinv[1, 2]) / w, d)
+    # Projector ray in the camera frame: origin o = -R^T T, direction q = R^T (xn, yn, 1).
+    q0 = R[0, 0] * xn + R[1, 0] * yn + R[2, 0]
+    q1 = R[0, 1] * xn + R[1, 1] * yn + R[2, 1]
+    q2 = R[0, 2] * xn + R[1, 2] * yn + R[2, 2]
+    o0 = -(R[0, 0] * T[0] + R[1, 0] * T[1] + R[2, 0] * T[2])
+    o1 = -(R[0, 1] * T[0] + R[1, 1] * T[1] + R[2, 1] * T[2])
+    o2 = -(R[0, 2] * T[0] + R[1, 2] * T[1] + R[2, 2] * T[2])
+    a = r0 * r0 + r1 * r1 + r2 * r2
+    b = r0 * q0 + r1 * q1 + r2 * q2
+    c = q0 * q0 + q1 * q1 + q2 * q2
+    dd = -(r0 * o0 + r1 * o1 + r2 * o2)
+    e = -(q0 * o0 + q1 * o1 + q2 * o2)
+    den = a * c - b * b
+    if abs(den) < 1e-12 * a * c:
+        return np.nan, np.nan, np.nan
+    s = (b * e - c * dd) / den
+    t = (a * e - b * dd) / den
+    if not s > 0.0:
+        return np.nan, np.nan, np.nan
+    return 0.5 * (s * r0 + o0 + t * q0), 0.5 * (s * r1 + o1 + t * q1), 0.5 * (s * r2 + o2 + t * q2)
+
+
 @numba.njit(cache=True, parallel=True)
 def _column_kernel(rays, px, py, R, T, K, Kinv, d, out):
-    """t along each ray such that the point projects (with distortion) onto projector column px."""
     for i in numba.prange(rays.shape[0]):
-        r0, r1, r2 = rays[i, 0], rays[i, 1], rays[i, 2]
-        a0 = R[0, 0] * r0 + R[0, 1] * r1 + R[0, 2] * r2
-        a1 = R[1, 0] * r0 + R[1, 1] * r1 + R[1, 2] * r2
-        a2 = R[2, 0] * r0 + R[2, 1] * r1 + R[2, 2] * r2
-        # Start: the plane of the undistorted column at the hinted row.
-        u, v = px[i], py[i]
-        w = Kinv[2, 0] * u + Kinv[2, 1] * v + Kinv[2, 2]
-        xn, _ = _undistort_one((Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]) / w,
-                               (Kinv[1, 0] * u + Kinv[1, 1] * v + Kinv[1, 2]) / w, d)
-        denom = a0 - xn * a2
-        if abs(denom) < 1e-12:
-            out[i] = np.nan
-            continue
-        t = -(T[0] - xn * T[2]) / denom
-        # Newton on t: the distorted projected column must equal px exactly.
-        for _ in range(20):
-            z = t * a2 + T[2]
-            if z <= 0.0:
-                t = np.nan
-                break
-            xd, yd = _distort((t * a0 + T[0]) / z, (t * a1 + T[1]) / z, d)
-            g = K[0, 0] * xd + K[0, 1] * yd + K[0, 2] - u
-            if abs(g) < 1e-10:
-                break
-            dt = 1e-6 * abs(t) + 1e-9
-            z2 = (t + dt) * a2 + T[2]
-            xd2, yd2 = _distort(((t + dt) * a0 + T[0]) / z2, ((t + dt) * a1 + T[1]) / z2, d)
-            slope = (K[0, 0] * (xd2 - xd) + K[0, 1] * (yd2 - yd)) / dt
-            if slope == 0.0:
-                t = np.nan
-                break
-            t -= g / slope
-        out[i] = t
+        out[i] = _column_t(rays[i, 0], rays[i, 1], rays[i, 2], px[i], py[i], R, T, K, Kinv, d)
+
+
+@numba.njit(cache=True, parallel=True)
+def _ray_ray_kernel(rays, pxy, R, T, Kinv, d, out):
+    for i in numba.prange(rays.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = _ray_ray_s(rays[i, 0], rays[i, 1], rays[i, 2], pxy[i, 0], pxy[i, 1],
+                                                     R, T, Kinv, d)
+
+
+@numba.njit(cache=True, parallel=True)
+def _grid_kernel(use_rays, rays, Kc_inv, dc, px, py, mask, ray_ray, R, T, Kp, Kp_inv, dp, cy_p,
+                 min_depth, max_depth, points):
+    """Triangulate every masked pixel of an (H, W) grid in place into points (H, W, 3); NaN elsewhere."""
+    H, W = mask.shape
+    for r in numba.prange(H):
+        for c in range(W):
+            points[r, c, 0] = np.nan
+            points[r, c, 1] = np.nan
+            points[r, c, 2] = np.nan
+            if not mask[r, c]:
+                continue
+            if use_rays:
+                r0, r1, r2 = rays[r, c, 0], rays[r, c, 1], rays[r, c, 2]
+            else:
+                w = Kc_inv[2, 0] * c + Kc_inv[2, 1] * r + Kc_inv[2, 2]
+                r0, r1 = _undistort_one((Kc_inv[0, 0] * c + Kc_inv[0, 1] * r + Kc_inv[0, 2]) / w,
+                                        (Kc_inv[1, 0] * c + Kc_inv[1, 1] * r + Kc_inv[1, 2]) / w, dc)
+                r2 = 1.0
+            v = py[r, c]
+            if ray_ray:
+                x, y, z = _ray_ray_s(r0, r1, r2, px[r, c], v, R, T, Kp_inv, dp)
+            else:
+                if not np.isfinite(v):
+                    v = cy_p
+                t = _column_t(r0, r1, r2, px[r, c], v, R, T, Kp, Kp_inv, dp)
+                x, y, z = t * r0, t * r1, t * r2
+            if z >= min_depth and z <= max_depth:
+                points[r, c, 0] = x
+                points[r, c, 1] = y
+                points[r, c, 2] = z
 
 
 def normalize_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -204,31 +276,49 @@ def intersect_rays(rays: np.ndarray, proj_xy: np.ndarray, calib: RigCalibration)
     -------
     (n, 3) float64 points, mm, camera frame (NaN for parallel rays or points behind the camera).
     """
-    rays = np.asarray(rays, dtype=np.float64).reshape(-1, 3)
-    n = normalize_pixels(proj_xy, calib.projector_matrix, calib.projector_dist)
-    d2 = np.concatenate([n, np.ones((len(n), 1))], 1) @ calib.R   # R^T applied to rows
-    o2 = -calib.R.T @ calib.T                                      # projector centre in the camera frame
-    d1 = rays
-    w0 = -o2                                                       # o1 - o2 with o1 = 0
-    a = np.einsum("ij,ij->i", d1, d1)
-    b = np.einsum("ij,ij->i", d1, d2)
-    c = np.einsum("ij,ij->i", d2, d2)
-    d = d1 @ w0
-    e = d2 @ w0
-    denom = a * c - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = (b * e - c * d) / denom
-        t = (a * e - b * d) / denom
-    points = 0.5 * (s[:, None] * d1 + o2 + t[:, None] * d2)
-    with np.errstate(invalid="ignore"):
-        bad = ~np.isfinite(s) | (s <= 0) | (np.abs(denom) < 1e-12 * a * c)
-    points[bad] = np.nan
+    rays = np.ascontiguousarray(rays, dtype=np.float64).reshape(-1, 3)
+    pxy = np.ascontiguousarray(proj_xy, dtype=np.float64).reshape(-1, 2)
+    points = np.empty((len(rays), 3))
+    if len(rays):
+        _ray_ray_kernel(rays, pxy, calib.R, calib.T, np.linalg.inv(calib.projector_matrix),
+                        _padded_dist(calib.projector_dist), points)
     return points
+
+
+def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, relative_jump: float = 0.01) -> np.ndarray:
+    """Valid mask without pixels next to a depth jump.
+
+    A camera pixel straddling a silhouette sees two surfaces at once and
+    decodes to a blend of their projector coordinates: a "flying pixel" between
+    foreground and background. Such pixels differ in range from a neighbour by
+    far more than a surface does, so every pixel with one of its 8 valid
+    neighbours farther than `relative_jump` x its range (1 % = 6 mm at 600 mm,
+    i.e. surfaces steeper than ~84 deg at 640x480) is dropped, on both sides.
+
+    Parameters
+    ----------
+    points : (H, W, 3) float64 mm; valid : (H, W) bool
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    H, W = valid.shape
+    r = np.where(valid, np.linalg.norm(points, axis=2), np.nan)
+    rp = np.pad(r, 1, constant_values=np.nan)
+    jump = np.zeros((H, W), bool)
+    limit = relative_jump * r
+    with np.errstate(invalid="ignore"):
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr or dc:
+                    jump |= np.abs(rp[1 + dr:1 + dr + H, 1 + dc:1 + dc + W] - r) > limit
+    return valid & ~jump
 
 
 def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "column",
                 rays: np.ndarray | None = None, min_depth_mm: float = 1.0,
-                max_depth_mm: float | None = None) -> RangeGrid:
+                max_depth_mm: float | None = None, relative_jump: float | None = 0.01) -> RangeGrid:
     """Range grid from decoded projector coordinates.
 
     Parameters
@@ -242,6 +332,8 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
         Precomputed `camera_rays(calib)` (saves the undistortion when scanning many captures).
     min_depth_mm, max_depth_mm : float
         Points outside this depth range (camera z) are invalid.
+    relative_jump : float or None
+        Drop pixels at depth jumps (`reject_depth_edges`); None keeps them.
 
     Returns
     -------
@@ -256,27 +348,20 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
         raise FacescanError("ray-ray triangulation needs projector rows, but this pattern spec codes columns only: "
                             "use method='column'")
     mask = decoded.valid if method == "ray-ray" else decoded.valid_x
-    rr, cc = np.nonzero(mask)
-    if rays is not None:
-        if rays.shape != (H, W, 3):
-            raise FacescanError(f"precomputed rays have shape {rays.shape}, the capture needs {(H, W, 3)}")
-        d = rays[rr, cc]
-    else:
-        d = camera_rays(calib, np.stack([cc, rr], 1).astype(np.float64))
-    px = decoded.proj_x[rr, cc].astype(np.float64)
-    if method == "column":
-        hint = decoded.proj_y[rr, cc].astype(np.float64) if decoded.spec.rows else None
-        pts = intersect_column(d, px, calib, hint)
-    else:
-        pts = intersect_rays(d, np.stack([px, decoded.proj_y[rr, cc].astype(np.float64)], 1), calib)
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(pts).all(1) & (pts[:, 2] >= min_depth_mm)
-        if max_depth_mm is not None:
-            ok &= pts[:, 2] <= max_depth_mm
-    points = np.full((H, W, 3), np.nan)
-    points[rr[ok], cc[ok]] = pts[ok]
-    valid = np.zeros((H, W), bool)
-    valid[rr[ok], cc[ok]] = True
+    if rays is not None and rays.shape != (H, W, 3):
+        raise FacescanError(f"precomputed rays have shape {rays.shape}, the capture needs {(H, W, 3)}")
+    points = np.empty((H, W, 3))
+    Kp = calib.projector_matrix
+    _grid_kernel(rays is not None, np.empty((1, 1, 3)) if rays is None else np.ascontiguousarray(rays, np.float64),
+                 np.linalg.inv(calib.camera_matrix), _padded_dist(calib.camera_dist),
+                 np.ascontiguousarray(decoded.proj_x), np.ascontiguousarray(decoded.proj_y),
+                 np.ascontiguousarray(mask), method == "ray-ray", calib.R, calib.T, Kp, np.linalg.inv(Kp),
+                 _padded_dist(calib.projector_dist), float(Kp[1, 2]), float(min_depth_mm),
+                 float(np.inf if max_depth_mm is None else max_depth_mm), points)
+    valid = ~np.isnan(points[..., 2])
+    if relative_jump is not None:
+        valid = reject_depth_edges(points, valid, relative_jump=relative_jump)
+        points[~valid] = np.nan
     return RangeGrid(points, valid, decoded.texture,
                      meta={"source": "coded-light", "triangulation": method, "patterns": decoded.spec.name,
                            "frame": "camera", "units": "mm"})
