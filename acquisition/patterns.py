@@ -10,11 +10,13 @@ A `PatternSpec` names every image a projector throws, in order:
 3. A white frame (all 1.0), then a black frame (all 0.0).
 4. N-step phase shifting on columns (and on rows if ``phase_rows``):
    ``I_n(x) = 0.5 + 0.5 cos(2 pi x / P - 2 pi n / N)`` for n = 0..N-1, with the
-   period ``P = 2 * stripe``, the finest Gray period (one dark and one bright
-   stripe of the finest Gray bit).
+   period ``P = 2 * stripe``: one period per two of the finest Gray stripes.
+   (The least significant Gray bit itself runs two stripes wide, so its
+   period is 4 stripes; a phase period that long would halve the phase's
+   resolution for a margin the decoder does not need.)
 
-Why ``P = 2 * stripe``: the Gray code locates a pixel to one stripe (P/2); its
-centre is off the true position by at most P/4, and by P/4 plus a little when
+Why ``P = 2 * stripe`` is robust: the Gray code locates a pixel to one stripe
+(P/2); its centre is off the true position by at most P/4, and by P/4 plus a little when
 a pixel on a stripe border decodes to the neighbouring stripe (only one Gray
 bit changes at any border, so a border error is always off by exactly one
 stripe). Choosing the period index ``n = round((x_gray - x_phase) / P)``
