@@ -187,7 +187,7 @@ def observe_capture(capture_dir: str | Path, board: BoardSpec, *, patterns=None,
         The capture is unreadable or does not match the projector (a problem with the input as a whole).
     """
     from acquisition.capture import read_capture
-    from acquisition.decoding import decode
+    from acquisition.decoding import REASON_CONTRAST, REASON_RANGE, REASON_SHADOW, decode
 
     capture_dir = Path(capture_dir)
     name = capture_dir.name
@@ -204,11 +204,14 @@ def observe_capture(capture_dir: str | Path, board: BoardSpec, *, patterns=None,
     camera_size = capture.camera_size
     frames_white = capture.frames[spec.white_index]
     del capture  # the frame stack is large; the maps below are all that is needed
-    lit = int(np.count_nonzero(decoded.diagnostics["shadow"] > 0.02))
-    out_of_range = decoded.diagnostics["counts"]["out_of_range"]
-    if lit and out_of_range > MAX_OUT_OF_RANGE * lit:
+    # Among pixels whose code was read cleanly (lit, every Gray bit distinct), those outside the projector.
+    reason = decoded.diagnostics["reason"]
+    clean = (reason & (REASON_SHADOW | REASON_CONTRAST)) == 0
+    n_clean = int(np.count_nonzero(clean))
+    out_of_range = int(np.count_nonzero(clean & ((reason & REASON_RANGE) != 0)))
+    if n_clean and out_of_range > MAX_OUT_OF_RANGE * n_clean:
         raise FacescanError(
-            f"{capture_dir}: {out_of_range / lit:.0%} of the lit pixels decode to projector codes outside "
+            f"{capture_dir}: {out_of_range / n_clean:.0%} of the cleanly decoded pixels have projector codes outside "
             f"{spec.projector_width}x{spec.projector_height}: the projector (and its pattern set) is larger than "
             "--projector / --patterns say; give its real size")
     try:
