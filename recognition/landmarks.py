@@ -1,0 +1,347 @@
+"""Automatic facial landmarks on a cleaned scan: nose tip, sellion, mouth corners, the lip contour and open/closed mouth.
+
+The paper segmented the lips by hand; here everything comes from geometry
+(texture only as a tie-breaker is not needed on the scans measured), on a
+height map of the surface seen from the viewer (`preprocess.height_map`):
+
+- nose tip: the most protruding point (height above a 30-42 mm ring around
+  it), refined to the highest point nearby;
+- face midline: a line fitted through the nasal ridge (handles head roll);
+- sellion: the deepest point of the midline profile between nose and brows;
+- mouth: a window below the nose in the face-aligned frame. An open mouth is
+  a hole (no return from the cavity) or a pit far behind the lips; its upper
+  and lower borders are the inner lip lines. Where the lips touch (a closed
+  mouth, or the corners of a half-open one) the mouth is a slit: the valley
+  of largest concavity along the vertical, tracked column by column out to
+  the corners, where it fades.
+
+`lip_contour` is the inner lip contour (the mouth opening's border, the line
+the lip cut follows), ordered: upper lip from the left corner (image left) to
+the right corner, then the lower lip back. For a closed mouth the upper and
+lower lines coincide along the slit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from acquisition.surface import Surface
+from facescan.errors import FacescanError
+from recognition.preprocess import NOSE_PROTRUSION_MM, HeightMap, height_map, nose_protrusion
+
+PIXEL_MM = 0.5                  # height-map resolution for landmarks
+NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
+MOUTH_WINDOW_MM = ((-42.0, 42.0), (-82.0, -20.0))  # lateral, vertical (below the nose tip) extent searched
+CAVITY_DEPTH_MM = 4.0           # a pixel this far behind the closed-over lip surface is inside the mouth
+OPEN_GAP_MM = 6.0               # lips this far apart on the midline: mouth open
+OPEN_AREA_MM2 = 25.0
+SELLION_DEPTH_MM = 1.0         # the sellion: where the bridge profile gets this close to its deepest
+MAX_SLIT_GAP_MM = 8.0          # gaps in the traced mouth line up to this wide are bridged
+SLIT_FADE = 0.15                # the slit ends where its concavity falls below this fraction of the centre's
+SLIT_STEP_MM = 1.0              # the slit moves at most this much vertically per mm sideways
+
+
+@dataclass
+class Landmarks:
+    """Landmarks of one surface: vertex indices into it and positions (mm, the surface's frame).
+
+    Attributes
+    ----------
+    nose_tip, sellion : int, vertex indices
+    lip_contour : (k,) int64, ordered inner lip contour (see module docstring)
+    mouth_open : bool
+    positions : dict name -> (3,) or (k, 3) float64 mm: nose_tip, sellion, lip_contour,
+        lip_upper, lip_lower (left to right), mouth_corners ((2, 3): image-left, image-right)
+    frame : (3, 3) float64, rows: lateral (image right), up (along the midline), out of the face
+    mouth_gap_mm : float, largest vertical opening between the lips (0 when closed)
+    """
+
+    nose_tip: int
+    sellion: int
+    lip_contour: np.ndarray
+    mouth_open: bool
+    positions: dict = field(default_factory=dict)
+    frame: np.ndarray = field(default_factory=lambda: np.eye(3))
+    mouth_gap_mm: float = 0.0
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form."""
+        return {"nose_tip": int(self.nose_tip), "sellion": int(self.sellion),
+                "lip_contour": [int(i) for i in self.lip_contour], "mouth_open": bool(self.mouth_open),
+                "mouth_gap_mm": float(self.mouth_gap_mm), "frame": self.frame.tolist(),
+                "positions": {k: np.asarray(v).tolist() for k, v in self.positions.items()}}
+
+
+def _nearest_vertex(hm: HeightMap, surface: Surface, points: np.ndarray) -> np.ndarray:
+    """(k,) vertex indices nearest the given points, looked up through the height map's vertex image."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    rc = np.rint(hm.to_pixel(points)).astype(int)
+    R, C = hm.valid.shape
+    out = np.empty(len(points), np.int64)
+    for k, (r, c) in enumerate(rc):  # a few dozen landmarks: a small search window each
+        r0, r1, c0, c1 = max(r - 4, 0), min(r + 5, R), max(c - 4, 0), min(c + 5, C)
+        cand = hm.vertex[r0:r1, c0:c1].ravel()
+        cand = cand[cand >= 0]
+        if cand.size == 0:
+            cand = np.arange(surface.n_vertices)
+        out[k] = cand[np.argmin(np.linalg.norm(surface.vertices[cand] - points[k], axis=1))]
+    return out
+
+
+def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.ndarray:
+    """(row, col) float pixel of the nose tip in `hm`."""
+    coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=hm.frame)
+    protrusion = nose_protrusion(coarse)
+    r, c = np.unravel_index(np.argmax(protrusion), protrusion.shape)
+    if not protrusion[r, c] >= NOSE_PROTRUSION_MM:
+        raise FacescanError("no nose found: no point stands out of its surroundings on every side; "
+                            "is a face in view?")
+    peak = hm.to_pixel(coarse.to_points(np.array([[r, c]], dtype=float)))[0]
+    # Refine: the highest (smoothed) point within 8 mm of the protrusion peak.
+    k = int(8.0 / hm.pixel_mm)
+    r, c = np.rint(peak).astype(int)
+    r0, c0 = max(r - k, 0), max(c - k, 0)
+    window = smooth_h[r0:r + k + 1, c0:c + k + 1]
+    rr, cc = np.unravel_index(np.nanargmax(window), window.shape)
+    return np.array([r0 + rr, c0 + cc], dtype=np.float64)
+
+
+def _midline(hm: HeightMap, smooth_h: np.ndarray, tip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit up and lateral directions in (row, col) pixel space, from a line fitted to the nasal ridge."""
+    px = hm.pixel_mm
+    t = np.arange(4.0, 24.0, 1.0) / px              # rows above the tip (v grows with the row)
+    s = np.arange(-10.0, 10.0 + 1e-9, 0.5) / px
+    rows = tip[0] + t[:, None] + 0 * s[None, :]
+    cols = tip[1] + s[None, :] + 0 * t[:, None]
+    h = hm.sample(smooth_h, np.stack([rows.ravel(), cols.ravel()], 1)).reshape(rows.shape)
+    h = np.where(np.isfinite(h), h, -np.inf)
+    ridge_col = s[np.argmax(h, axis=1)]
+    ok = np.isfinite(h.max(axis=1))
+    slope = np.polyfit(t[ok], ridge_col[ok], 1)[0] if ok.sum() >= 5 else 0.0
+    slope = float(np.clip(slope, -0.35, 0.35))      # more than ~20 degrees of roll is not a small pose
+    up = np.array([1.0, slope]) / np.hypot(1.0, slope)
+    lateral = np.array([-up[1], up[0]])              # +col (image right) when upright
+    return up, lateral
+
+
+def _profile_points(tip, up, lateral, s_mm, t_mm, px):
+    """(len(t), len(s), 2) pixel positions of a face-aligned grid (s lateral, t up from the tip), mm."""
+    return (tip[None, None, :] + (t_mm[:, None, None] * up[None, None, :]
+                                  + s_mm[None, :, None] * lateral[None, None, :]) / px)
+
+
+def _find_sellion(hm, smooth_h, tip, up, lateral) -> np.ndarray:
+    """(row, col) pixel of the sellion: deepest point of the midline ridge profile 12-55 mm above the tip."""
+    px = hm.pixel_mm
+    t = np.arange(12.0, 55.0, px)
+    s = np.arange(-4.0, 4.0 + 1e-9, px)
+    grid = _profile_points(tip, up, lateral, s, t, px)
+    h = hm.sample(smooth_h, grid.reshape(-1, 2)).reshape(len(t), len(s))
+    ridge = np.nanmax(np.where(np.isfinite(h), h, -np.inf), axis=1)   # across the bridge it is a ridge
+    if not np.isfinite(ridge).any():
+        raise FacescanError("no nasal bridge above the nose tip: the scan is missing the upper face")
+    ok = np.isfinite(ridge)
+    i = int(np.argmin(np.where(ok, ridge, np.inf)))
+    # The valley is flat along the bridge (within ~0.3 mm over 10 mm), so its argmin wanders with noise and
+    # expression: take where the profile, coming up from the nose, first gets within SELLION_DEPTH_MM of it.
+    close = ok & (ridge <= ridge[i] + SELLION_DEPTH_MM) & (np.arange(len(t)) <= i)
+    first = int(np.argmax(close))
+    if first > 0 and ok[first - 1]:
+        # Interpolate between the two profile samples that straddle the level.
+        level = ridge[i] + SELLION_DEPTH_MM
+        f = (ridge[first - 1] - level) / max(ridge[first - 1] - ridge[first], 1e-9)
+        t_best = t[first - 1] + np.clip(f, 0.0, 1.0) * (t[first] - t[first - 1])
+    else:
+        t_best = t[first]
+    i = int(np.argmin(np.abs(t - t_best)))
+    j = int(np.nanargmax(np.where(np.isfinite(h[i]), h[i], -np.inf)))
+    return tip + (t_best * up + s[j] * lateral) / px
+
+
+@dataclass
+class _Mouth:
+    s: np.ndarray          # lateral positions of the contour columns, mm
+    upper: np.ndarray      # t of the upper inner lip per column, mm (up from the tip)
+    lower: np.ndarray
+    gap_mm: float
+    open: bool
+
+
+def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
+    """Inner lip lines in the face-aligned frame (see module docstring)."""
+    px = hm.pixel_mm
+    (s_lo, s_hi), (t_lo, t_hi) = MOUTH_WINDOW_MM
+    s = np.arange(s_lo, s_hi + 1e-9, px)
+    t = np.arange(t_lo, t_hi + 1e-9, px)
+    grid = _profile_points(tip, up, lateral, s, t, px)
+    raw = hm.sample(hm.height, grid.reshape(-1, 2)).reshape(len(t), len(s))
+    h = hm.sample(smooth_h, grid.reshape(-1, 2)).reshape(len(t), len(s))
+    valid = np.isfinite(raw)
+    # Cavity: no return, or far behind the surface closed over it (teeth, tongue seen through the lips).
+    floor = np.nanmin(h) if valid.any() else 0.0
+    closed_over = ndimage.grey_closing(np.where(valid, h, floor - 30.0), footprint=_disk(6.0 / px))
+    cavity = ~valid | (np.nan_to_num(closed_over - h, nan=0.0) > CAVITY_DEPTH_MM)
+    labels, n = ndimage.label(cavity)
+    central = (np.abs(s)[None, :] < 12.0) & (t[:, None] < -24.0) & (t[:, None] > -75.0)
+    opening = np.zeros_like(cavity)
+    if n:
+        touching = np.unique(labels[central & cavity])
+        touching = touching[touching > 0]
+        area = ndimage.sum(np.ones_like(labels), labels, index=touching) * px * px
+        # Not the window border (a face edge or neck), and big enough to be an opening.
+        border = np.unique(np.r_[labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+        keep = [lab for lab, a in zip(touching, area) if a >= OPEN_AREA_MM2 * 0.3 and lab not in border]
+        opening = np.isin(labels, keep)
+    cols_open = opening.any(axis=0)
+    gap = 0.0
+    upper = np.full(len(s), np.nan)
+    lower = np.full(len(s), np.nan)
+    if cols_open.any():
+        tt = np.where(opening, t[:, None], np.nan)
+        top, bottom = np.nanmax(tt[:, cols_open], axis=0), np.nanmin(tt[:, cols_open], axis=0)
+        upper[cols_open] = top + px
+        lower[cols_open] = bottom - px
+        gap = float(np.max(top - bottom + px))
+    # Closed lips often leave a thin gap with no return along the slit: it is still the contour, but not "open".
+    is_open = bool(opening.sum() * px * px >= OPEN_AREA_MM2 and gap >= OPEN_GAP_MM)
+    # The slit where the lips touch: concavity along t of the smoothed height.
+    hs = ndimage.gaussian_filter(np.where(valid, h, np.nanmean(h) if valid.any() else 0.0), 1.0 / px)
+    concavity = np.zeros_like(hs)
+    concavity[1:-1] = (hs[2:] - 2 * hs[1:-1] + hs[:-2]) / (px * px)
+    concavity[~valid] = 0.0
+    _track_slit(s, t, concavity, upper, lower, cols_open)
+    # Short gaps (a column or two where neither the opening nor the slit was found) are bridged linearly.
+    fin = np.isfinite(upper) & np.isfinite(lower)
+    if fin.sum() >= 2:
+        idx = np.flatnonzero(fin)
+        short = ~fin & (np.arange(len(s)) > idx[0]) & (np.arange(len(s)) < idx[-1])
+        nxt = idx[np.minimum(np.searchsorted(idx, np.flatnonzero(short)), len(idx) - 1)]
+        prv = idx[np.maximum(np.searchsorted(idx, np.flatnonzero(short)) - 1, 0)]
+        bridge = np.flatnonzero(short)[(nxt - prv) * px <= MAX_SLIT_GAP_MM]
+        upper[bridge] = np.interp(s[bridge], s[idx], upper[idx])
+        lower[bridge] = np.interp(s[bridge], s[idx], lower[idx])
+    keep = np.isfinite(upper) & np.isfinite(lower)
+    if keep.sum() < 4:
+        raise FacescanError("no mouth found below the nose: neither an opening nor a lip slit; "
+                            "is the lower face in view?")
+    # One contiguous run of columns around the centre.
+    runs, n_runs = ndimage.label(keep)
+    centre = runs[np.argmin(np.abs(s))] if keep[np.argmin(np.abs(s))] else np.bincount(runs[runs > 0]).argmax()
+    keep = runs == centre
+    return _Mouth(s[keep], upper[keep], lower[keep], gap, is_open)
+
+
+def _track_slit(s, t, concavity, upper, lower, cols_open):
+    """Fill columns without an opening with the slit valley, tracked outwards from the opening or the centre."""
+    px = s[1] - s[0]
+    band = max(1, int(np.ceil(SLIT_STEP_MM)))  # rows (px mm) per column (px mm)
+    centre = int(np.argmin(np.abs(s)))
+    if cols_open.any():
+        # Track out of every end of every run of opening columns (gaps between runs are filled from both sides).
+        left_ends = np.flatnonzero(cols_open & ~np.r_[False, cols_open[:-1]])
+        right_ends = np.flatnonzero(cols_open & ~np.r_[cols_open[1:], False])
+        starts = [(j, -1) for j in left_ends] + [(j, +1) for j in right_ends]
+        ref_strength = None
+    else:
+        # The slit at the centre: the strongest valley in the middle 10 mm, 22-70 mm below the tip.
+        mid = np.abs(s) < 5.0
+        rows = (t > -70.0) & (t < -22.0)
+        score = concavity[np.ix_(rows, mid)].mean(axis=1)
+        r = np.flatnonzero(rows)[int(np.argmax(score))]
+        upper[centre] = lower[centre] = t[r]
+        starts = [(centre, -1), (centre, +1)]
+        ref_strength = concavity[r, centre]
+    for start, step in starts:
+        r_prev = int(np.argmin(np.abs(t - 0.5 * (upper[start] + lower[start]))))
+        strength0 = ref_strength if ref_strength is not None else None
+        j = start + step
+        while 0 <= j < len(s) and not cols_open[j] and not np.isfinite(upper[j]):
+            lo, hi = max(r_prev - band, 1), min(r_prev + band + 1, len(t) - 1)
+            seg = concavity[lo:hi, j]
+            if seg.size == 0:
+                break
+            r = lo + int(np.argmax(seg))
+            if strength0 is None:
+                strength0 = max(concavity[r, j], 1e-6)
+            if concavity[r, j] < SLIT_FADE * strength0:
+                break
+            upper[j] = lower[j] = t[r]
+            r_prev = r
+            j += step
+
+
+def _disk(radius_px: float) -> np.ndarray:
+    k = int(np.ceil(radius_px))
+    yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+    return (yy * yy + xx * xx) <= radius_px * radius_px
+
+
+def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks:
+    """Find nose tip, sellion, the inner lip contour and whether the mouth is open.
+
+    Parameters
+    ----------
+    surface : Surface
+        A cleaned face scan (`preprocess.clean`), mm, seen along `preprocess.view_frame`.
+    pixel_mm : float
+        Resolution of the height map the search runs on.
+
+    Returns
+    -------
+    Landmarks
+
+    Raises
+    ------
+    FacescanError
+        No nose, no nasal bridge or no mouth found (not a frontal face).
+    """
+    hm = height_map(surface, pixel_mm=pixel_mm)
+    filled = np.where(hm.valid, hm.height, np.nanmin(hm.height))
+    weight = ndimage.gaussian_filter(hm.valid.astype(float), 1.0 / pixel_mm)
+    smooth_h = ndimage.gaussian_filter(filled * hm.valid, 1.0 / pixel_mm) / np.maximum(weight, 1e-6)
+    smooth_h[~hm.valid] = np.nan
+    tip = _find_nose_tip(surface, hm, smooth_h)
+    up, lateral = _midline(hm, smooth_h, tip)
+    sellion = _find_sellion(hm, smooth_h, tip, up, lateral)
+    mouth = _mouth(hm, smooth_h, tip, up, lateral)
+
+    def lift(rc):
+        rc = np.asarray(rc, dtype=np.float64).reshape(-1, 2)
+        p = hm.to_points(rc)
+        bad = ~np.isfinite(p).all(1)
+        if bad.any():  # on a hole's rim: fall back to the nearest valid pixel's height
+            near = hm.to_points(rc[bad], height=_nearest_valid_height(hm, rc[bad]))
+            p[bad] = near
+        return p
+
+    tip_p, sellion_p = lift(tip)[0], lift(sellion)[0]
+    s = mouth.s
+    up_rc = np.stack([tip + (mouth.upper[i] * up + s[i] * lateral) / pixel_mm for i in range(len(s))])
+    lo_rc = np.stack([tip + (mouth.lower[i] * up + s[i] * lateral) / pixel_mm for i in range(len(s))])
+    upper_p, lower_p = lift(up_rc), lift(lo_rc)
+    # Resample the lines at ~1 mm steps for a compact contour.
+    step = max(int(round(1.0 / pixel_mm)), 1)
+    sel = np.unique(np.r_[np.arange(0, len(s), step), len(s) - 1])
+    upper_p, lower_p = upper_p[sel], lower_p[sel]
+    contour_p = np.vstack([upper_p, lower_p[::-1][1:-1]]) if len(sel) > 2 else upper_p
+    idx = _nearest_vertex(hm, surface, np.vstack([tip_p, sellion_p, contour_p]))
+    # Face-aligned frame in 3-D: lateral and up from the image directions, out from the view frame.
+    up3 = (up[0] * hm.frame[1] + up[1] * hm.frame[0])
+    lat3 = np.cross(up3, hm.frame[2])
+    frame = np.stack([lat3, up3, hm.frame[2]])
+    corners = np.stack([0.5 * (upper_p[0] + lower_p[0]), 0.5 * (upper_p[-1] + lower_p[-1])])
+    positions = {"nose_tip": tip_p, "sellion": sellion_p, "lip_contour": contour_p, "lip_upper": upper_p,
+                 "lip_lower": lower_p, "mouth_corners": corners}
+    return Landmarks(nose_tip=int(idx[0]), sellion=int(idx[1]), lip_contour=idx[2:], mouth_open=mouth.open,
+                     positions=positions, frame=frame, mouth_gap_mm=float(mouth.gap_mm))
+
+
+def _nearest_valid_height(hm: HeightMap, rc: np.ndarray) -> np.ndarray:
+    """Height of the nearest valid pixel to each (row, col)."""
+    _, (ri, ci) = ndimage.distance_transform_edt(~hm.valid, return_indices=True)
+    r = np.clip(np.rint(rc[:, 0]).astype(int), 0, hm.valid.shape[0] - 1)
+    c = np.clip(np.rint(rc[:, 1]).astype(int), 0, hm.valid.shape[1] - 1)
+    return hm.height[ri[r, c], ci[r, c]]

@@ -1,0 +1,313 @@
+"""The geodesic face mask with the lip cut (paper Sec. III-A, Fig. 4): crop, resample and make the mouth a hole.
+
+`crop_face(surface, landmarks)` does, on a height map of the cleaned scan:
+
+1. Lip cut first. The mouth region (inside the inner lip contour, dilated by
+   half of `cut_width_mm`) is removed, so a closed mouth becomes a thin slit
+   hole and an open mouth stays a hole: both have the same topology, and no
+   geodesic crosses the mouth. Doing this *before* measuring the mask is what
+   keeps the mask from drifting with expression: geodesic distances on the
+   cut surface go around the mouth whether it is open or closed, so the chin
+   is measured the same way in both.
+2. A coarse resampling (spacing ~2.2x the final one) to measure the mask:
+   geodesic distance (heat method, potpourri3d) to the nearer of nose tip and
+   sellion <= `radius_mm`, or to the lip cut's border <= `lip_radius_mm`
+   (union, as in the paper). Its area sets the final spacing for `n_points`.
+3. The final isotropic resampling (`preprocess.resample`) over the mask plus
+   a margin, geodesics again on that mesh, and the crop at the exact radii.
+   Nose tip and sellion are forced vertices 0 and 1.
+4. Checks: the crop must be one connected piece with one outer border and
+   the mouth hole.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import potpourri3d as pp3d
+
+from acquisition.surface import Surface
+from facescan.errors import FacescanError
+from recognition.landmarks import Landmarks
+from recognition.preprocess import (
+    POISSON_DENSITY,
+    HeightMap,
+    _rasterize_max,
+    boundary_half_edges,
+    fill_holes,
+    boundary_loops,
+    face_components,
+    height_map,
+    resample,
+    spacing_for,
+    surface_area,
+    triangle_quality,
+)
+
+RADIUS_MM = 85.0        # geodesic radius around nose tip and sellion (inside cheeks and forehead)
+LIP_RADIUS_MM = 30.0    # the paper's lip mask radius
+CUT_WIDTH_MM = 2.5      # width of the band removed along a closed mouth's slit
+PIXEL_MM = 0.5
+COARSE_FACTOR = 2.2     # spacing of the coarse pass relative to the final one
+MAX_FILL_AREA_MM2 = 400.0   # enclosed holes up to this size (an eye's dropout) are filled in the crop
+SMALL_LOOP_MM = 80.0        # border loops of the crop shorter than this, other than the mouth, are closed
+SPECK_FRACTION = 0.02   # loose bits of the crop smaller than this (of the vertices) are dropped, larger is an error
+
+
+@dataclass
+class FaceCrop:
+    """The cropped, resampled face with its lip cut.
+
+    Attributes
+    ----------
+    surface : Surface, mm, the scan's frame; about n_points vertices
+    landmarks : dict name -> vertex index into `surface`: nose_tip (0), sellion (1),
+        upper_lip, lower_lip (on the cut border near the midline), mouth_left, mouth_right
+    lip_cut : (k,) int64, vertices on the mouth hole's border
+    meta : dict, radii (mm), area (mm^2), spacing, triangle quality, loop counts
+    """
+
+    surface: Surface
+    landmarks: dict
+    lip_cut: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+
+def mouth_region(hm: HeightMap, landmarks: Landmarks, cut_width_mm: float) -> np.ndarray:
+    """(R, C) bool pixels of the mouth: inside the inner lip contour, dilated by half the cut width."""
+    contour = landmarks.positions["lip_contour"]
+    rc = hm.to_pixel(contour)
+    poly = np.round(rc[:, ::-1] * 4).astype(np.int32)  # cv2 wants (x=col, y=row); 2 bits of sub-pixel
+    region = np.zeros(hm.valid.shape, np.uint8)
+    cv2.fillPoly(region, [poly], 1, lineType=cv2.LINE_8, shift=2)
+    thickness = max(int(round(cut_width_mm / hm.pixel_mm)), 1)
+    cv2.polylines(region, [poly], True, 1, thickness=thickness, lineType=cv2.LINE_8, shift=2)
+    return region.astype(bool)
+
+
+def fill_interior_holes(hm: HeightMap, *, keep_open: np.ndarray, max_area_mm2: float = MAX_FILL_AREA_MM2) -> int:
+    """Fill holes of the height map (eyes, nostrils, dropouts) in place, except those touching `keep_open`.
+
+    Only holes enclosed by the surface and smaller than `max_area_mm2` are
+    filled, by inpainting the heights (and albedo): the crop then has one
+    outer border and the mouth hole whatever the eyes and nostrils returned,
+    which keeps its topology the same from scan to scan. Returns the count.
+    """
+    from scipy import ndimage
+
+    holes = ndimage.binary_fill_holes(hm.valid) & ~hm.valid
+    labels, n = ndimage.label(holes)
+    if n == 0:
+        return 0
+    area = np.bincount(labels.ravel(), minlength=n + 1) * hm.pixel_mm ** 2
+    near_mouth = np.unique(labels[cv2.dilate(keep_open.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0])
+    fill = (area <= max_area_mm2)
+    fill[0] = False
+    fill[near_mouth] = False
+    target = fill[labels]
+    if not target.any():
+        return 0
+    base = float(np.nanmin(hm.height))
+    # Inpaint relative heights in float32 (cv2.inpaint works on 1-channel float images).
+    h = np.where(hm.valid, hm.height - base, 0.0).astype(np.float32)
+    h = cv2.inpaint(h, target.astype(np.uint8), 3, cv2.INPAINT_TELEA)
+    hm.height[target] = h[target] + base
+    if hm.albedo is not None:
+        a = np.where(hm.valid, hm.albedo, 0.0).astype(np.float32)
+        hm.albedo[target] = cv2.inpaint(a, target.astype(np.uint8), 3, cv2.INPAINT_TELEA)[target]
+    hm.valid[target] = True
+    return int(fill.sum())
+
+
+def _geodesic_margin(surface: Surface, n_forced: int, lip_vertices: np.ndarray, radius: float,
+                     lip_radius: float) -> tuple[np.ndarray, dict]:
+    """Per-vertex signed margin (mm, >= 0 inside the mask) and the distance fields.
+
+    Vertex 0 is the nose tip, 1 the sellion; vertices off the nose's
+    connected piece get -inf.
+    """
+    n = surface.n_vertices
+    _, label = face_components(surface)
+    piece = label == label[0]
+    sub = surface.submesh(piece)
+    index = np.full(n, -1)
+    index[piece] = np.arange(int(piece.sum()))
+    solver = pp3d.MeshHeatMethodDistanceSolver(sub.vertices, sub.faces)
+    d_nose = np.full(n, np.inf)
+    d_sellion = np.full(n, np.inf)
+    d_lip = np.full(n, np.inf)
+    d_nose[piece] = solver.compute_distance(0)
+    if piece[1]:
+        d_sellion[piece] = solver.compute_distance(int(index[1]))
+    lips = index[lip_vertices]
+    lips = lips[lips >= 0]
+    if lips.size:
+        d_lip[piece] = solver.compute_distance_multisource(lips.tolist())
+    margin = np.maximum(radius - np.minimum(d_nose, d_sellion), lip_radius - d_lip)
+    return margin, {"nose": d_nose, "sellion": d_sellion, "lip": d_lip}
+
+
+def _lip_border(surface: Surface, hm: HeightMap, near_mouth: np.ndarray, reach_px: float) -> np.ndarray:
+    """Border vertices of `surface` within `reach_px` pixels of the mouth region (the lip cut's border)."""
+    border = np.unique(boundary_half_edges(surface.faces).ravel())
+    if border.size == 0:
+        return border
+    dist = cv2.distanceTransform((~near_mouth).astype(np.uint8), cv2.DIST_L2, 5)
+    rc = np.rint(hm.to_pixel(surface.vertices[border])).astype(int)
+    rc[:, 0] = np.clip(rc[:, 0], 0, dist.shape[0] - 1)
+    rc[:, 1] = np.clip(rc[:, 1], 0, dist.shape[1] - 1)
+    return border[dist[rc[:, 0], rc[:, 1]] <= reach_px]
+
+
+def _margin_image(hm: HeightMap, mesh: Surface, margin: np.ndarray) -> np.ndarray:
+    """Interpolate a per-vertex field of a mesh lying on the height map into the map's pixels (NaN off it)."""
+    local = mesh.vertices @ hm.frame.T
+    uv = np.stack([(local[:, 0] - hm.u0) / hm.pixel_mm, (local[:, 1] - hm.v0) / hm.pixel_mm], 1)
+    finite = np.isfinite(margin)
+    faces = mesh.faces[finite[mesh.faces].all(1)]
+    _, tri, bary = _rasterize_max(uv, local[:, 2], faces, hm.valid.shape[0], hm.valid.shape[1])
+    image = np.einsum("rck,rck->rc", bary, np.where(finite, margin, 0.0)[faces[np.maximum(tri, 0)]])
+    image[tri < 0] = np.nan
+    return image
+
+
+def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, radius_mm: float = RADIUS_MM,
+              lip_radius_mm: float = LIP_RADIUS_MM, cut_width_mm: float = CUT_WIDTH_MM,
+              pixel_mm: float = PIXEL_MM) -> FaceCrop:
+    """Crop the face by the geodesic mask, resample it to ~`n_points` and cut it along the lips.
+
+    Parameters
+    ----------
+    surface : Surface
+        The cleaned scan (`preprocess.clean`), mm.
+    landmarks : Landmarks
+        From `landmarks.find_landmarks(surface)`.
+    n_points : int
+        Target vertex count of the crop (within ~10 %).
+    radius_mm : float
+        Geodesic radius around nose tip and sellion.
+    lip_radius_mm : float
+        Geodesic radius around the lip cut.
+    cut_width_mm : float
+        Width of the band removed along the lips (what makes a closed mouth a hole).
+    pixel_mm : float
+        Resolution of the height map the crop is resampled from.
+
+    Returns
+    -------
+    FaceCrop
+
+    Raises
+    ------
+    FacescanError
+        Bad parameters, or a mask that is not one connected piece with a mouth hole.
+    """
+    if n_points < 100:
+        raise FacescanError(f"crop_face needs n_points >= 100, got {n_points}")
+    if not (radius_mm > 0 and lip_radius_mm >= 0 and cut_width_mm > 0):
+        raise FacescanError("crop_face radii must be positive (radius_mm > 0, lip_radius_mm >= 0, cut_width_mm > 0)")
+    P = landmarks.positions
+    anchors = np.vstack([P["nose_tip"], P["sellion"]])
+    lip = np.asarray(P["lip_contour"]).reshape(-1, 3)
+    # Geodesic >= Euclidean: nothing outside these balls can be in the mask.
+    d_anchor = np.min(np.linalg.norm(surface.vertices[:, None, :] - anchors[None], axis=2), axis=1)
+    d_lip = np.min(np.linalg.norm(surface.vertices[:, None, :] - lip[::3][None], axis=2), axis=1)
+    keep = (d_anchor <= radius_mm + 5.0) | (d_lip <= lip_radius_mm + 5.0)
+    hm = height_map(surface, pixel_mm=pixel_mm, keep=keep)
+    mouth = mouth_region(hm, landmarks, cut_width_mm)
+    filled = fill_interior_holes(hm, keep_open=mouth)
+    region = hm.valid & ~mouth
+
+    # Pass 1: coarse mesh, to measure the mask's area.
+    area_guess = 0.55 * float(region.sum()) * pixel_mm ** 2
+    spacing = spacing_for(area_guess, n_points) * POISSON_DENSITY
+    coarse = resample(hm, region, COARSE_FACTOR * spacing, seeds=anchors, barrier=mouth, relax_iterations=1)
+    lips_c = _lip_border(coarse, hm, mouth, COARSE_FACTOR * spacing / pixel_mm)
+    margin_c, _ = _geodesic_margin(coarse, 2, lips_c, radius_mm, lip_radius_mm)
+    inside = margin_c >= 0
+    tri_in = inside[coarse.faces].mean(1)
+    tri_area = 0.5 * np.linalg.norm(np.cross(coarse.vertices[coarse.faces[:, 1]] - coarse.vertices[coarse.faces[:, 0]],
+                                             coarse.vertices[coarse.faces[:, 2]] - coarse.vertices[coarse.faces[:, 0]]),
+                                    axis=1)
+    area = float((tri_in * tri_area).sum())
+    if area <= 0:
+        raise FacescanError("the geodesic mask is empty: nose tip and sellion do not lie on the scanned surface")
+
+    # Pass 2: final spacing over the mask plus a margin, exact crop on it.
+    spacing = spacing_for(area, n_points) * POISSON_DENSITY
+    grow = _margin_image(hm, coarse, margin_c)
+    from scipy import ndimage
+
+    # Holes of the coarse mesh (a dropped triangle) must not become holes of the crop: fill them.
+    region2 = region & ndimage.binary_fill_holes(np.nan_to_num(grow, nan=-np.inf) >= -2.0 * COARSE_FACTOR * spacing)
+    mesh = resample(hm, region2, spacing, seeds=anchors, barrier=mouth)
+    lips = _lip_border(mesh, hm, mouth, 1.5 * spacing / pixel_mm)
+    margin, dist = _geodesic_margin(mesh, 2, lips, radius_mm, lip_radius_mm)
+    crop = _crop(mesh, margin >= 0)
+    lip_cut = _lip_border(crop.surface, hm, mouth, 1.5 * spacing / pixel_mm)
+    # Small loops left by the resampling (a missing triangle or two) would change the topology: close them.
+    crop.surface, closed = fill_holes(crop.surface, max_perimeter_mm=SMALL_LOOP_MM, keep_open=lip_cut)
+    loops = boundary_loops(crop.surface)
+    crop.lip_cut = lip_cut
+    crop.landmarks.update(_lip_landmarks(crop.surface, lip_cut, landmarks))
+    crop.surface.meta = dict(surface.meta, crop={"n_points_target": int(n_points)})
+    crop.meta = {"radius_mm": float(radius_mm), "lip_radius_mm": float(lip_radius_mm),
+                 "cut_width_mm": float(cut_width_mm), "spacing_mm": float(spacing),
+                 "mask_area_mm2": surface_area(crop.surface.vertices, crop.surface.faces),
+                 "coarse_mask_area_mm2": area, "mouth_open": bool(landmarks.mouth_open),
+                 "n_boundary_loops": len(loops), "holes_filled": filled, "loops_closed": closed, "euler_characteristic": _euler(crop.surface),
+                 "quality": triangle_quality(crop.surface)}
+    if lip_cut.size == 0:
+        raise FacescanError("the crop has no lip cut: the mouth region does not lie inside the mask; "
+                            "check the landmarks (lip contour) or enlarge lip_radius_mm")
+    return crop
+
+
+def _crop(mesh: Surface, inside: np.ndarray) -> FaceCrop:
+    """Keep the vertices inside the mask, check the result is one piece containing nose and sellion."""
+    if not (inside[0] and inside[1]):
+        raise FacescanError("the geodesic mask does not contain the nose tip and the sellion")
+    sub = mesh.submesh(inside)
+    n, label = face_components(sub)
+    used = np.zeros(sub.n_vertices, bool)
+    used[sub.faces.ravel()] = True
+    size = np.bincount(label[used], minlength=n)
+    main = label[0]
+    if label[1] != main:
+        raise FacescanError("the geodesic mask is disconnected: nose tip and sellion fall in different pieces "
+                            "(a hole across the nasal bridge?); check the scan and the landmarks")
+    others = size.copy()
+    others[main] = 0
+    if others.max(initial=0) > SPECK_FRACTION * sub.n_vertices:
+        raise FacescanError(f"the geodesic mask is disconnected: a second piece of {int(others.max())} vertices "
+                            f"beside the face's {int(size[main])}; the lip cut or a hole splits the face")
+    sub = sub.submesh(label == main)
+    return FaceCrop(surface=sub, landmarks={"nose_tip": 0, "sellion": 1}, lip_cut=np.zeros(0, np.int64))
+
+
+def _lip_landmarks(surface: Surface, lip_cut: np.ndarray, landmarks: Landmarks) -> dict:
+    """Cut-border vertices nearest the midline upper/lower lip points and the two mouth corners."""
+    if lip_cut.size == 0:
+        return {}
+    P = landmarks.positions
+    upper, lower = np.asarray(P["lip_upper"]), np.asarray(P["lip_lower"])
+    targets = {"upper_lip": upper[len(upper) // 2], "lower_lip": lower[len(lower) // 2],
+               "mouth_left": P["mouth_corners"][0], "mouth_right": P["mouth_corners"][1]}
+    V = surface.vertices[lip_cut]
+    out = {k: int(lip_cut[np.argmin(np.linalg.norm(V - p, axis=1))]) for k, p in targets.items()}
+    if out["upper_lip"] == out["lower_lip"]:
+        # Both lips met at one vertex: take the lower from the border vertices below the upper one.
+        below = (V - surface.vertices[out["upper_lip"]]) @ landmarks.frame[1] < 0
+        if below.any():
+            cand = lip_cut[below]
+            out["lower_lip"] = int(cand[np.argmin(np.linalg.norm(surface.vertices[cand] - targets["lower_lip"], axis=1))])
+    return out
+
+
+def _euler(surface: Surface) -> int:
+    """V - E + F of the mesh."""
+    from recognition.preprocess import unique_edges
+
+    return int(surface.n_vertices - len(unique_edges(surface.faces)) + surface.n_faces)

@@ -1,0 +1,774 @@
+"""Scan preprocessing: input checks, spike removal, hole filling, smoothing and isotropic resampling of face surfaces.
+
+The first stage of canonization (paper Sec. III-A, "standard processing for
+scanning artifact removal"). `clean` takes a raw scan `Surface` (mm, camera
+frame) and returns a cleaned `Surface` on the same vertices' scale; `remesh`
+resamples a surface to about N points with well-shaped triangles, which the
+geodesic stages need (geodesic error follows triangle quality).
+
+Both work on what a frontal scanner gives: a surface that is a height field
+seen from the viewer. `height_map` rasterizes such a surface into a regular
+image of heights along the viewing direction (orthographic, in a "view frame"
+whose rows are right, up and out-of-the-face), which `recognition.landmarks`
+and `recognition.mask` also use.
+
+Resampling (`remesh`, `resample`) does not use gpytoolbox's Botsch-Kobbelt
+remesher: measured here it needs 1-5 s for a 50 k-vertex scan crop and keeps
+every (jagged, dense) boundary vertex, leaving slivers at the border. Instead
+a Poisson-disk sample with 3-D spacing h is drawn on the height map, triangulated
+(Delaunay in the image plane, then intrinsic-Delaunay edge flips in 3-D),
+relaxed tangentially a few times and lifted back onto the height map: tens of
+milliseconds, about 10 % obtuse triangles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+from scipy import sparse
+from scipy.ndimage import map_coordinates
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import Delaunay
+
+from acquisition.surface import Surface
+from facescan.errors import FacescanError
+
+# ----------------------------------------------------------------------------- tolerances (mm unless stated)
+MIN_POINTS = 1000              # fewer vertices than this cannot hold a face at scan resolution
+MIN_FACES = 1000
+MIN_FACE_EXTENT_MM = 80.0      # a face (forehead to chin, cheek to cheek) is 150-250 mm across
+METRES_EXTENT = (0.04, 1.5)    # a face measured in metres spans 0.15-0.25 "units"
+NOSE_PROTRUSION_MM = 12.0      # the nose tip stands 20-35 mm above the ring of cheeks/brow around it
+NOSE_RING_MM = (30.0, 42.0)    # ring radii used to measure that protrusion
+SPIKE_MIN_MM = 1.0             # never call a vertex a spike for less than this off its neighbours
+SPIKE_SIGMAS = 6.0             # ... or for less than this many robust sigmas of the umbrella residual
+MAX_HOLE_PERIMETER_MM = 20.0   # holes up to ~6 mm across are filled; the open mouth (>= 60 mm) stays open
+
+
+# ----------------------------------------------------------------------------- frames and mesh utilities
+
+def view_frame(surface: Surface) -> np.ndarray:
+    """(3, 3) float64 rotation whose rows are the view frame's right, up and out-of-the-face axes.
+
+    Camera-frame scans (OpenCV: x right, y down, z forward, face looking at
+    the camera) give right = +x, up = -y, out = -z; the face model's own frame
+    ('model': +y up, +z out) gives the identity.
+    """
+    if surface.meta.get("frame") == "model":
+        return np.eye(3)
+    return np.diag([1.0, -1.0, -1.0])
+
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """(e, 2) int64 undirected edges (sorted pairs) of a triangle list (m, 3)."""
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    lo, hi = half.min(1), half.max(1)
+    base = int(hi.max()) + 1 if len(hi) else 1
+    # 1-D integer keys, sorted: numpy's unique (axis=0, or hashed) is many times slower here.
+    key = np.sort(lo * base + hi)
+    key = key[np.r_[True, key[1:] != key[:-1]]] if len(key) else key
+    return np.stack([key // base, key % base], 1)
+
+
+def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sparse.csr_matrix:
+    """(n, n) symmetric 0/1 CSR matrix of mesh edges."""
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    rows, cols = np.r_[half[:, 0], half[:, 1]], np.r_[half[:, 1], half[:, 0]]
+    A = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
+    A.data[:] = 1.0  # shared edges were summed
+    return A
+
+
+def boundary_half_edges(faces: np.ndarray) -> np.ndarray:
+    """(b, 2) int64 directed edges (a, b) whose triangle has no neighbour across them (mesh border)."""
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    if len(half) == 0:
+        return half
+    base = int(half.max()) + 1
+    key = half.min(1) * base + half.max(1)
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    start = np.r_[True, k[1:] != k[:-1]]
+    run = np.cumsum(start) - 1
+    counts = np.bincount(run)
+    return half[order[counts[run] == 1]]
+
+
+def boundary_loops(surface: Surface) -> list[np.ndarray]:
+    """Border loops as arrays of vertex indices (unordered within a loop), longest perimeter first."""
+    edges = boundary_half_edges(surface.faces)
+    if len(edges) == 0:
+        return []
+    labels = _edge_components(edges, surface.n_vertices)
+    perimeter = np.bincount(labels, weights=np.linalg.norm(
+        surface.vertices[edges[:, 0]] - surface.vertices[edges[:, 1]], axis=1))
+    order = np.argsort(-perimeter)
+    return [np.unique(edges[labels == k].ravel()) for k in order]
+
+
+def _edge_components(edges: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Component label of each edge in the graph the edges form."""
+    graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
+    _, vertex_label = connected_components(graph, directed=False)
+    _, labels = np.unique(vertex_label[edges[:, 0]], return_inverse=True)
+    return labels.ravel()
+
+
+def face_components(surface: Surface) -> tuple[int, np.ndarray]:
+    """(count, (n,) int label per vertex) of the mesh's connected pieces; unused vertices get their own label."""
+    return connected_components(vertex_adjacency(surface.faces, surface.n_vertices), directed=False)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) unit area-weighted vertex normals (zero for unused vertices)."""
+    face_normal = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    m = len(faces)
+    incidence = sparse.csr_matrix((np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))),
+                                  shape=(len(vertices), m))
+    normal = incidence @ face_normal
+    return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+
+
+def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Total triangle area, mm^2."""
+    return float(0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                                               vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1).sum())
+
+
+def triangle_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m, 3) float64 interior angles in degrees, the angle at each corner."""
+    p = vertices[faces]
+    angles = np.empty((len(faces), 3))
+    for k in range(3):
+        a, b = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
+        cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+        angles[:, k] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return angles
+
+
+def triangle_quality(surface: Surface) -> dict:
+    """Shape statistics of the triangles: obtuse %, minimum angle (min, 5th percentile, median), degrees."""
+    angles = triangle_angles(surface.vertices, surface.faces)
+    smallest = angles.min(1)
+    edges = unique_edges(surface.faces)
+    length = np.linalg.norm(surface.vertices[edges[:, 0]] - surface.vertices[edges[:, 1]], axis=1)
+    return {"n_vertices": surface.n_vertices, "n_faces": surface.n_faces,
+            "obtuse_percent": float(100.0 * (angles.max(1) > 90.0).mean()),
+            "min_angle_deg": float(smallest.min()), "min_angle_p5_deg": float(np.percentile(smallest, 5)),
+            "min_angle_median_deg": float(np.median(smallest)),
+            "edge_mean_mm": float(length.mean()), "edge_cv": float(length.std() / length.mean())}
+
+
+# ----------------------------------------------------------------------------- height maps
+
+@numba.njit(cache=True)
+def _rasterize_max(uv, h, faces, rows, cols):
+    """Orthographic z-buffer keeping the largest height: (height, triangle id, barycentrics) per pixel."""
+    height = np.full((rows, cols), -np.inf)
+    tri = np.full((rows, cols), -1, np.int64)
+    bary = np.zeros((rows, cols, 3))
+    for t in range(faces.shape[0]):
+        a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+        x0, y0, x1, y1, x2, y2 = uv[a, 0], uv[a, 1], uv[b, 0], uv[b, 1], uv[c, 0], uv[c, 1]
+        den = (y1 - y2) * (x0 - x2) + (x2 - x1) * (y0 - y2)
+        if abs(den) < 1e-12:
+            continue
+        c0 = max(int(np.ceil(min(x0, x1, x2))), 0)
+        c1 = min(int(np.floor(max(x0, x1, x2))), cols - 1)
+        r0 = max(int(np.ceil(min(y0, y1, y2))), 0)
+        r1 = min(int(np.floor(max(y0, y1, y2))), rows - 1)
+        for r in range(r0, r1 + 1):
+            for col in range(c0, c1 + 1):
+                l0 = ((y1 - y2) * (col - x2) + (x2 - x1) * (r - y2)) / den
+                l1 = ((y2 - y0) * (col - x2) + (x0 - x2) * (r - y2)) / den
+                l2 = 1.0 - l0 - l1
+                if l0 < -1e-9 or l1 < -1e-9 or l2 < -1e-9:
+                    continue
+                z = l0 * h[a] + l1 * h[b] + l2 * h[c]
+                if z > height[r, col]:
+                    height[r, col] = z
+                    tri[r, col] = t
+                    bary[r, col, 0] = l0
+                    bary[r, col, 1] = l1
+                    bary[r, col, 2] = l2
+    return height, tri, bary
+
+
+@dataclass
+class HeightMap:
+    """A surface rasterized along the viewing direction: one height per pixel of a regular grid.
+
+    Pixel (row, col) has its centre at view-frame coordinates
+    ``u = u0 + col * pixel_mm`` (right), ``v = v0 + row * pixel_mm`` (up).
+
+    Attributes
+    ----------
+    height : (R, C) float64, mm along the view frame's out axis; NaN where the surface is absent
+    valid : (R, C) bool
+    vertex : (R, C) int64, the surface vertex nearest each valid pixel (-1 elsewhere)
+    albedo : (R, C) float32 or None
+    frame : (3, 3) float64, rows right, up, out (see `view_frame`)
+    u0, v0, pixel_mm : float, mm
+    """
+
+    height: np.ndarray
+    valid: np.ndarray
+    vertex: np.ndarray
+    albedo: np.ndarray | None
+    frame: np.ndarray
+    u0: float
+    v0: float
+    pixel_mm: float
+
+    def to_pixel(self, points: np.ndarray) -> np.ndarray:
+        """3-D points (k, 3) mm -> (k, 2) float (row, col) pixel coordinates."""
+        uv = np.asarray(points, dtype=np.float64).reshape(-1, 3) @ self.frame[:2].T
+        return np.stack([(uv[:, 1] - self.v0) / self.pixel_mm, (uv[:, 0] - self.u0) / self.pixel_mm], 1)
+
+    def to_points(self, rc: np.ndarray, height: np.ndarray | None = None) -> np.ndarray:
+        """(k, 2) (row, col) pixel coordinates -> (k, 3) 3-D points on the map (NaN off the surface)."""
+        rc = np.asarray(rc, dtype=np.float64).reshape(-1, 2)
+        h = self.sample(self.height, rc) if height is None else height
+        u, v = self.u0 + rc[:, 1] * self.pixel_mm, self.v0 + rc[:, 0] * self.pixel_mm
+        return np.stack([u, v, h], 1) @ self.frame
+
+    def sample(self, image: np.ndarray, rc: np.ndarray) -> np.ndarray:
+        """Bilinear samples (k,) of `image` (R, C) at (row, col) positions; NaN next to invalid pixels."""
+        return map_coordinates(np.asarray(image, dtype=np.float64), np.asarray(rc, dtype=np.float64).T,
+                               order=1, mode="constant", cval=np.nan)
+
+
+def height_map(surface: Surface, *, pixel_mm: float = 1.0, frame: np.ndarray | None = None,
+               keep: np.ndarray | None = None) -> HeightMap:
+    """Rasterize `surface` into a `HeightMap` (largest height wins where the surface folds over).
+
+    Parameters
+    ----------
+    surface : Surface, mm
+    pixel_mm : float, grid spacing in mm
+    frame : (3, 3) float, optional; default `view_frame(surface)`
+    keep : (n,) bool, optional; only triangles with all corners kept are drawn
+    """
+    frame = view_frame(surface) if frame is None else np.asarray(frame, dtype=np.float64)
+    faces = surface.faces if keep is None else surface.faces[np.asarray(keep, bool)[surface.faces].all(1)]
+    if len(faces) == 0:
+        raise FacescanError("nothing to rasterize: the surface has no triangles in the requested region")
+    local = surface.vertices @ frame.T
+    used = np.unique(faces)
+    lo, hi = local[used, :2].min(0) - pixel_mm, local[used, :2].max(0) + pixel_mm
+    cols, rows = (np.ceil((hi - lo) / pixel_mm).astype(int) + 1)
+    if rows * cols > 40_000_000:
+        raise FacescanError(f"a {rows}x{cols} height map at {pixel_mm} mm is too large: the surface spans "
+                            f"{hi - lo} mm; is it in millimetres?")
+    uv_px = (local[:, :2] - lo) / pixel_mm
+    height, tri, bary = _rasterize_max(uv_px, local[:, 2], faces, int(rows), int(cols))
+    valid = tri >= 0
+    corners = faces[np.where(valid, tri, 0)]
+    vertex = np.take_along_axis(corners, np.argmax(bary, axis=2)[..., None], axis=2)[..., 0]
+    vertex[~valid] = -1
+    height[~valid] = np.nan
+    albedo = None
+    if surface.albedo is not None:
+        albedo = np.einsum("rck,rck->rc", bary, surface.albedo[corners]).astype(np.float32)
+        albedo[~valid] = np.nan
+    return HeightMap(height, valid, vertex, albedo, frame, float(lo[0]), float(lo[1]), float(pixel_mm))
+
+
+def sector_means(image: np.ndarray, valid: np.ndarray, radii_px: tuple, n_sectors: int = 8):
+    """Mean of `image` over the valid pixels of each of `n_sectors` sectors of an annulus around every pixel.
+
+    Returns (n_sectors, R, C) float32 means (NaN where a sector has no valid
+    pixel) and (n_sectors, R, C) valid fractions.
+    """
+    import cv2
+
+    r_in, r_out = radii_px
+    k = int(np.ceil(r_out))
+    yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+    d, angle = np.hypot(yy, xx), np.arctan2(yy, xx)
+    sector = np.floor((angle + np.pi) / (2 * np.pi) * n_sectors).astype(int) % n_sectors
+    values = np.where(valid, image, 0.0).astype(np.float32)
+    weight = valid.astype(np.float32)
+    means, fractions = [], []
+    for j in range(n_sectors):
+        kernel = ((d >= r_in) & (d <= r_out) & (sector == j)).astype(np.float32)
+        total = cv2.filter2D(values, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        count = cv2.filter2D(weight, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            means.append(np.where(count > 0.5, total / np.maximum(count, 1e-6), np.nan))
+        fractions.append(count / kernel.sum())
+    return np.stack(means), np.stack(fractions)
+
+
+def nose_protrusion(hm: HeightMap, *, min_sectors: int = 6) -> np.ndarray:
+    """(R, C) height of each pixel above the highest of 8 sector means of a 30-42 mm ring around it.
+
+    A nose tip stands out of its surroundings on every side (cheeks, brow,
+    upper lip); a chin does not (the lips above it are nearly as high), nor
+    does a plane or a large sphere. Pixels with fewer than `min_sectors`
+    sectors at least 30 % seen get -inf.
+    """
+    means, fractions = sector_means(hm.height, hm.valid, (NOSE_RING_MM[0] / hm.pixel_mm,
+                                                          NOSE_RING_MM[1] / hm.pixel_mm))
+    seen = fractions >= 0.3
+    highest = np.max(np.where(seen, means, -np.inf), axis=0)
+    protrusion = np.where(hm.valid & (seen.sum(0) >= min_sectors), hm.height - highest, -np.inf)
+    return protrusion
+
+
+# ----------------------------------------------------------------------------- input checks
+
+def check_scan(surface: Surface, *, min_points: int = MIN_POINTS, min_faces: int = MIN_FACES) -> None:
+    """Raise FacescanError unless `surface` looks like a face scan in millimetres.
+
+    Checks, in order: finite coordinates, enough vertices and triangles,
+    millimetres (not metres), a face-sized extent, and a nose-like
+    protrusion seen from the viewer (no face in view otherwise).
+    """
+    if not isinstance(surface, Surface):
+        raise FacescanError(f"expected an acquisition.surface.Surface, got {type(surface).__name__}")
+    bad = ~np.isfinite(surface.vertices).all(axis=1)
+    if bad.any():
+        raise FacescanError(f"the scan has {int(bad.sum())} of {surface.n_vertices} vertices with NaN or infinite "
+                            "coordinates; drop invalid points before meshing (RangeGrid.to_surface does) and re-run")
+    if surface.n_vertices < min_points or surface.n_faces < min_faces:
+        raise FacescanError(f"the scan has {surface.n_vertices} vertices and {surface.n_faces} triangles; a face "
+                            f"needs at least {min_points} and {min_faces}: too few points (is the face in view, "
+                            "lit and in focus?)")
+    used = np.unique(surface.faces)
+    lo, hi = np.percentile(surface.vertices[used], [1, 99], axis=0)
+    extent = float((hi - lo).max())
+    if METRES_EXTENT[0] <= extent <= METRES_EXTENT[1]:
+        raise FacescanError(f"the scan spans only {extent:.3g} units across, as a face measured in metres would "
+                            "(0.15-0.25); facescan works in millimetres: scale the vertices by 1000")
+    if extent < MIN_FACE_EXTENT_MM:
+        raise FacescanError(f"the scan spans {extent:.1f} mm across; a face spans 150-250 mm: no face in view "
+                            "(or the wrong units)")
+    hm = height_map(surface, pixel_mm=2.0)
+    protrusion = nose_protrusion(hm)
+    best = float(protrusion.max()) if np.isfinite(protrusion).any() else float("nan")
+    if not best >= NOSE_PROTRUSION_MM:
+        raise FacescanError(f"no face in view: nothing stands out of the surface like a nose (largest protrusion "
+                            f"{best:.1f} mm above its 30-42 mm surroundings, a nose gives >= {NOSE_PROTRUSION_MM:.0f}); "
+                            "check that the subject faces the scanner")
+
+
+# ----------------------------------------------------------------------------- cleaning steps
+
+def remove_spikes(surface: Surface, *, min_mm: float = SPIKE_MIN_MM, sigmas: float = SPIKE_SIGMAS,
+                  rounds: int = 2) -> tuple[Surface, int]:
+    """Drop vertices that stand off their neighbours' mean along the normal (spikes): (surface, count).
+
+    The residual is the umbrella vector (neighbour mean minus vertex) along the
+    vertex normal; a vertex is a spike when it exceeds both `min_mm` and
+    `sigmas` robust standard deviations (1.4826 MAD) of all residuals. A second
+    round catches neighbours a big spike had dragged along.
+    """
+    removed = 0
+    for _ in range(rounds):
+        A = vertex_adjacency(surface.faces, surface.n_vertices)
+        degree = np.asarray(A.sum(axis=1)).ravel()
+        has = degree > 0
+        mean = (A @ surface.vertices)[has] / degree[has, None]
+        normal = vertex_normals(surface.vertices, surface.faces)[has]
+        residual = np.abs(((mean - surface.vertices[has]) * normal).sum(1))
+        sigma = 1.4826 * np.median(np.abs(residual - np.median(residual)))
+        spike = np.zeros(surface.n_vertices, bool)
+        spike[np.flatnonzero(has)] = residual > max(min_mm, sigmas * sigma)
+        if not spike.any():
+            break
+        removed += int(spike.sum())
+        surface = surface.submesh(~spike)
+    return surface, removed
+
+
+def fill_holes(surface: Surface, *, max_perimeter_mm: float = MAX_HOLE_PERIMETER_MM,
+               keep_open: np.ndarray | None = None) -> tuple[Surface, int]:
+    """Close border loops shorter than `max_perimeter_mm` with a fan around their centroid: (surface, count).
+
+    The longest loop (the scan's outer border) is never filled, and neither is
+    any larger hole (an open mouth, an eye): those are real openings; nor a
+    loop through a vertex in `keep_open` (vertex indices), e.g. the lip cut.
+    """
+    edges = boundary_half_edges(surface.faces)
+    if len(edges) == 0:
+        return surface, 0
+    labels = _edge_components(edges, surface.n_vertices)
+    length = np.linalg.norm(surface.vertices[edges[:, 0]] - surface.vertices[edges[:, 1]], axis=1)
+    perimeter = np.bincount(labels, weights=length)
+    fill = perimeter <= max_perimeter_mm
+    fill[np.argmax(perimeter)] = False
+    if keep_open is not None and len(keep_open):
+        protected = np.isin(edges[:, 0], keep_open) | np.isin(edges[:, 1], keep_open)
+        fill[np.unique(labels[protected])] = False
+    if not fill.any():
+        return surface, 0
+    holes = np.flatnonzero(fill)
+    new_id = np.full(len(perimeter), -1)
+    new_id[holes] = surface.n_vertices + np.arange(len(holes))
+    sel = fill[labels]
+    e, lab = edges[sel], labels[sel]
+    # Each loop vertex appears as the start of one border edge, so this is the loop's vertex mean.
+    count = np.bincount(lab, minlength=len(perimeter))[holes]
+    centroid = np.stack([np.bincount(lab, weights=surface.vertices[e[:, 0], k], minlength=len(perimeter))[holes]
+                         for k in range(3)], 1) / count[:, None]
+    # The border edge runs a->b in its triangle, so the new triangle runs b->a (same orientation).
+    new_faces = np.stack([e[:, 1], e[:, 0], new_id[lab]], 1)
+    albedo = surface.albedo
+    if albedo is not None:
+        albedo = np.r_[albedo, (np.bincount(lab, weights=albedo[e[:, 0]], minlength=len(perimeter))[holes] / count)]
+    out = Surface(np.vstack([surface.vertices, centroid]), np.vstack([surface.faces, new_faces]), albedo,
+                  dict(surface.meta))
+    return out, int(len(holes))
+
+
+def smooth(surface: Surface, *, iterations: int = 5, lam: float = 0.5, mu: float = -0.53) -> Surface:
+    """Taubin lambda|mu smoothing (uniform Laplacian, border vertices fixed): removes noise without shrinking."""
+    if iterations <= 0:
+        return surface
+    A = vertex_adjacency(surface.faces, surface.n_vertices)
+    degree = np.asarray(A.sum(axis=1)).ravel()
+    movable = degree > 0
+    movable[boundary_half_edges(surface.faces).ravel()] = False
+    W = sparse.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1), 0.0)) @ A
+    v = surface.vertices.copy()
+    for _ in range(iterations):
+        for step in (lam, mu):
+            delta = W @ v - v
+            v[movable] += step * delta[movable]
+    out = surface.copy()
+    out.vertices = v
+    return out
+
+
+def keep_main_pieces(surface: Surface, *, min_fraction: float = 0.05) -> tuple[Surface, int]:
+    """Drop connected pieces with fewer than `min_fraction` of the largest piece's vertices: (surface, dropped)."""
+    n, label = face_components(surface)
+    used = np.zeros(surface.n_vertices, bool)
+    used[surface.faces.ravel()] = True
+    size = np.bincount(label[used], minlength=n)
+    keep_piece = size >= min_fraction * size.max()
+    keep = keep_piece[label] & used
+    dropped = int((size[~keep_piece] > 0).sum())
+    return (surface.submesh(keep) if not keep.all() else surface), dropped
+
+
+def clean(surface: Surface, *, min_points: int = MIN_POINTS, spike_min_mm: float = SPIKE_MIN_MM,
+          spike_sigmas: float = SPIKE_SIGMAS, max_hole_perimeter_mm: float = MAX_HOLE_PERIMETER_MM,
+          smoothing_iterations: int = 5, min_piece_fraction: float = 0.05) -> Surface:
+    """Check a raw face scan and remove its artifacts: spikes, small holes, noise, loose pieces.
+
+    Parameters
+    ----------
+    surface : Surface
+        A scan in mm (camera frame for scans; see `view_frame`).
+    min_points : int
+        Fewer vertices than this is an error (too few points).
+    spike_min_mm, spike_sigmas : float
+        Spike thresholds (see `remove_spikes`).
+    max_hole_perimeter_mm : float
+        Holes with a shorter border are filled (see `fill_holes`); the mouth is never this small.
+    smoothing_iterations : int
+        Taubin smoothing rounds (0 = none).
+    min_piece_fraction : float
+        Pieces smaller than this fraction of the largest are dropped.
+
+    Returns
+    -------
+    Surface
+        New vertices/faces (indices change), albedo carried over, mm kept;
+        ``meta['clean']`` counts what was removed and filled.
+
+    Raises
+    ------
+    FacescanError
+        NaN/inf coordinates, too few points, metres instead of mm, no face in view.
+    """
+    check_scan(surface, min_points=min_points)
+    out, spikes = remove_spikes(surface, min_mm=spike_min_mm, sigmas=spike_sigmas)
+    out, pieces = keep_main_pieces(out, min_fraction=min_piece_fraction)
+    out, holes = fill_holes(out, max_perimeter_mm=max_hole_perimeter_mm)
+    out = smooth(out, iterations=smoothing_iterations)
+    out.pixel = None
+    out.meta = dict(surface.meta, clean={"spikes_removed": spikes, "holes_filled": holes, "pieces_dropped": pieces,
+                                         "smoothing_iterations": smoothing_iterations,
+                                         "n_vertices_in": surface.n_vertices, "n_vertices_out": out.n_vertices})
+    return out
+
+
+# ----------------------------------------------------------------------------- isotropic resampling
+
+@numba.njit(cache=True)
+def _poisson_disk(points, order, n_forced, radius, cell_lo, n_cells_u, n_cells_v):
+    """Greedy Poisson-disk selection in 3-D over candidates in `order` (first `n_forced` always kept)."""
+    cap = 16
+    grid = np.full((n_cells_v, n_cells_u, cap), -1, np.int64)
+    fill = np.zeros((n_cells_v, n_cells_u), np.int64)
+    chosen = np.empty(len(order), np.int64)
+    n = 0
+    r2 = radius * radius
+    for k in range(len(order)):
+        i = order[k]
+        cu = int((points[i, 0] - cell_lo[0]) / radius)
+        cv = int((points[i, 1] - cell_lo[1]) / radius)
+        ok = True
+        if k >= n_forced:
+            for dv in range(-1, 2):
+                for du in range(-1, 2):
+                    a, b = cv + dv, cu + du
+                    if a < 0 or b < 0 or a >= n_cells_v or b >= n_cells_u:
+                        continue
+                    for s in range(fill[a, b]):
+                        j = grid[a, b, s]
+                        d = 0.0
+                        for q in range(3):
+                            d += (points[i, q] - points[j, q]) ** 2
+                        if d < r2:
+                            ok = False
+                            break
+                    if not ok:
+                        break
+                if not ok:
+                    break
+        if ok and fill[cv, cu] < cap:
+            grid[cv, cu, fill[cv, cu]] = i
+            fill[cv, cu] += 1
+            chosen[n] = i
+            n += 1
+    return chosen[:n]
+
+
+def _flip_to_delaunay(P: np.ndarray, F: np.ndarray, uv: np.ndarray, max_rounds: int = 30) -> np.ndarray:
+    """Flip edges whose two opposite 3-D angles sum past 180 degrees (intrinsic Delaunay), in batches.
+
+    A flip is taken only if both new triangles keep a positive orientation in
+    the image plane `uv` (no fold-over) and the new edge does not exist yet.
+    """
+    F = F.copy()
+    for _ in range(max_rounds):
+        m = len(F)
+        half = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        opposite = np.concatenate([F[:, 2], F[:, 0], F[:, 1]])
+        face = np.tile(np.arange(m), 3)
+        key = half[:, 0] * len(P) + half[:, 1]
+        twin_key = half[:, 1] * len(P) + half[:, 0]
+        order = np.argsort(key)
+        pos = np.searchsorted(key[order], twin_key)
+        pos = np.minimum(pos, len(order) - 1)
+        twin = order[pos]
+        has = key[twin] == twin_key
+        idx = np.flatnonzero(has & (half[:, 0] < half[:, 1]))
+        if idx.size == 0:
+            break
+        t = twin[idx]
+        a, b, c, d = half[idx, 0], half[idx, 1], opposite[idx], opposite[t]
+
+        def angle(at, p, q):
+            x, y = P[p] - P[at], P[q] - P[at]
+            return np.arccos(np.clip((x * y).sum(1) / np.maximum(np.linalg.norm(x, axis=1) * np.linalg.norm(y, axis=1),
+                                                                  1e-300), -1, 1))
+
+        excess = angle(c, a, b) + angle(d, a, b) - np.pi
+        # New triangles (a, d, c) and (d, b, c) must not fold over in the image plane.
+        def orient(p, q, r):
+            return (uv[q, 0] - uv[p, 0]) * (uv[r, 1] - uv[p, 1]) - (uv[q, 1] - uv[p, 1]) * (uv[r, 0] - uv[p, 0])
+
+        sign = np.sign(orient(F[:, 0], F[:, 1], F[:, 2]).sum())
+        ok = (excess > 1e-6) & (sign * orient(a, d, c) > 0) & (sign * orient(d, b, c) > 0)
+        if not ok.any():
+            break
+        idx, t, a, b, c, d, excess = idx[ok], t[ok], a[ok], b[ok], c[ok], d[ok], excess[ok]
+        # Skip flips that would duplicate an existing edge c-d.
+        e = unique_edges(F)
+        existing = e[:, 0] * len(P) + e[:, 1]
+        new_key = np.minimum(c, d) * len(P) + np.maximum(c, d)
+        fresh = ~np.isin(new_key, existing)
+        f1, f2 = face[idx], face[t]
+        # An independent set: each triangle takes part in at most one flip per round (the one with the largest excess).
+        priority = np.where(fresh, excess, -np.inf)
+        best = np.full(m, -np.inf)
+        np.maximum.at(best, f1, priority)
+        np.maximum.at(best, f2, priority)
+        take = fresh & (best[f1] == priority) & (best[f2] == priority)
+        # Ties could still let one triangle take two flips: keep the first per triangle.
+        sel = np.flatnonzero(take)
+        both = np.concatenate([f1[sel], f2[sel]])
+        _, first = np.unique(both, return_index=True)
+        count = np.bincount(both, minlength=m)
+        sel = sel[(count[f1[sel]] == 1) & (count[f2[sel]] == 1)]
+        if sel.size == 0:
+            break
+        F[f1[sel]] = np.stack([a[sel], d[sel], c[sel]], 1)
+        F[f2[sel]] = np.stack([d[sel], b[sel], c[sel]], 1)
+    return F
+
+
+def _edges_cross_region(rc: np.ndarray, F: np.ndarray, region: np.ndarray, steps: int = 8) -> np.ndarray:
+    """(m,) bool: some point along an edge of the triangle lies outside `region` (R, C) bool (pixel coords rc)."""
+    bad = np.zeros(len(F), bool)
+    R, C = region.shape
+    for k in range(3):
+        p, q = rc[F[:, k]], rc[F[:, (k + 1) % 3]]
+        for s in np.linspace(0.0, 1.0, steps + 1)[1:-1]:
+            x = p + s * (q - p)
+            r, c = np.rint(x[:, 0]).astype(int), np.rint(x[:, 1]).astype(int)
+            inside = (r >= 0) & (r < R) & (c >= 0) & (c < C)
+            bad |= ~inside
+            bad[inside] |= ~region[r[inside], c[inside]]
+    # The centroid too (thin triangles around a narrow gap).
+    x = rc[F].mean(1)
+    r, c = np.clip(np.rint(x[:, 0]).astype(int), 0, R - 1), np.clip(np.rint(x[:, 1]).astype(int), 0, C - 1)
+    return bad | ~region[r, c]
+
+
+def resample(hm: HeightMap, region: np.ndarray, spacing_mm: float, *, seeds: np.ndarray | None = None,
+             barrier: np.ndarray | None = None, relax_iterations: int = 4, rng_seed: int = 0) -> Surface:
+    """Well-shaped triangle mesh with ~`spacing_mm` edges over the pixels `region` of a height map.
+
+    Parameters
+    ----------
+    hm : HeightMap
+    region : (R, C) bool, pixels to cover (a subset of ``hm.valid``)
+    spacing_mm : float, target edge length (3-D Poisson-disk radius), mm
+    seeds : (k, 3) float, optional
+        Points (mm, on the surface) that become vertices 0..k-1 (e.g. landmarks).
+    barrier : (R, C) bool, optional
+        Pixels no triangle may cross (e.g. the lip cut, thinner than the
+        spacing). Elsewhere a triangle is kept when its corners are in the
+        region and its edges are shorter than 2.5 spacings, so gaps narrower
+        than that (nostrils, dropouts) are bridged.
+    relax_iterations : int
+        Rounds of tangential relaxation + edge flips.
+
+    Returns
+    -------
+    Surface
+        Vertices on the height map (mm, the map's frame undone), faces
+        counter-clockwise seen from the viewer, albedo sampled from the map.
+    """
+    region = region & hm.valid
+    rows, cols = np.nonzero(region)
+    if rows.size < 3:
+        raise FacescanError("the region to resample is empty: nothing of the surface lies inside it")
+    rc = np.stack([rows, cols], 1).astype(np.float64)
+    cand = np.stack([hm.u0 + cols * hm.pixel_mm, hm.v0 + rows * hm.pixel_mm, hm.height[rows, cols]], 1)
+    rng = np.random.default_rng(rng_seed)
+    order = rng.permutation(len(cand))
+    n_forced = 0
+    if seeds is not None and len(seeds):
+        seed_rc = hm.to_pixel(seeds)
+        seed_local = np.asarray(seeds, dtype=np.float64).reshape(-1, 3) @ hm.frame.T
+        rc = np.vstack([seed_rc, rc])
+        cand = np.vstack([seed_local, cand])
+        order = np.r_[np.arange(len(seed_local)), order + len(seed_local)]
+        n_forced = len(seed_local)
+    lo = cand[:, :2].min(0) - spacing_mm
+    n_cells = (np.ceil((cand[:, :2].max(0) + spacing_mm - lo) / spacing_mm)).astype(int) + 1
+    chosen = _poisson_disk(cand, order, n_forced, float(spacing_mm), lo, int(n_cells[0]), int(n_cells[1]))
+    chosen = np.r_[np.arange(n_forced), np.sort(chosen[n_forced:])]
+    local, rc = cand[chosen].copy(), rc[chosen].copy()
+    if len(local) < 3:
+        raise FacescanError(f"only {len(local)} points fit the region at {spacing_mm} mm spacing: region too small")
+    F = Delaunay(local[:, :2]).simplices.astype(np.int64)
+    # Delaunay covers the convex hull: drop triangles reaching outside the region or across the barrier.
+    # (Edge length is no test here: on steep parts such as the nose sides a short image-plane edge is a long
+    # 3-D one until the 3-D flips below fix it.)
+    blocked = region if barrier is None else region & ~barrier
+    F = F[~_edges_cross_region(rc, F, blocked)]
+    P = local  # view-frame coordinates while we work
+    F = _orient_up(P, F)
+    F = _flip_to_delaunay(P, F, P[:, :2])
+    fixed = np.zeros(len(P), bool)
+    fixed[:n_forced] = True
+    for _ in range(relax_iterations):
+        P, rc = _relax(hm, region, P, rc, F, fixed)
+        F = _flip_to_delaunay(P, F, P[:, :2])
+    lengths = np.stack([np.linalg.norm(P[F[:, k]] - P[F[:, (k + 1) % 3]], axis=1) for k in range(3)], 1)
+    F = F[lengths.max(1) <= MAX_EDGE_SPACINGS * spacing_mm]
+    used = np.zeros(len(P), bool)
+    used[F.ravel()] = True
+    used[:n_forced] = True
+    new = np.cumsum(used) - 1
+    P, rc, F = P[used], rc[used], new[F]
+    albedo = None
+    if hm.albedo is not None:
+        albedo = hm.sample(np.nan_to_num(hm.albedo, nan=float(np.nanmean(hm.albedo))), rc)
+        albedo = np.clip(np.nan_to_num(albedo, nan=float(np.nanmean(hm.albedo))), 0, 1)
+    return Surface(P @ hm.frame, F, albedo, {"resampled_spacing_mm": float(spacing_mm)})
+
+
+def _orient_up(P: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Make every triangle counter-clockwise seen from the viewer (+out axis)."""
+    n = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    flip = n[:, 2] < 0
+    F = F.copy()
+    F[flip] = F[flip][:, [0, 2, 1]]
+    return F
+
+
+def _relax(hm, region, P, rc, F, fixed):
+    """One round of tangential (uniform Laplacian) relaxation, lifted back onto the height map; borders fixed."""
+    n = len(P)
+    A = vertex_adjacency(F, n)
+    degree = np.asarray(A.sum(axis=1)).ravel()
+    movable = (degree > 0) & ~fixed
+    movable[boundary_half_edges(F).ravel()] = False
+    target = (A @ P) / np.maximum(degree, 1)[:, None]
+    normal = vertex_normals(P, F)
+    delta = target - P
+    delta -= (delta * normal).sum(1, keepdims=True) * normal
+    new_rc = rc + delta[:, [1, 0]] / hm.pixel_mm
+    idx = np.flatnonzero(movable)
+    h = hm.sample(hm.height, new_rc[idx])
+    r = np.clip(np.rint(new_rc[idx, 0]).astype(int), 0, region.shape[0] - 1)
+    c = np.clip(np.rint(new_rc[idx, 1]).astype(int), 0, region.shape[1] - 1)
+    ok = np.isfinite(h) & region[r, c]
+    idx, h = idx[ok], h[ok]
+    P, rc = P.copy(), rc.copy()
+    rc[idx] = new_rc[idx]
+    P[idx] = np.stack([hm.u0 + rc[idx, 1] * hm.pixel_mm, hm.v0 + rc[idx, 0] * hm.pixel_mm, h], 1)
+    return P, rc
+
+
+def spacing_for(area_mm2: float, n_points: int) -> float:
+    """Edge length (mm) of an equilateral mesh with `n_points` vertices over `area_mm2` (n ~ 2A / (sqrt(3) h^2))."""
+    return float(np.sqrt(2.0 * area_mm2 / (np.sqrt(3.0) * n_points)))
+
+
+MAX_EDGE_SPACINGS = 4.0  # a resampled triangle with a longer edge bridges a gap: dropped
+
+# Poisson-disk samples relaxed on a surface are sparser than a perfect lattice of the same radius.
+POISSON_DENSITY = 0.76
+
+
+def remesh(surface: Surface, n_points: int = 2500, *, pixel_mm: float | None = None,
+           relax_iterations: int = 4) -> Surface:
+    """Isotropic resampling of a height-field surface (a scan or a face crop) to about `n_points` vertices.
+
+    Parameters
+    ----------
+    surface : Surface, mm; must be a height field seen along `view_frame(surface)` (what a scanner gives)
+    n_points : int, target vertex count
+    pixel_mm : float, optional, height-map resolution (default: a sixth of the target spacing)
+
+    Returns
+    -------
+    Surface
+        About `n_points` vertices (within ~10 %), near-equilateral triangles,
+        holes and borders kept, albedo interpolated; ``meta['remesh']`` has
+        the spacing and triangle quality.
+    """
+    if n_points < 10:
+        raise FacescanError(f"remesh needs n_points >= 10, got {n_points}")
+    if surface.n_faces == 0:
+        raise FacescanError("remesh needs a surface with triangles")
+    area = surface_area(surface.vertices, surface.faces)
+    spacing = spacing_for(area, n_points) * POISSON_DENSITY
+    pixel = spacing / 6.0 if pixel_mm is None else float(pixel_mm)
+    hm = height_map(surface, pixel_mm=pixel)
+    out = resample(hm, hm.valid, spacing, relax_iterations=relax_iterations)
+    out.meta = dict(surface.meta, remesh={"target_points": int(n_points), "spacing_mm": spacing,
+                                          **triangle_quality(out)})
+    return out
