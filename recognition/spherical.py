@@ -46,8 +46,12 @@ from facescan.errors import FacescanError
 from recognition.smacof import Embedding, check_distance_matrix, embed_euclidean
 
 # Default stopping rule: relative decrease of the objective per L-BFGS iteration.
-DEFAULT_TOL = 1e-6
+DEFAULT_TOL = 1e-5
 DEFAULT_ITERATIONS = 300
+# The chordal majorization that precedes L-BFGS: at most this many steps, stopping when a
+# step lowers the chordal stress by less than CHORD_TOL (relative).
+CHORD_ITERATIONS = 40
+CHORD_TOL = 1e-4
 # Iterations of the R^3 / R^2 SMACOF that makes the initialization when none is given.
 INIT_SMACOF_ITERATIONS = 60
 
@@ -232,7 +236,31 @@ def _half_sum_sq(D):
     return 0.5 * float(np.einsum("ij,ij->", D, D))
 
 
-def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space):
+def _chordal_stage(Dn, X0, anchor, budget, tol):
+    """Cheap start: majorize the chordal stress on the sphere (sqrt only, no arc functions).
+
+    Chords 2 sin(d/2) order pairs like arcs, so this lands near the arc-stress optimum in
+    a few dozen cheap steps; L-BFGS on the true objective then needs few evaluations.
+    Returns (points (n, m) unit vectors, steps taken).
+    """
+    n, m = X0.shape
+    T = _chord_targets(Dn)
+    X = np.zeros((4, n))
+    X[:m] = X0.T
+    Y = np.zeros((4, n))
+    previous = math.inf
+    steps = 0
+    for steps in range(1, budget + 1):
+        stress = _chordal_step(T, X[0], X[1], X[2], X[3], Y[0], Y[1], Y[2], Y[3], anchor)
+        X, Y = Y, X
+        if previous < math.inf and (previous - stress) <= tol * previous:
+            break
+        previous = stress
+    return np.ascontiguousarray(X[:m].T), steps
+
+
+def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
+              chord_budget=CHORD_ITERATIONS, chord_tol=CHORD_TOL):
     if not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise FacescanError(f"iterations must be a non-negative integer, got {iterations!r}")
     if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
@@ -249,6 +277,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space):
     # L-BFGS-B's ftol test is (f_k - f_k+1) / max(|f_k|, |f_k+1|, 1): relative only for f >= 1,
     # so the objective is scaled to 1 at the start point.
     scale = [1.0]
+    last = {"y": None, "A": 0.0, "f": 0.0}
 
     def objective(y):
         Y = y.reshape(m, n)
@@ -262,6 +291,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space):
         else:
             f = A
             g = grad_a.copy()
+        last.update(y=y.copy(), A=A, f=f)
         # Chain rule through x = y / |y|: tangent projection, divided by |y|.
         g -= columns * np.einsum("kn,kn->n", g, columns)
         g /= norms
@@ -269,19 +299,25 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space):
             g[:, anchor_value] = 0.0
         return f * scale[0], g.ravel() * scale[0]
 
+    chord_iterations = 0
+    if chord_budget > 0:
+        X0, chord_iterations = _chordal_stage(Dn, X0, anchor_value, chord_budget, chord_tol)
     y0 = np.ascontiguousarray(X0.T).ravel()
     f0, _ = objective(y0)
     scale[0] = 1.0 / f0 if f0 > 0 else 1.0
     history = [_history_row(f0, columns, Dn, normalized, radius, denom)]
 
     def record(intermediate_result):
-        # The callback's x is the accepted iterate; `columns` may hold a later line-search
-        # trial, so recompute from it.
-        Y = intermediate_result.x.reshape(m, n)
-        U = Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))
-        A, B = _sphere_value(np.ascontiguousarray(U), Dn)
-        f = A / B if normalized else A
-        history.append(_history_row(f, U, Dn, normalized, radius, denom, A=A))
+        # The accepted iterate is almost always the last point evaluated; recompute otherwise.
+        x = intermediate_result.x
+        if last["y"] is not None and np.array_equal(x, last["y"]):
+            A, f = last["A"], last["f"]
+        else:
+            Y = x.reshape(m, n)
+            U = Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))
+            A, B = _sphere_value(np.ascontiguousarray(U), Dn)
+            f = A / B if normalized else A
+        history.append((A * radius ** 2, f, A / denom))
 
     options = {"maxiter": int(iterations), "maxcor": 20, "gtol": 0.0,
                "ftol": tol if tol is not None else 1e-15}
@@ -306,6 +342,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space):
                      meta={"objective": "normalized stress (eq. 12)" if normalized else "raw stress (eq. 3, 16)",
                            "method": "L-BFGS on x = y/|y|", "tol": tol, "evaluations": evaluations[0],
                            "objective_history": [float(h[1]) for h in history],
+                           "chordal_steps": chord_iterations,
                            "optimizer_message": str(result.message), "anchor": anchor,
                            "seconds": time.perf_counter() - started})
 
@@ -318,71 +355,208 @@ def _history_row(f, columns, Dn, normalized, radius, denom, A=None):
 
 
 @nb.njit(cache=True, parallel=True)
+def _chord_targets(Dn):
+    """(n, n) chord lengths 2 sin(delta / 2) of unit-sphere arcs delta (capped at pi)."""
+    n = Dn.shape[0]
+    T = np.empty((n, n))
+    for i in nb.prange(n):
+        for j in range(n):
+            T[i, j] = 2.0 * math.sin(0.5 * min(Dn[i, j], math.pi))
+    return T
+
+
+@nb.njit(cache=True, parallel=True, fastmath={"reassoc", "contract", "arcp", "nsz"})
+def _chordal_step(T, X0, X1, X2, X3, Y0, Y1, Y2, Y3, anchor):
+    """One majorization step of the chordal stress sum (|x_i - x_j| - T_ij)^2 on the unit sphere.
+
+    Per point, the SMACOF majorizer sum_j |x - (x_j + T_ij (x_i - x_j) / |x_i - x_j|)|^2 is
+    minimized over unit x by normalizing the sum of those targets (all points at once, Jacobi
+    style). Coordinates as four contiguous columns (zero-padded for S^2) so the j-loop vectorizes.
+    Returns the chordal raw stress of X (sum over i < j). `anchor` (or -1) is not moved.
+    """
+    n = X0.shape[0]
+    partial = np.zeros(n)
+    for i in nb.prange(n):
+        a = X0[i]
+        b = X1[i]
+        c = X2[i]
+        e = X3[i]
+        rsum = 0.0
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        stress = 0.0
+        row = T[i]
+        for j in range(n):
+            d0 = a - X0[j]
+            d1 = b - X1[j]
+            d2 = c - X2[j]
+            d3 = e - X3[j]
+            rho = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
+            t = row[j]
+            err = rho - t
+            stress += err * err
+            r = t / rho if rho > 0.0 else 0.0
+            rsum += r
+            w = 1.0 - r
+            s0 += w * X0[j]
+            s1 += w * X1[j]
+            s2 += w * X2[j]
+            s3 += w * X3[j]
+        # The j = i term added x_i (r = 0 there): take it out.
+        y0 = s0 - a + rsum * a
+        y1 = s1 - b + rsum * b
+        y2 = s2 - c + rsum * c
+        y3 = s3 - e + rsum * e
+        norm = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2 + y3 * y3)
+        if i == anchor or norm == 0.0:
+            Y0[i] = a
+            Y1[i] = b
+            Y2[i] = c
+            Y3[i] = e
+        else:
+            Y0[i] = y0 / norm
+            Y1[i] = y1 / norm
+            Y2[i] = y2 / norm
+            Y3[i] = y3 / norm
+        partial[i] = stress
+    return 0.5 * partial.sum()
+
+
+_FAST = {"reassoc", "contract", "arcp", "nsz"}
+
+
+@nb.njit(cache=True, inline="always")
+def _asin_series(w):
+    """asin(z) / z for w = z^2 <= 1/4: the Taylor series to w^19 (next term < 1e-13), Horner form."""
+    return 1.0 + w * (0.16666666666666666 + w * (0.075 + w * (0.044642857142857144 + w * (0.030381944444444444 + w * (0.022372159090909092 + w * (0.017352764423076924 + w * (0.01396484375 + w * (0.011551800896139705 + w * (0.009761609529194078 + w * (0.008390335809616815 + w * (0.0073125258735988454 + w * (0.006447210311889649 + w * (0.005740037670841924 + w * (0.005153309682319905 + w * (0.004660143486915096 + w * (0.004240907093679363 + w * (0.003880964558837669 + w * (0.0035692053938259347 + w * (0.003297059503473485)))))))))))))))))))
+
+
+@nb.njit(cache=True, inline="always")
+def _arc_from_chord(rho):
+    """Arc length 2 asin(rho / 2) on the unit sphere, branch-free (vectorizes), relative error < 1e-13.
+
+    asin(x) = x S(x^2) for x <= 1/2 (series), and pi/2 - 2 asin(sqrt((1 - x) / 2)) above;
+    libm's asin/atan2 do not vectorize and cost several times more here.
+    """
+    x = min(0.5 * rho, 1.0)
+    low = x <= 0.5
+    z = x if low else math.sqrt(0.5 * (1.0 - x))
+    a = z * _asin_series(z * z)
+    return 2.0 * (a if low else 0.5 * math.pi - 2.0 * a)
+
+
+@nb.njit(cache=True, parallel=True, fastmath=_FAST)
 def _sphere_value_grad(X, Dn, grad_a, grad_b):
     """A = sum_{i<j} (d - delta)^2, B = sum_{i<j} d^2 and their Riemannian gradients (see module doc).
 
-    X : (m, n) unit vectors as columns; grad_a, grad_b : (m, n) outputs.
+    X : (m, n) unit vectors as columns, m <= 4; grad_a, grad_b : (m, n) outputs.
+    Arcs come from chords, d = 2 asin(rho / 2) with rho = |x_i - x_j| (no cancellation for
+    close points). The tangent direction -u/|u| = (c x_i - x_j) / sin d with c = 1 - rho^2 / 2 and
+    sin d = rho sqrt(1 - rho^2 / 4), written as ((x_i - x_j) - (rho^2 / 2) x_i) / sin d.
     """
     m, n = X.shape
+    P = np.zeros((4, n))
+    P[:m] = X
+    X0 = P[0]
+    X1 = P[1]
+    X2 = P[2]
+    X3 = P[3]
     pa = np.zeros(n)
     pb = np.zeros(n)
+    G = np.zeros((8, n))
     for i in nb.prange(n):
-        ga = np.zeros(m)
-        gb = np.zeros(m)
+        a0 = X0[i]
+        a1 = X1[i]
+        a2 = X2[i]
+        a3 = X3[i]
         sa = 0.0
         sb = 0.0
+        va0 = 0.0
+        va1 = 0.0
+        va2 = 0.0
+        va3 = 0.0
+        vb0 = 0.0
+        vb1 = 0.0
+        vb2 = 0.0
+        vb3 = 0.0
+        ha = 0.0
+        hb = 0.0
+        row = Dn[i]
         for j in range(n):
+            d0 = a0 - X0[j]
+            d1 = a1 - X1[j]
+            d2 = a2 - X2[j]
+            d3 = a3 - X3[j]
+            r2 = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3
+            rho = math.sqrt(r2)
+            d = _arc_from_chord(rho)
+            e = d - row[j]
             if j == i:
-                continue
-            c = 0.0
-            for k in range(m):
-                c += X[k, i] * X[k, j]
-            s2 = 0.0
-            for k in range(m):
-                t = X[k, j] - c * X[k, i]
-                s2 += t * t
-            s = math.sqrt(s2)
-            d = math.atan2(s, c)
-            e = d - Dn[i, j]
+                e = 0.0
             sa += e * e
             sb += d * d
-            if s > 1e-300:
-                # d(d_ij)/dx_i = -u / |u|, u = x_j - c x_i.
-                fa = -2.0 * e / s
-                fb = -2.0 * d / s
-                for k in range(m):
-                    t = X[k, j] - c * X[k, i]
-                    ga[k] += fa * t
-                    gb[k] += fb * t
-        for k in range(m):
-            grad_a[k, i] = ga[k]
-            grad_b[k, i] = gb[k]
+            sine = rho * math.sqrt(max(1.0 - 0.25 * r2, 1e-30))
+            inv = 2.0 / sine if sine > 0.0 else 0.0
+            ca = e * inv
+            cb = d * inv
+            va0 += ca * d0
+            va1 += ca * d1
+            va2 += ca * d2
+            va3 += ca * d3
+            vb0 += cb * d0
+            vb1 += cb * d1
+            vb2 += cb * d2
+            vb3 += cb * d3
+            ha += ca * 0.5 * r2
+            hb += cb * 0.5 * r2
+        G[0, i] = va0 - ha * a0
+        G[1, i] = va1 - ha * a1
+        G[2, i] = va2 - ha * a2
+        G[3, i] = va3 - ha * a3
+        G[4, i] = vb0 - hb * a0
+        G[5, i] = vb1 - hb * a1
+        G[6, i] = vb2 - hb * a2
+        G[7, i] = vb3 - hb * a3
         pa[i] = sa
         pb[i] = sb
+    for k in range(m):
+        for i in range(n):
+            grad_a[k, i] = G[k, i]
+            grad_b[k, i] = G[4 + k, i]
     return 0.5 * pa.sum(), 0.5 * pb.sum()
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, fastmath=_FAST)
 def _sphere_value(X, Dn):
-    """(A, B) over i < j for unit vectors X (m, n) as columns."""
+    """(A, B) over i < j for unit vectors X (m, n) as columns, m <= 4."""
     m, n = X.shape
+    P = np.zeros((4, n))
+    P[:m] = X
+    X0 = P[0]
+    X1 = P[1]
+    X2 = P[2]
+    X3 = P[3]
     pa = np.zeros(n)
     pb = np.zeros(n)
     for i in nb.prange(n):
+        a0 = X0[i]
+        a1 = X1[i]
+        a2 = X2[i]
+        a3 = X3[i]
         sa = 0.0
         sb = 0.0
-        for j in range(i + 1, n):
-            c = 0.0
-            for k in range(m):
-                c += X[k, i] * X[k, j]
-            s2 = 0.0
-            for k in range(m):
-                t = X[k, j] - c * X[k, i]
-                s2 += t * t
-            d = math.atan2(math.sqrt(s2), c)
-            e = d - Dn[i, j]
+        row = Dn[i]
+        for j in range(n):
+            d0 = a0 - X0[j]
+            d1 = a1 - X1[j]
+            d2 = a2 - X2[j]
+            d3 = a3 - X3[j]
+            d = _arc_from_chord(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3))
+            e = d - row[j]
             sa += e * e
             sb += d * d
         pa[i] = sa
         pb[i] = sb
-    return pa.sum(), pb.sum()
+    return 0.5 * pa.sum(), 0.5 * pb.sum()

@@ -1,0 +1,195 @@
+"""Benchmark: geodesic accuracy and speed, SMACOF, and S^3 / S^2 embeddings on ICT face crops; prints JSON.
+
+Usage: nice -n 10 python benchmarks/bench_embeddings.py [--cache /work/out/h3] [--radii 50,75,90,100,150,200,inf]
+
+Face crops: the ICT model (subjects drawn from fixed seeds, one neutral and two with
+expressions), its narrow face area within 90 mm (Euclidean) of the nose tip, the largest
+connected piece, isotropically remeshed (gpytoolbox.remesh_botsch) to about 1000 and 2500
+vertices. The exact reference (pygeodesic's MMP, one source at a time: minutes per crop)
+is computed once and cached in --cache. Errors are mean relative errors over all pairs
+i != j of the symmetrised matrices. Times are wall-clock seconds, best of --repeat runs,
+after a warm-up that compiles the numba kernels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from acquisition.surface import Surface  # noqa: E402
+from recognition import geodesics, smacof, spherical  # noqa: E402
+
+CROPS = {  # name: (row of default_rng(0).normal(size=(3, 20)) as identity weights, expression, target vertices)
+    "c1000": (2, {"browInnerUp_L": 0.6, "browInnerUp_R": 0.6}, 1000),
+    "a2500": (0, None, 2500),
+    "b2500": (1, {"jawOpen": 0.4, "mouthSmile_L": 0.5}, 2500),
+}
+CROP_RADIUS_MM = 90.0
+
+
+def make_crop(model, row, expression, target_n):
+    """(vertices (n, 3) mm, faces (m, 3), nose-tip index) of an isotropically remeshed face crop."""
+    import gpytoolbox as gp
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    w = np.random.default_rng(0).normal(size=(3, 20))[row]
+    V = model.shape(w, expression)
+    F = model.triangles[(model.triangles <= model.narrow_face_last_vertex).all(axis=1)]
+    nose = V[model.nose_tip_vertex]
+    F = F[(np.linalg.norm(V - nose, axis=1) < CROP_RADIUS_MM)[F].all(axis=1)]
+    graph = coo_matrix((np.ones(F.size), (F.ravel(), np.roll(F, 1, axis=1).ravel())), shape=(len(V), len(V)))
+    _, label = connected_components(graph, directed=False)
+    F = F[label[F[:, 0]] == np.bincount(label[F.ravel()]).argmax()]
+    used = np.unique(F)
+    remap = np.full(len(V), -1)
+    remap[used] = np.arange(len(used))
+    V, F = V[used], remap[F]
+    area = 0.5 * gp.doublearea(V, F).sum()
+    h = math.sqrt(4 * area / math.sqrt(3) / (2 * target_n))
+    for _ in range(3):
+        U, G = gp.remesh_botsch(V, F.astype(np.int32), i=15, h=h)
+        if abs(len(U) - target_n) < 0.05 * target_n:
+            break
+        h *= math.sqrt(len(U) / target_n)
+    return U, G.astype(np.int64), int(np.argmin(np.linalg.norm(U - nose, axis=1)))
+
+
+def exact_distances(V, F):
+    import pygeodesic.geodesic as pyg
+    algorithm = pyg.PyGeodesicAlgorithmExact(V, F.astype(np.int32))
+    D = np.array([algorithm.geodesicDistances(np.array([i]), None)[0] for i in range(len(V))])
+    return 0.5 * (D + D.T)
+
+
+def load_crops(cache: Path):
+    from sim.face_model import FaceModel
+    crops = {}
+    model = None
+    for name, (seed, expression, target) in CROPS.items():
+        path = cache / f"bench_crop_{name}.npz"
+        if not path.is_file():
+            model = model or FaceModel.load()
+            V, F, nose = make_crop(model, seed, expression, target)
+            print(f"[bench] exact MMP geodesics for {name} ({len(V)} vertices), cached in {path} ...", file=sys.stderr)
+            t = time.perf_counter()
+            E = exact_distances(V, F)
+            np.savez(path, vertices=V, faces=F, nose=nose, exact=E, exact_seconds=time.perf_counter() - t)
+        with np.load(path, allow_pickle=False) as data:
+            crops[name] = dict(vertices=data["vertices"], faces=data["faces"], nose=int(data["nose"]),
+                               exact=data["exact"], exact_seconds=float(data["exact_seconds"]))
+    return crops
+
+
+def best_time(function, repeat):
+    best, value = math.inf, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        value = function()
+        best = min(best, time.perf_counter() - t)
+    return best, value
+
+
+def bench_geodesics(crops, repeat):
+    rows = {}
+    for name, crop in crops.items():
+        surface = Surface(crop["vertices"], crop["faces"])
+        seconds, D = best_time(lambda: geodesics.all_pairs(surface), repeat)
+        E = crop["exact"]
+        off = ~np.eye(len(E), dtype=bool)
+        rel = np.abs(D - E)[off] / E[off]
+        rows[name] = dict(n=len(E), seconds=round(seconds, 3), mean_relative_error=float(rel.mean()),
+                          median_relative_error=float(np.median(rel)), p99_relative_error=float(np.percentile(rel, 99)),
+                          mean_signed_relative_error=float(((D - E)[off] / E[off]).mean()),
+                          exact_mmp_seconds=round(crop["exact_seconds"], 1))
+        crop["fmm"] = D
+    return rows
+
+
+def bench_smacof(D, repeat):
+    t40, e40 = best_time(lambda: smacof.embed_euclidean(D, iterations=40), repeat)
+    tc, ec = best_time(lambda: smacof.embed_euclidean(D, iterations=2000, tol=1e-6), 1)
+    init = smacof.classical_mds(D, dim=3)
+    t_init, _ = best_time(lambda: smacof.classical_mds(D, dim=3), repeat)
+    t40_only, _ = best_time(lambda: smacof.embed_euclidean(D, iterations=40, init=init), repeat)
+    return dict(n=len(D), iterations_40=dict(seconds=round(t40, 3), seconds_without_init=round(t40_only, 3),
+                                             classical_mds_seconds=round(t_init, 3), stress=e40.stress),
+                to_convergence=dict(tol=1e-6, iterations=ec.iterations, converged=ec.converged,
+                                    seconds=round(tc, 3), stress=ec.stress, stress_d=ec.stress_d)), ec
+
+
+def bench_s3(D, radii, r3_converged, r3_40):
+    rows = []
+    for radius in radii:
+        if math.isinf(radius):
+            rows.append(dict(radius="inf", stress=r3_converged.stress, stress_d=r3_converged.stress_d,
+                             iterations=r3_converged.iterations, converged=r3_converged.converged,
+                             seconds=None, note="R^3 SMACOF to tol 1e-6"))
+            continue
+        t = time.perf_counter()
+        e = spherical.embed_s3(D, radius=radius, init=r3_converged.points)
+        seconds = time.perf_counter() - t
+        rows.append(dict(radius=radius, stress=e.stress, stress_d=e.stress_d, iterations=e.iterations,
+                         chordal_steps=e.meta["chordal_steps"], evaluations=e.meta["evaluations"],
+                         converged=e.converged, seconds=round(seconds, 3),
+                         ratio_to_r3_converged=e.stress / r3_converged.stress,
+                         ratio_to_r3_40_iterations=e.stress / r3_40.stress))
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", default="/work/out/h3", help="folder for crops and exact reference distances")
+    parser.add_argument("--radii", default="50,75,90,100,150,200,inf")
+    parser.add_argument("--repeat", type=int, default=2)
+    args = parser.parse_args()
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    radii = [math.inf if r.strip() == "inf" else float(r) for r in args.radii.split(",")]
+    crops = load_crops(cache)
+
+    # Warm-up: compile (or load cached) numba kernels on a small problem.
+    small = crops["c1000"]
+    geodesics.distances_from(Surface(small["vertices"], small["faces"]), [0, 1])
+    Dw = small["exact"][:60, :60]
+    smacof.embed_euclidean(Dw, iterations=3)
+    spherical.embed_s3(Dw, radius=90.0, iterations=3)
+    spherical.embed_s2(Dw, radius=90.0, anchor=0, iterations=3)
+
+    result = dict(machine_note="2-core machine shared with other jobs: times are upper bounds",
+                  crop=f"ICT narrow face within {CROP_RADIUS_MM:g} mm of the nose tip, isotropic remesh",
+                  geodesics=bench_geodesics(crops, args.repeat))
+    print("[bench] geodesics done", file=sys.stderr)
+    embeddings = {}
+    for name in ("a2500", "b2500"):
+        D = crops[name]["fmm"]
+        smacof_row, r3 = bench_smacof(D, args.repeat)
+        r3_40 = smacof.embed_euclidean(D, iterations=40)
+        s3_rows = bench_s3(D, radii, r3, r3_40)
+        t = time.perf_counter()
+        s2 = spherical.embed_s2(D, radius=90.0, anchor=crops[name]["nose"])
+        s2_seconds = time.perf_counter() - t
+        r2 = smacof.embed_euclidean(D, dim=2, iterations=2000, tol=1e-6)
+        embeddings[name] = dict(
+            smacof=smacof_row, s3=s3_rows,
+            s2_radius_90=dict(stress=s2.stress, raw_stress=s2.raw_stress, iterations=s2.iterations,
+                              converged=s2.converged, seconds=round(s2_seconds, 3), r2_converged_stress=r2.stress))
+        print(f"[bench] embeddings of {name} done", file=sys.stderr)
+    result["embeddings"] = embeddings
+    result["stress_note"] = ("stress = sum (d - delta)^2 / sum delta^2 (same denominator for every space); "
+                             "stress_d = sum (d - delta)^2 / sum d^2 (paper eq. 4/12, the S^3 objective)")
+    json.dump(result, sys.stdout, indent=2)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
