@@ -138,8 +138,8 @@ def _wedges(vertices, faces):
     Returns
     -------
     ptr : (n + 1,) int64, CSR offsets by vertex v
-    target, partner : (w,) int64
-    geometry : (w, 6) float64, mm (and 1/mm for 1/(2c))
+    target, partner : (w,) int32
+    geometry : (w, 6) float32, mm (and 1/mm for 1/(2c))
     """
     n = len(vertices)
     lengths = _face_edge_lengths(vertices, faces)
@@ -159,7 +159,10 @@ def _wedges(vertices, faces):
     order = np.argsort(v, kind="stable")
     ptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(v, minlength=n), out=ptr[1:])
-    return ptr, x[order].astype(np.int64), y[order].astype(np.int64), np.ascontiguousarray(geometry[order])
+    # int32 / float32 halve the stencil memory (it is read once per popped vertex per march);
+    # distances stay float64.
+    return (ptr, x[order].astype(np.int32), y[order].astype(np.int32),
+            np.ascontiguousarray(geometry[order], dtype=np.float32))
 
 
 def _march_sources(vertices, faces, sources, out):
