@@ -30,6 +30,8 @@ gives the stripe centre (for stripe 1: the integer column that OpenCV's
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numba
@@ -155,8 +157,25 @@ def _axis_numpy(frames, pairs, phase_idx, stripe, size, threshold, min_modulatio
     return coord, reason, weakest, modulation, residual, fixed
 
 
-@numba.njit(cache=True, parallel=True)
-def _axis_kernel(frames, pi, pj, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual,
+def run_in_row_bands(kernel, n_rows: int, *args) -> None:
+    """Call ``kernel(r0, r1, *args)`` on row bands in threads (numba kernels compiled with nogil=True).
+
+    Threads over plain `njit(nogil=True)` kernels parallelize as well as
+    numba's `parallel=True` here, at a fraction of its compile time (which a
+    fresh CI run pays in full).
+    """
+    n = max(1, min(os.cpu_count() or 1, n_rows // 16 or 1))
+    if n == 1:
+        kernel(0, n_rows, *args)
+        return
+    bounds = np.linspace(0, n_rows, n + 1).astype(int)
+    with ThreadPoolExecutor(n) as pool:
+        for f in [pool.submit(kernel, int(a), int(b), *args) for a, b in zip(bounds[:-1], bounds[1:])]:
+            f.result()
+
+
+@numba.njit(cache=True, nogil=True)
+def _axis_kernel(r_start, r_stop, frames, pi, pj, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual,
                  shadow, coord, reason, weakest, modulation, residual, fixed):
     K, H, W = frames.shape
     nb = pi.shape[0]
@@ -168,7 +187,7 @@ def _axis_kernel(frames, pi, pj, phase_idx, stripe, size, threshold, min_modulat
     for n in range(N):
         cs[n] = np.cos(2 * np.pi * n / N)
         sn[n] = np.sin(2 * np.pi * n / N)
-    for r in numba.prange(H):
+    for r in range(r_start, r_stop):
         code = np.zeros(W, np.int64)
         nweak = np.zeros(W, np.int32)
         weak = np.full(W, np.inf, np.float32)
@@ -234,7 +253,7 @@ def _axis_numba(frames, pairs, phase_idx, stripe, size, threshold, min_modulatio
     modulation = np.empty((H, W), np.float32) if has_phase else np.empty((1, 1), np.float32)
     residual = np.empty((H, W), np.float32) if has_phase else np.empty((1, 1), np.float32)
     fixed = np.empty((H, W), np.bool_) if has_phase else np.empty((1, 1), np.bool_)
-    _axis_kernel(frames, pi, pj, np.asarray(phase_idx, np.int64), int(stripe), float(size), float(threshold),
+    run_in_row_bands(_axis_kernel, H, frames, pi, pj, np.asarray(phase_idx, np.int64), int(stripe), float(size), float(threshold),
                  float(min_modulation), float(mod_floor), float(max_residual), shadow,
                  coord, reason, weakest, modulation, residual, fixed)
     if not has_phase:

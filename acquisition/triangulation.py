@@ -16,7 +16,7 @@ distortion models on both sides. Two methods:
     Least squares between the camera ray and the projector ray through the
     decoded (column, row): the midpoint of their closest approach. Needs rows.
 
-Both are vectorized: per-pixel kernels compiled with numba (parallel, cached).
+Both are vectorized: per-pixel kernels compiled with numba (cached), run on row bands in threads.
 Lens undistortion inverts OpenCV's model (k1 k2 p1 p2 k3 k4 k5 k6 s1..s4) by
 Newton's method to ~1e-15 in normalized coordinates, where cv2.undistortPoints
 by default stops after 5 fixed-point steps; so the known-answer tests recover
@@ -28,7 +28,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from acquisition.decoding import Decoded
+from acquisition.decoding import Decoded, run_in_row_bands
 from acquisition.surface import RangeGrid
 from calibration.model import RigCalibration
 from facescan.errors import FacescanError
@@ -79,9 +79,9 @@ def _undistort_one(xd, yd, d):
     return x, y
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _normalize_kernel(pixels, Kinv, d, out):
-    for i in numba.prange(pixels.shape[0]):
+    for i in range(pixels.shape[0]):
         u, v = pixels[i, 0], pixels[i, 1]
         w = Kinv[2, 0] * u + Kinv[2, 1] * v + Kinv[2, 2]
         xd = (Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]) / w
@@ -154,25 +154,25 @@ def _ray_ray_s(r0, r1, r2, u, v, R, T, Kinv, d):
     return 0.5 * (s * r0 + o0 + t * q0), 0.5 * (s * r1 + o1 + t * q1), 0.5 * (s * r2 + o2 + t * q2)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _column_kernel(rays, px, py, R, T, K, Kinv, d, out):
-    for i in numba.prange(rays.shape[0]):
+    for i in range(rays.shape[0]):
         out[i] = _column_t(rays[i, 0], rays[i, 1], rays[i, 2], px[i], py[i], R, T, K, Kinv, d)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _ray_ray_kernel(rays, pxy, R, T, Kinv, d, out):
-    for i in numba.prange(rays.shape[0]):
+    for i in range(rays.shape[0]):
         out[i, 0], out[i, 1], out[i, 2] = _ray_ray_s(rays[i, 0], rays[i, 1], rays[i, 2], pxy[i, 0], pxy[i, 1],
                                                      R, T, Kinv, d)
 
 
-@numba.njit(cache=True, parallel=True)
-def _grid_kernel(use_rays, rays, Kc_inv, dc, px, py, mask, ray_ray, R, T, Kp, Kp_inv, dp, cy_p,
+@numba.njit(cache=True, nogil=True)
+def _grid_kernel(r_start, r_stop, use_rays, rays, Kc_inv, dc, px, py, mask, ray_ray, R, T, Kp, Kp_inv, dp, cy_p,
                  min_depth, max_depth, points):
     """Triangulate every masked pixel of an (H, W) grid in place into points (H, W, 3); NaN elsewhere."""
     H, W = mask.shape
-    for r in numba.prange(H):
+    for r in range(r_start, r_stop):
         for c in range(W):
             points[r, c, 0] = np.nan
             points[r, c, 1] = np.nan
@@ -285,19 +285,23 @@ def intersect_rays(rays: np.ndarray, proj_xy: np.ndarray, calib: RigCalibration)
     return points
 
 
-def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, relative_jump: float = 0.01) -> np.ndarray:
+def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, pixel_angle: float,
+                       max_slope: float = 10.0) -> np.ndarray:
     """Valid mask without pixels next to a depth jump.
 
     A camera pixel straddling a silhouette sees two surfaces at once and
     decodes to a blend of their projector coordinates: a "flying pixel" between
     foreground and background. Such pixels differ in range from a neighbour by
     far more than a surface does, so every pixel with one of its 8 valid
-    neighbours farther than `relative_jump` x its range (1 % = 6 mm at 600 mm,
-    i.e. surfaces steeper than ~84 deg at 640x480) is dropped, on both sides.
+    neighbours farther than `max_slope` pixel footprints (range x
+    `pixel_angle`) is dropped, on both sides of the jump. The default 10 keeps
+    surfaces up to ~84 deg from facing the camera.
 
     Parameters
     ----------
     points : (H, W, 3) float64 mm; valid : (H, W) bool
+    pixel_angle : float
+        Angle one pixel subtends, rad (1 / fx).
 
     Returns
     -------
@@ -307,7 +311,7 @@ def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, relative_jump: 
     r = np.where(valid, np.linalg.norm(points, axis=2), np.nan)
     rp = np.pad(r, 1, constant_values=np.nan)
     jump = np.zeros((H, W), bool)
-    limit = relative_jump * r
+    limit = max_slope * pixel_angle * r
     with np.errstate(invalid="ignore"):
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
@@ -318,7 +322,7 @@ def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, relative_jump: 
 
 def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "column",
                 rays: np.ndarray | None = None, min_depth_mm: float = 1.0,
-                max_depth_mm: float | None = None, relative_jump: float | None = 0.01) -> RangeGrid:
+                max_depth_mm: float | None = None, max_slope: float | None = 10.0) -> RangeGrid:
     """Range grid from decoded projector coordinates.
 
     Parameters
@@ -332,8 +336,9 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
         Precomputed `camera_rays(calib)` (saves the undistortion when scanning many captures).
     min_depth_mm, max_depth_mm : float
         Points outside this depth range (camera z) are invalid.
-    relative_jump : float or None
-        Drop pixels at depth jumps (`reject_depth_edges`); None keeps them.
+    max_slope : float or None
+        Drop pixels at depth jumps larger than this many pixel footprints
+        (`reject_depth_edges`); None keeps them.
 
     Returns
     -------
@@ -352,15 +357,15 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
         raise FacescanError(f"precomputed rays have shape {rays.shape}, the capture needs {(H, W, 3)}")
     points = np.empty((H, W, 3))
     Kp = calib.projector_matrix
-    _grid_kernel(rays is not None, np.empty((1, 1, 3)) if rays is None else np.ascontiguousarray(rays, np.float64),
+    run_in_row_bands(_grid_kernel, H, rays is not None, np.empty((1, 1, 3)) if rays is None else np.ascontiguousarray(rays, np.float64),
                  np.linalg.inv(calib.camera_matrix), _padded_dist(calib.camera_dist),
                  np.ascontiguousarray(decoded.proj_x), np.ascontiguousarray(decoded.proj_y),
                  np.ascontiguousarray(mask), method == "ray-ray", calib.R, calib.T, Kp, np.linalg.inv(Kp),
                  _padded_dist(calib.projector_dist), float(Kp[1, 2]), float(min_depth_mm),
                  float(np.inf if max_depth_mm is None else max_depth_mm), points)
     valid = ~np.isnan(points[..., 2])
-    if relative_jump is not None:
-        valid = reject_depth_edges(points, valid, relative_jump=relative_jump)
+    if max_slope is not None:
+        valid = reject_depth_edges(points, valid, pixel_angle=1.0 / calib.camera_matrix[0, 0], max_slope=max_slope)
         points[~valid] = np.nan
     return RangeGrid(points, valid, decoded.texture,
                      meta={"source": "coded-light", "triangulation": method, "patterns": decoded.spec.name,
