@@ -91,10 +91,13 @@ def save_error_map(path: Path, signed: np.ndarray, lit: np.ndarray, valid: np.nd
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    rows, cols = np.nonzero(lit)
+    crop = (slice(max(rows.min() - 5, 0), rows.max() + 6), slice(max(cols.min() - 5, 0), cols.max() + 6))
+    signed, lit, valid = signed[crop], lit[crop], valid[crop]
     image = np.full(lit.shape, np.nan)
     image[valid & lit] = signed[valid & lit]
     lost = lit & ~valid
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.25, 1]})
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6), gridspec_kw={"width_ratios": [1.1, 1]})
     shown = axes[0].imshow(image, cmap="RdBu_r", vmin=-0.3, vmax=0.3, interpolation="nearest")
     fig.colorbar(shown, ax=axes[0], label="measured - true range, mm")
     axes[0].set_title(title)
@@ -102,7 +105,8 @@ def save_error_map(path: Path, signed: np.ndarray, lit: np.ndarray, valid: np.nd
     axes[1].set_xlabel("signed error along the ray, mm")
     axes[1].set_title(f"{int((valid & lit).sum())} valid, {int(lost.sum())} lit but lost")
     ys, xs = np.nonzero(lost)
-    axes[0].scatter(xs, ys, s=0.3, c="gold", marker="s", linewidths=0)
+    axes[0].scatter(xs, ys, s=2.0, c="gold", marker="s", linewidths=0, label="lit, not measured")
+    axes[0].legend(loc="lower right", fontsize=8, markerscale=3)
     for ax in axes[:1]:
         ax.set_xticks([])
         ax.set_yticks([])

@@ -50,8 +50,8 @@ FALLBACK_VARIANT = "scalar_rgb"
 # Debian's libllvm19; the machine's default LLVM 15 crashes drjit 1.x kernels.
 LLVM_CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so",
                    "/usr/lib/llvm-19/lib/libLLVM.so.1", "/usr/lib/llvm-19/lib/libLLVM-19.so")
-# Skin rendered "glossy": a rough dielectric coat (IOR of skin's outer layer) over the diffuse albedo.
-SKIN_IOR = 1.4
+# Skin rendered "glossy": the albedo under a rough dielectric sheen (skin's oily outer layer).
+SKIN_SPECULAR = 0.5
 SKIN_ROUGHNESS = 0.35
 # Camera rays for the ground truth start this far before the camera centre is irrelevant; shadow
 # rays toward the projector stop this fraction short of it.
@@ -241,7 +241,7 @@ class SimulatedRig:
     spp : int
         Samples per camera pixel (stratified, box filter over the pixel).
     skin : {'diffuse', 'glossy'}
-        Lambertian albedo, or the albedo under a rough dielectric coat.
+        Lambertian albedo, or the albedo with a rough dielectric sheen (Disney principled).
     max_depth : int
         Mitsuba path depth: 2 is direct light only, 3 adds one interreflection.
     projector_supersample : int
@@ -276,6 +276,7 @@ class SimulatedRig:
                                                     blur_px=projector_blur_px, supersample=projector_supersample)
         self.calibration = self.geometry.calibration()
         self._mi = load_mitsuba(variant)
+        self._variant = self._mi.variant()
         self._scene = None
         self._params = None
         self._ambient_scene = None
@@ -286,7 +287,13 @@ class SimulatedRig:
     # ------------------------------------------------------------------ scene
     @property
     def variant(self) -> str:
-        return self._mi.variant()
+        return self._variant
+
+    def _use_variant(self):
+        """Mitsuba's variant is process-global: switch back if other code changed it since."""
+        if self._mi.variant() != self._variant:
+            self._mi.set_variant(self._variant)
+        return self._mi
 
     @property
     def vectorized(self) -> bool:
@@ -313,8 +320,9 @@ class SimulatedRig:
         if self.skin == "diffuse":
             inner = {"type": "diffuse", "reflectance": albedo_texture}
         else:
-            inner = {"type": "roughplastic", "diffuse_reflectance": albedo_texture, "int_ior": SKIN_IOR,
-                     "ext_ior": 1.0, "alpha": SKIN_ROUGHNESS, "distribution": "ggx", "nonlinear": True}
+            # Disney principled: the albedo under a dielectric sheen (specular 0.5 = IOR 1.5, F0 4 %).
+            inner = {"type": "principled", "base_color": albedo_texture, "roughness": SKIN_ROUGHNESS,
+                     "specular": SKIN_SPECULAR, "metallic": 0.0}
         # Two-sided: an open mesh seen from behind (a neck cut, the mouth socket) is still a surface.
         return {"type": "twosided", "bsdf": inner}
 
@@ -358,8 +366,9 @@ class SimulatedRig:
             A printed texture (e.g. a calibration board) in [0, 1] used instead
             of the per-vertex albedo, looked up through `uv`.
         uv : (n, 2) float, optional
-            Texture coordinates per vertex, (0, 0) = texture's top-left... as
-            Mitsuba's bitmap convention (u right, v down the rows).
+            Texture coordinates per vertex in [0, 1]: (0, 0) is the top-left
+            corner of texture row 0, column 0; u runs along the columns and v
+            down the rows (checked by a test).
         """
         if not isinstance(mesh, Surface):
             raise FacescanError(f"set_mesh takes a Surface (vertices, faces, albedo), got {type(mesh).__name__}")
@@ -382,7 +391,7 @@ class SimulatedRig:
         if z.max() <= 0:
             raise FacescanError("the mesh is behind the camera (all z <= 0 mm in the camera frame): "
                                 "place it in front, e.g. with sim.mitsuba_rig.place_face")
-        mi = self._mi
+        mi = self._use_variant()
         subject = self._make_mesh(mesh, texture, uv)
         bsdf = mi.load_dict(self._bsdf_dict(self._albedo_texture(texture)))
         subject.set_bsdf(bsdf)
@@ -430,7 +439,7 @@ class SimulatedRig:
 
     def render_triplet(self, bitmap: np.ndarray, *, seed: int = 0, spp: int | None = None) -> np.ndarray:
         """Render one (h, w, 3) projector bitmap already through the projector response; (H, W, 3) float32 radiance."""
-        mi = self._mi
+        mi = self._use_variant()
         self._params["projector.irradiance.data"] = mi.TensorXf(np.ascontiguousarray(bitmap, dtype=np.float32))
         self._params.update()
         image = mi.render(self._scene, seed=int(seed), spp=int(spp or self.spp))
@@ -496,7 +505,7 @@ class SimulatedRig:
     def render_ambient(self, *, seed: int = 0, spp: int | None = None) -> np.ndarray:
         """(H, W) float32 radiance of the mesh under a uniform environment of radiance 1 (no projector light)."""
         self._require_mesh()
-        mi = self._mi
+        mi = self._use_variant()
         if self._ambient_scene is None:
             self._ambient_scene = mi.load_dict({
                 "type": "scene", "integrator": {"type": "direct", "hide_emitters": True},
@@ -519,6 +528,7 @@ class SimulatedRig:
     def ground_truth(self) -> GroundTruth:
         """Exact per-pixel depth, points, mask and projector visibility, by ray casting the rendered mesh."""
         self._require_mesh()
+        self._use_variant()
         W, H = self.geometry.camera_size
         d = self.camera_rays().reshape(-1, 3)
         if self.vectorized:

@@ -207,6 +207,38 @@ def test_gray_code_plane_decodes_to_the_right_depth(rig):
     assert abs(np.mean(error)) < 1.0
 
 
+def test_glossy_skin_renders_a_sheen(rig):
+    """The glossy skin model differs from Lambertian and stays finite and non-negative."""
+    glossy = SimulatedRig(rig.geometry, spp=1, skin="glossy")
+    mesh = plane(650.0, tilt_deg=8.0)
+    glossy.set_mesh(mesh)
+    rig.set_mesh(mesh)
+    white = np.ones(PROJECTOR[::-1], np.float32)
+    a, b = glossy.render_pattern(white), rig.render_pattern(white, spp=1)
+    assert np.isfinite(a).all() and a.min() >= 0 and (a > 0).mean() > 0.5
+    assert np.abs(a - b).max() > 0.01
+
+
+def test_printed_texture_lands_where_its_uv_says(rig):
+    """A textured board (as the calibration target uses): uv (0, 0) is the texture's top-left corner."""
+    corners = np.array([[-100, -100, 600], [100, -100, 600], [100, 100, 600], [-100, 100, 600]], float)
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    texture = np.ones((64, 64), np.float32)
+    texture[:16, :16] = 0.0  # dark top-left block: board x, y in [-100, -50) mm
+    rig.set_mesh(Surface(corners, np.array([[0, 1, 2], [0, 2, 3]]), np.ones(4, np.float32)),
+                 texture=texture, uv=uv)
+    shot = rig.render_pattern(np.ones(PROJECTOR[::-1], np.float32))
+
+    def value_at(x, y):
+        u, v = camera_pixel(rig.calibration, np.array([x, y, 600.0]))
+        return shot[int(round(v)), int(round(u))]
+
+    assert value_at(-75, -75) == 0.0
+    assert min(value_at(75, -75), value_at(-75, 75), value_at(75, 75), value_at(-40, -40)) > 0.5
+    with pytest.raises(FacescanError, match="uv"):
+        rig.set_mesh(Surface(corners, np.array([[0, 1, 2]]), None), texture=texture)
+
+
 def test_bad_input_is_refused(rig):
     with pytest.raises(FacescanError, match="no mesh"):
         SimulatedRig(RigGeometry(camera_size=CAMERA, projector_size=PROJECTOR)).render_pattern(
