@@ -104,6 +104,17 @@ def load_mitsuba(variant: str | None = None):
     return mi
 
 
+VALID_SPP = (1, 4, 16, 64, 256)
+
+
+def _check_spp(spp) -> int:
+    """`spp` as an int if Mitsuba's stratified sampler can lay it on a regular grid, else raise."""
+    if isinstance(spp, bool) or int(spp) != spp or int(spp) not in VALID_SPP:
+        raise FacescanError(f"spp must be one of {', '.join(map(str, VALID_SPP))} (a square grid of sub-pixel "
+                            f"samples, a power of two per side), got {spp!r}")
+    return int(spp)
+
+
 def opencv_rotation(mi_transform) -> np.ndarray:
     """(3, 3) float64 rotation, OpenCV local axes -> world, of a Mitsuba ``look_at`` transform."""
     M = np.array(mi_transform.matrix, dtype=np.float64).reshape(4, 4)
@@ -238,16 +249,25 @@ class SimulatedRig:
     ----------
     geometry : RigGeometry, optional
         Camera, projector and their placement (default: a face scanner at 0.6-0.7 m).
-    spp : int
-        Samples per camera pixel (stratified, box filter over the pixel).
+    spp : {1, 4, 16, 64, 256}
+        Samples per camera pixel, on a regular sub-pixel grid (Mitsuba's
+        stratified sampler without jitter) under a box filter: their mean is the
+        pixel centre, so the rendered pixel integrates its area without shifting
+        its centroid (1 = the ray through the centre, what the ground truth casts).
     skin : {'diffuse', 'glossy'}
         Lambertian albedo, or the albedo with a rough dielectric sheen (Disney principled).
     max_depth : int
         Mitsuba path depth: 2 is direct light only, 3 adds one interreflection.
     projector_supersample : int
         The projector bitmap given to Mitsuba has this many texels per projector
-        pixel per axis (filled by `sim.camera_model.ProjectorResponse`); 1 means
-        crisp pixels with nearest filtering.
+        pixel per axis (filled by `sim.camera_model.ProjectorResponse`, looked up
+        bilinearly); 1 means crisp pixels with nearest filtering.
+    projector_blur_px : float
+        Projector lens blur (Gaussian sigma, projector px). The default 0.5 px with
+        2x supersampling removes the staircase of crisp pixels, which would otherwise
+        bias each phase-decoded point by up to half a projector pixel (~0.7 mm here).
+    projector_black_level, projector_gamma : float
+        Projector response (see `sim.camera_model.ProjectorResponse`).
     variant : str, optional
         Mitsuba variant (default llvm_ad_rgb, falling back to scalar_rgb).
 
@@ -257,14 +277,13 @@ class SimulatedRig:
         The exact calibration of the rig.
     """
 
-    def __init__(self, geometry: RigGeometry | None = None, *, spp: int = 16, skin: str = "diffuse",
+    def __init__(self, geometry: RigGeometry | None = None, *, spp: int = 4, skin: str = "diffuse",
                  max_depth: int = 2, projector_supersample: int = 2, projector_blur_px: float = 0.5,
                  projector_black_level: float = 0.0, projector_gamma: float = 1.0, variant: str | None = None):
         from sim.camera_model import ProjectorResponse
 
         self.geometry = geometry or RigGeometry()
-        if int(spp) < 1 or int(spp) > 4096:
-            raise FacescanError(f"spp must be 1-4096 samples per pixel, got {spp}")
+        _check_spp(spp)
         if skin not in ("diffuse", "glossy"):
             raise FacescanError(f"skin must be 'diffuse' or 'glossy', got {skin!r}")
         if int(max_depth) < 2:
@@ -280,7 +299,6 @@ class SimulatedRig:
         self._scene = None
         self._params = None
         self._ambient_scene = None
-        self._mesh_key = None
         self._labels = None
         self._label_names = ()
 
@@ -332,10 +350,15 @@ class SimulatedRig:
         has_uv = texture is not None
         mesh = mi.Mesh("subject", len(V), len(F), has_vertex_normals=True, has_vertex_texcoords=has_uv)
         params = mi.traverse(mesh)
-        params["vertex_positions"] = mi.Float(np.ascontiguousarray(V, dtype=np.float32).ravel())
-        params["faces"] = mi.UInt32(np.ascontiguousarray(F, dtype=np.uint32).ravel())
+
+        def fill(key, values, dtype):
+            # The buffer's own type (a JIT array, or a dynamic array in scalar variants).
+            params[key] = type(params[key])(np.ascontiguousarray(values, dtype=dtype).ravel())
+
+        fill("vertex_positions", V, np.float32)
+        fill("faces", F, np.uint32)
         if has_uv:
-            params["vertex_texcoords"] = mi.Float(np.ascontiguousarray(uv, dtype=np.float32).ravel())
+            fill("vertex_texcoords", uv, np.float32)
         params.update()
         if not has_uv:
             albedo = np.full(len(V), 0.5, np.float32) if surface.albedo is None else surface.albedo
@@ -442,7 +465,7 @@ class SimulatedRig:
         mi = self._use_variant()
         self._params["projector.irradiance.data"] = mi.TensorXf(np.ascontiguousarray(bitmap, dtype=np.float32))
         self._params.update()
-        image = mi.render(self._scene, seed=int(seed), spp=int(spp or self.spp))
+        image = mi.render(self._scene, seed=int(seed), spp=_check_spp(spp or self.spp))
         return np.array(image, dtype=np.float32)
 
     def render(self, images: np.ndarray, *, seed: int = 0, spp: int | None = None, progress=None) -> np.ndarray:
@@ -513,7 +536,7 @@ class SimulatedRig:
                 "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
                 "subject": self._subject,
             })
-        image = mi.render(self._ambient_scene, seed=int(seed), spp=int(spp or self.spp))
+        image = mi.render(self._ambient_scene, seed=int(seed), spp=_check_spp(spp or self.spp))
         return np.array(image, dtype=np.float32)[..., 0]
 
     # ------------------------------------------------------------------ ground truth

@@ -19,7 +19,7 @@ def register(tree):
                         "or jaw_open_full (NAME=W entries then adjust it)")
     p.add_argument("--resolution", default="640x480", metavar="WxH", help="camera resolution (default 640x480)")
     p.add_argument("--projector", default="1024x768", metavar="WxH", help="projector resolution (default 1024x768)")
-    p.add_argument("--spp", type=int, default=4, metavar="N", help="samples per pixel (default 4)")
+    p.add_argument("--spp", type=int, default=4, metavar="N", help="samples per pixel: 1, 4, 16, 64 or 256 (default 4)")
     p.add_argument("--seed", type=int, default=0, help="render and sensor-noise seed (default 0)")
     p.add_argument("--ambient", type=float, default=None, metavar="A",
                    help="ambient light level, fraction of the projector's white (default 0.03)")

@@ -258,14 +258,30 @@ def test_bad_input_is_refused(rig):
     from acquisition.patterns import default_spec
     with pytest.raises(FacescanError, match="projector"):
         rig.render_frames(None, default_spec(1024, 768))
-    with pytest.raises(FacescanError, match="spp"):
-        SimulatedRig(spp=0)
+    for spp in (0, 3, 8, 2.5):
+        with pytest.raises(FacescanError, match="spp"):
+            SimulatedRig(spp=spp)
     with pytest.raises(FacescanError, match="skin"):
         SimulatedRig(skin="velvet")
     with pytest.raises(FacescanError, match="baseline"):
         RigGeometry(baseline_mm=0.0)
     with pytest.raises(FacescanError, match="camera_size"):
         RigGeometry(camera_size=(2, 2))
+
+
+def test_scalar_fallback_renders_and_casts_the_same():
+    """The scalar_rgb fallback (used without libllvm) gives the same image and truth as llvm_ad_rgb."""
+    geometry = RigGeometry(camera_size=(32, 24), projector_size=(64, 48))
+    mesh = plane(650.0, tilt_deg=10.0)
+    fast, slow = SimulatedRig(geometry), SimulatedRig(geometry, variant="scalar_rgb")
+    assert fast.variant == "llvm_ad_rgb" and slow.variant == "scalar_rgb"
+    fast.set_mesh(mesh)
+    slow.set_mesh(mesh)
+    image = np.random.default_rng(0).random((48, 64)).astype(np.float32)
+    np.testing.assert_allclose(slow.render_pattern(image), fast.render_pattern(image), atol=1e-4)
+    a, b = fast.ground_truth(), slow.ground_truth()
+    assert np.array_equal(a.mask, b.mask) and np.array_equal(a.lit, b.lit)
+    np.testing.assert_allclose(a.depth, b.depth, atol=1e-3)
 
 
 def test_ground_truth_saves_loadable_arrays(rig, tmp_path):

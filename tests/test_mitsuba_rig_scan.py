@@ -83,6 +83,7 @@ def test_same_seed_same_frames(tmp_path, data_dir):
     (["--expression", "smile_mild", "--expression", "frown"], "at most one"),
     (["--pose", "10,20"], "YAW,PITCH,ROLL"),
     (["--spp", "0"], "spp"),
+    (["--spp", "8"], "spp"),
     (["--bit-depth", "20"], "bit depth"),
     (["--subject-seed", "-3"], "seed"),
     (["--distance", "50"], "distance"),
