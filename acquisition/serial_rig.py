@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import termios
 import time
 
 import serial
@@ -19,6 +20,9 @@ from acquisition import framing as fr
 from facescan.errors import FacescanError
 
 log = logging.getLogger(__name__)
+
+# What a vanished port raises: pyserial's own error, the OS's, or termios's on a hung-up pty.
+LINE_ERRORS = (serial.SerialException, OSError, termios.error)
 
 
 class RigError(FacescanError):
@@ -108,7 +112,7 @@ class SerialRig:
             try:
                 self._port.reset_input_buffer()
                 self._port.write(wire)
-            except (serial.SerialException, OSError) as error:
+            except LINE_ERRORS as error:
                 raise RigError(f"rig on {self.port_name} disconnected while sending {name}: {error}") from None
             reply = self._read_reply(seq, self.reply_timeout + extra_wait)
             if reply is None:
@@ -134,7 +138,7 @@ class SerialRig:
         while time.monotonic() < deadline:
             try:
                 data = self._port.read(256)
-            except (serial.SerialException, OSError) as error:
+            except LINE_ERRORS as error:
                 raise RigError(f"rig on {self.port_name} disconnected: {error}") from None
             frames = self._decoder.feed(data) if data else self._decoder.idle()
             self.stats["garbage_bytes"] = self._decoder.garbage_bytes

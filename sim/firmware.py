@@ -6,7 +6,7 @@ opens a pty with `os.openpty`, prints nothing itself, and answers whatever
 arrives on it, applying the faults of a `FaultPlan` on the way out, the way a
 flaky cable or a buggy controller would.
 
-Exposures are delegated to `on_expose(pattern_index, frame_counter)`: the
+Exposures are delegated to `on_expose(spec, pattern_index, frame_counter)`: the
 simulated camera renders the pattern the projector shows *at that moment*, so
 a host that drives the sequence wrongly gets wrong frames, as on hardware.
 """
@@ -85,7 +85,7 @@ class FirmwareState:
     projector_width: int = 1024
     projector_height: int = 768
     protocol_version: int = fr.PROTOCOL_VERSION
-    on_expose: Callable[[int, int], None] | None = None
+    on_expose: Callable[[dict, int, int], None] | None = None
     pattern_count: int = 0
     spec: dict | None = None
     shown: int = fr.BLANK_PATTERN
@@ -158,7 +158,7 @@ class FirmwareState:
             return self._nak(command, 4, "no pattern set loaded")
         self.state = 3
         if self.on_expose is not None:
-            self.on_expose(self.shown, self.frame_counter)
+            self.on_expose(self.spec, self.shown, self.frame_counter)
         self.frame_counter += 1
         self.state = 2
         return self._reply(command, fr.ACK, fr.ack_payload(self.frame_counter))

@@ -20,7 +20,7 @@ def run_sequence(rig, count=6):
 
 def test_clean_line_runs_a_sequence_and_exposes_each_shown_pattern():
     exposed = []
-    state = FirmwareState(on_expose=lambda pattern, counter: exposed.append((pattern, counter)))
+    state = FirmwareState(on_expose=lambda spec, pattern, counter: exposed.append((pattern, counter)))
     with FirmwareServer(state) as fw, SerialRig(fw.port, reply_timeout=0.5) as rig:
         assert run_sequence(rig) == [1, 2, 3, 4, 5, 6]
         assert rig.info["firmware"] == "facescan-emu" and rig.info["projector_width"] == 1024
@@ -40,7 +40,7 @@ def test_probe_reports_firmware_and_status():
 @pytest.mark.parametrize("fault", ["garbage=0.5", "drop=0.3", "duplicate=0.5", "bad_crc=0.3", "out_of_sequence=0.3"])
 def test_line_faults_recover_within_bounded_retries(fault):
     exposed = []
-    state = FirmwareState(on_expose=lambda pattern, counter: exposed.append(pattern))
+    state = FirmwareState(on_expose=lambda spec, pattern, counter: exposed.append(pattern))
     plan = FaultPlan.parse(fault + ",seed=3")
     with FirmwareServer(state, plan) as fw, SerialRig(fw.port, reply_timeout=0.3, retries=6) as rig:
         run_sequence(rig)
