@@ -38,8 +38,12 @@ MOUTH_WINDOW_MM = ((-42.0, 42.0), (-82.0, -20.0))  # lateral, vertical (below th
 CAVITY_DEPTH_MM = 4.0           # a pixel this far behind the closed-over lip surface is inside the mouth
 OPEN_GAP_MM = 6.0               # lips this far apart on the midline: mouth open
 OPEN_AREA_MM2 = 25.0
+OPEN_SLIT_EXTENSION_MM = 5.0    # an open mouth's slit goes at most this far beyond the opening
+MAX_CORNER_ASYMMETRY_MM = 8.0   # one corner at most this much farther from the midline than the other
+MIN_MOUTH_WINDOW_SEEN = 0.6     # fraction of the mouth window that must have data
 SELLION_DEPTH_MM = 1.0         # the sellion: where the bridge profile gets this close to its deepest
 MAX_SLIT_GAP_MM = 8.0          # gaps in the traced mouth line up to this wide are bridged
+LIP_CONTRAST = 0.03             # texture difference (0..1) lips vs skin below which texture is not used
 SLIT_FADE = 0.15                # the slit ends where its concavity falls below this fraction of the centre's
 SLIT_STEP_MM = 1.0              # the slit moves at most this much vertically per mm sideways
 
@@ -180,6 +184,9 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     raw = hm.sample(hm.height, grid.reshape(-1, 2)).reshape(len(t), len(s))
     h = hm.sample(smooth_h, grid.reshape(-1, 2)).reshape(len(t), len(s))
     valid = np.isfinite(raw)
+    if valid.mean() < MIN_MOUTH_WINDOW_SEEN:
+        raise FacescanError(f"no mouth found below the nose: only {100 * valid.mean():.0f} % of the region where the "
+                            "mouth should be was scanned; is the lower face in view?")
     # Cavity: no return, or far behind the surface closed over it (teeth, tongue seen through the lips).
     floor = np.nanmin(h) if valid.any() else 0.0
     closed_over = ndimage.grey_closing(np.where(valid, h, floor - 30.0), footprint=_disk(6.0 / px))
@@ -212,7 +219,13 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     concavity = np.zeros_like(hs)
     concavity[1:-1] = (hs[2:] - 2 * hs[1:-1] + hs[:-2]) / (px * px)
     concavity[~valid] = 0.0
-    _track_slit(s, t, concavity, upper, lower, cols_open)
+    lip_like = _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity)
+    _track_slit(s, t, concavity, upper, lower, cols_open, lip_like)
+    if is_open:
+        # Parted lips part nearly to the corners: the slit beyond the opening is short.
+        open_s = s[cols_open]
+        beyond = (s < open_s.min() - OPEN_SLIT_EXTENSION_MM) | (s > open_s.max() + OPEN_SLIT_EXTENSION_MM)
+        upper[beyond] = lower[beyond] = np.nan
     # Short gaps (a column or two where neither the opening nor the slit was found) are bridged linearly.
     fin = np.isfinite(upper) & np.isfinite(lower)
     if fin.sum() >= 2:
@@ -231,11 +244,47 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     runs, n_runs = ndimage.label(keep)
     centre = runs[np.argmin(np.abs(s))] if keep[np.argmin(np.abs(s))] else np.bincount(runs[runs > 0]).argmax()
     keep = runs == centre
+    # A face is nearly symmetric: a corner much farther from the midline than the other is a run-away
+    # along a fold (nasolabial, chin); trim it.
+    left, right = -s[keep].min(), s[keep].max()
+    keep &= np.abs(s) <= min(left, right) + MAX_CORNER_ASYMMETRY_MM
     return _Mouth(s[keep], upper[keep], lower[keep], gap, is_open)
 
 
-def _track_slit(s, t, concavity, upper, lower, cols_open):
-    """Fill columns without an opening with the slit valley, tracked outwards from the opening or the centre."""
+def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity):
+    """(T, S) bool 'darker like lips' image of the mouth window, or None without usable texture contrast.
+
+    Lips are darker than the skin around them; the slit ends at the mouth
+    corners, where the dark lip region ends. The threshold lies between
+    the skin (75th percentile of the window) and a quarter of the way to the lips at the centre of the
+    mouth (median over 10 x 6 mm around the mouth line's middle).
+    """
+    if hm.albedo is None:
+        return None
+    tex = hm.sample(np.nan_to_num(hm.albedo, nan=0.0), grid.reshape(-1, 2)).reshape(valid.shape)
+    px = s[1] - s[0]
+    tex = ndimage.gaussian_filter(np.where(valid, tex, np.nanmedian(tex[valid]) if valid.any() else 0.0), 0.7 / px)
+    if cols_open.any():
+        t_mid = float(np.nanmedian(0.5 * (upper + lower)[cols_open]))
+    else:
+        mid = np.abs(s) < 5.0
+        rows = (t > -70.0) & (t < -22.0)
+        t_mid = float(t[np.flatnonzero(rows)[int(np.argmax(concavity[np.ix_(rows, mid)].mean(axis=1)))]])
+    box = (np.abs(s)[None, :] < 5.0) & (np.abs(t - t_mid)[:, None] < 3.0) & valid
+    if box.sum() < 10 or valid.sum() < 100:
+        return None
+    skin, lip = np.percentile(tex[valid], 75), np.median(tex[box])
+    if skin - lip < LIP_CONTRAST:
+        return None
+    return tex < skin - 0.25 * (skin - lip)
+
+
+def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None):
+    """Fill columns without an opening with the slit valley, tracked outwards from the opening or the centre.
+
+    Tracking stops where the valley fades (below SLIT_FADE of where it started)
+    or, with texture, where no lip-dark pixel lies within 3 mm of it.
+    """
     px = s[1] - s[0]
     band = max(1, int(np.ceil(SLIT_STEP_MM)))  # rows (px mm) per column (px mm)
     centre = int(np.argmin(np.abs(s)))
@@ -254,22 +303,32 @@ def _track_slit(s, t, concavity, upper, lower, cols_open):
         upper[centre] = lower[centre] = t[r]
         starts = [(centre, -1), (centre, +1)]
         ref_strength = concavity[r, centre]
+    max_misses = int(round(0.5 * MAX_SLIT_GAP_MM / px))
     for start, step in starts:
         r_prev = int(np.argmin(np.abs(t - 0.5 * (upper[start] + lower[start]))))
-        strength0 = ref_strength if ref_strength is not None else None
+        strength0 = ref_strength
+        misses = 0
         j = start + step
         while 0 <= j < len(s) and not cols_open[j] and not np.isfinite(upper[j]):
-            lo, hi = max(r_prev - band, 1), min(r_prev + band + 1, len(t) - 1)
+            reach = band * (misses + 1)
+            lo, hi = max(r_prev - reach, 1), min(r_prev + reach + 1, len(t) - 1)
             seg = concavity[lo:hi, j]
             if seg.size == 0:
                 break
             r = lo + int(np.argmax(seg))
             if strength0 is None:
                 strength0 = max(concavity[r, j], 1e-6)
-            if concavity[r, j] < SLIT_FADE * strength0:
-                break
-            upper[j] = lower[j] = t[r]
-            r_prev = r
+            weak = concavity[r, j] < SLIT_FADE * strength0
+            not_lip = lip_like is not None and not lip_like[max(r - 6, 0):r + 7, j].any()
+            if weak or not_lip:
+                # A short weak stretch (a dropout along the slit) is jumped over; a long one is the corner.
+                misses += 1
+                if misses > max_misses:
+                    break
+            else:
+                misses = 0
+                upper[j] = lower[j] = t[r]
+                r_prev = r
             j += step
 
 
