@@ -850,8 +850,24 @@ def scan_subject(out_dir, *, subject_seed: int, expression=None, resolution=(640
     tmp = out / (GROUND_TRUTH_FILE + ".partial.npz")
     truth.save(tmp)
     os.replace(tmp, out / GROUND_TRUTH_FILE)
+    if camera.gamma != 1.0:
+        _record_camera_gamma(out, camera.gamma)
     timings["write"] = time.perf_counter() - t
     return out
+
+
+def _record_camera_gamma(capture_dir: Path, gamma: float) -> None:
+    """Note a non-linear camera curve in capture.json's camera block (readers linearize with it)."""
+    import json
+
+    from acquisition.capture import CAPTURE_JSON
+
+    index = capture_dir / CAPTURE_JSON
+    doc = json.loads(index.read_text())
+    doc["camera"]["gamma"] = float(gamma)
+    tmp = index.with_name(CAPTURE_JSON + ".partial")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, index)
 
 
 def _size_pair(value, what: str) -> tuple:

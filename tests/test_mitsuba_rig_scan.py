@@ -71,6 +71,11 @@ def test_same_seed_same_frames(tmp_path, data_dir):
     b = read_capture(scan_subject(tmp_path / "b", seed=5, **kw)).frames
     c = read_capture(scan_subject(tmp_path / "c", seed=6, **kw)).frames
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+    # A gamma-encoding camera is recorded in capture.json, so the reader gets the same linear frames back.
+    from sim.camera_model import CameraModel
+    d = read_capture(scan_subject(tmp_path / "d", seed=5, camera=CameraModel(gamma=2.2), **kw)).frames
+    assert json.loads((tmp_path / "d" / "capture.json").read_text())["camera"]["gamma"] == 2.2
+    assert np.abs(d - a).max() < 0.01 and np.abs(d - a).mean() < 1e-3
 
 
 @pytest.mark.parametrize("argv, match", [
