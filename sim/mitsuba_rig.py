@@ -413,7 +413,7 @@ class SimulatedRig:
         z = mesh.vertices[:, 2]
         if z.max() <= 0:
             raise FacescanError("the mesh is behind the camera (all z <= 0 mm in the camera frame): "
-                                "place it in front, e.g. with sim.mitsuba_rig.place_face")
+                                "place it in front (sim.mitsuba_rig.subject_surface places a face)")
         mi = self._use_variant()
         subject = self._make_mesh(mesh, texture, uv)
         bsdf = mi.load_dict(self._bsdf_dict(self._albedo_texture(texture)))
@@ -518,7 +518,7 @@ class SimulatedRig:
         if hasattr(patterns, "to_dict"):
             from acquisition.patterns import generate_patterns
             Wp, Hp = self.geometry.projector_size
-            spec_size = tuple(int(v) for v in (patterns.projector if hasattr(patterns, "projector") else (Wp, Hp)))
+            spec_size = tuple(int(v) for v in patterns.projector_size)
             if spec_size != (Wp, Hp):
                 raise FacescanError(f"the pattern spec is for a {spec_size[0]}x{spec_size[1]} projector but the rig's "
                                     f"projector is {Wp}x{Hp}")

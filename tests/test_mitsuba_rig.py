@@ -256,7 +256,7 @@ def test_bad_input_is_refused(rig):
     with pytest.raises(FacescanError, match="NaN"):
         rig.render_pattern(np.full(PROJECTOR[::-1], np.nan))
     from acquisition.patterns import default_spec
-    with pytest.raises(FacescanError, match="projector"):
+    with pytest.raises(FacescanError, match="the pattern spec is for a 1024x768 projector"):
         rig.render_frames(None, default_spec(1024, 768))
     for spp in (0, 3, 8, 2.5):
         with pytest.raises(FacescanError, match="spp"):
