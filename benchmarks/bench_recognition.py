@@ -40,6 +40,8 @@ def main() -> int:
     parser.add_argument("--limit-subjects", type=int)
     parser.add_argument("--limit-expressions", type=int)
     parser.add_argument("--processes", type=int, default=2)
+    parser.add_argument("--points", type=int, default=2500, help="points of the remeshed crop")
+    parser.add_argument("--mds-max-scans", type=int, default=120, help="all-vs-all size for the MDS picture")
     parser.add_argument("--systems", default="rigid,r3-moments,r3-best,fusion")
     parser.add_argument("--fuse", default="rigid,r3-best", help="systems whose scores the fusion sums")
     args = parser.parse_args()
@@ -47,7 +49,7 @@ def main() -> int:
     scans = evaluation.select_scans(manifest, max_subjects=args.limit_subjects, max_expressions=args.limit_expressions)
     start = time.perf_counter()
     forms, failures = evaluation.canonize_dataset(args.dataset, scans, method="r3", radius=math.inf,
-                                                  cache_dir=args.cache, processes=args.processes)
+                                                  n_points=args.points, cache_dir=args.cache, processes=args.processes)
     canonize_wall = time.perf_counter() - start
     matcher_of = {"rigid": default_matcher("rigid"), "r3-moments": "moments", "r3-best": default_matcher("r3")}
     wanted = args.systems.split(",")
@@ -57,7 +59,8 @@ def main() -> int:
             continue
         matcher = get_matcher(matcher_of[system])
         start = time.perf_counter()
-        summary, extra = evaluation.evaluate_forms(forms, scans, matcher, plots_dir=args.plots, title=system)
+        summary, extra = evaluation.evaluate_forms(forms, scans, matcher, plots_dir=args.plots, title=system,
+                                                  mds_max_scans=args.mds_max_scans, processes=args.processes)
         summary["matching_wall_s"] = time.perf_counter() - start
         results[system] = dict(method="rigid" if system == "rigid" else "r3", matcher=matcher.name, **summary)
         extras[system] = extra
@@ -71,6 +74,12 @@ def main() -> int:
         gallery = [labels[i] for i in ok if labels[i].expression == "neutral"]
         probes = [labels[i] for i in ok if labels[i].expression != "neutral"]
         summary = evaluation.summarize(fused, probes, gallery)
+        failed = results[parts[0]]["failed_probes"]
+        if failed:  # as in evaluate_forms: a probe that could not be canonized is a rank-1 error
+            n = summary["n_probes"] + len(failed)
+            summary["rank1_error"] = (summary["rank1_error"] * summary["n_probes"] + len(failed)) / n
+            summary["n_probes"] = n
+        summary["failed_probes"] = failed
         summary["seconds_per_face"] = max(results[s]["seconds_per_face"] for s in parts)
         results["fusion"] = dict(method="fusion", matcher="+".join(results[s]["matcher"] for s in parts), **summary)
         p = np.array([l.subject for l in probes])
@@ -90,7 +99,7 @@ def main() -> int:
     for r in results.values():
         r["errors"] = r["errors"][:50]
     out = dict(dataset=args.dataset, expression_model=manifest.get("expression_model"), albedo=manifest.get("albedo"),
-               n_scans=len(scans), canonization_failures=failures, canonize_wall_s=canonize_wall,
+               n_scans=len(scans), n_points=args.points, canonization_failures=failures, canonize_wall_s=canonize_wall,
                targets=dict(best_rank1_error=0.02, best_eer=0.03),
                paper=dict(s3_rank1_error=0.0548, s3_eer=0.0709), systems=results, plots=str(plots))
     json.dump(out, sys.stdout, indent=2)

@@ -452,8 +452,28 @@ def cross_validated_scores(matcher_name: str, signatures: dict, labels: list[Sca
     return scores
 
 
+def _matrix_chunk(matcher_name: str, probes: list, gallery: list) -> np.ndarray:
+    from recognition.matchers import dissimilarity_matrix, get_matcher
+    return dissimilarity_matrix(get_matcher(matcher_name), probes, gallery)
+
+
+def parallel_dissimilarity_matrix(matcher, probes: list, gallery: list, *, processes: int = 2) -> np.ndarray:
+    """(P, G) dissimilarities, probe rows split over `processes` workers for pairwise (ICP-style) matchers.
+
+    Vectorized matchers (those with a ``matrix`` method) and small matrices run in this process.
+    """
+    from recognition.matchers import dissimilarity_matrix
+    if processes <= 1 or hasattr(matcher, "matrix") or len(probes) * len(gallery) < 200 or len(probes) < 2:
+        return dissimilarity_matrix(matcher, probes, gallery)
+    from multiprocessing import get_context
+    chunks = [list(c) for c in np.array_split(np.arange(len(probes)), processes * 4) if len(c)]
+    with get_context("spawn").Pool(processes) as pool:
+        parts = pool.starmap(_matrix_chunk, [(matcher.name, [probes[i] for i in c], gallery) for c in chunks])
+    return np.vstack(parts)
+
+
 def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, mds_max_scans: int = 300,
-                   title: str = "", folds: int = 3) -> tuple[dict, dict]:
+                   title: str = "", folds: int = 3, processes: int = 2) -> tuple[dict, dict]:
     """Signatures, probe-vs-gallery dissimilarities and the summary for canonical forms of a dataset.
 
     The neutral scan of each subject is the gallery; every other scan is a probe.
@@ -485,8 +505,8 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
     if trained:
         scores = cross_validated_scores(matcher.name, signatures, labels, probe_idx, gallery_idx, folds=folds)
     else:
-        scores = dissimilarity_matrix(matcher, probe_signatures, gallery_signatures)
-    t_match = (time.perf_counter() - start) / scores.size
+        scores = parallel_dissimilarity_matrix(matcher, probe_signatures, gallery_signatures, processes=processes)
+    t_match = (time.perf_counter() - start) / scores.size * (processes if not hasattr(matcher, "matrix") else 1)
     probes, gallery = [labels[i] for i in probe_idx], [labels[i] for i in gallery_idx]
     summary = summarize(scores, probes, gallery)
     if failed_probes:  # count unrecognisable probes against the system, not out of the statistics
@@ -524,7 +544,7 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
             name_note = " (metric fitted on these scans)"
         else:
             name_note = ""
-        all_vs_all = dissimilarity_matrix(matcher, chosen_signatures, chosen_signatures)
+        all_vs_all = parallel_dissimilarity_matrix(matcher, chosen_signatures, chosen_signatures, processes=processes)
         plot_mds_map(all_vs_all, [labels[i] for i in chosen], plots_dir / f"mds_{name}.png",
                      title=f"{name}: {len(subjects_seen)} subjects, {len(chosen)} scans{name_note}")
         summary["plots"] = sorted(str(p) for p in plots_dir.glob(f"*_{name}.png"))

@@ -74,9 +74,9 @@ def scan(data_dir):
 
 def test_canonize_r3_and_rigid_on_a_scan(scan):
     surface, _ = scan
-    form = cz.canonize(surface, space="r3", n_points=1500)
+    form = cz.canonize(surface, space="r3", n_points=1000)
     assert form.space == "r3" and math.isinf(form.radius)
-    assert 1000 < form.n_points < 2200
+    assert 800 < form.n_points < 1300
     assert {"clean", "landmarks", "crop", "geodesics", "embed", "total"} <= set(form.meta["timings"])
     parts = sum(form.meta["timings"][k] for k in ("clean", "landmarks", "crop", "geodesics", "embed"))
     assert parts <= form.meta["timings"]["total"] + 1e-6
@@ -89,6 +89,6 @@ def test_canonize_r3_and_rigid_on_a_scan(scan):
     canon = np.linalg.norm(form.points[i[pick]] - form.points[j[pick]], axis=1)
     chord = np.linalg.norm(form.surface_points[i[pick]] - form.surface_points[j[pick]], axis=1)
     assert np.median(canon / chord) > 0.97
-    rigid = cz.canonize(surface, space="rigid", n_points=1500)
+    rigid = cz.canonize(surface, space="rigid", n_points=1000)
     assert rigid.meta["method"] == "rigid" and "geodesics" not in rigid.meta["timings"]
     assert np.array_equal(rigid.points, rigid.surface_points)

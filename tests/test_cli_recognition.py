@@ -14,6 +14,7 @@ from facescan.cli import main
 from recognition.canonical import CanonicalForm
 
 PROJECT = Path(__file__).resolve().parents[1]
+POINTS = 1000  # a coarser crop than the default 2500 keeps the suite fast; the pipeline is the same
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,8 @@ def evaluated(tiny):
     root, dataset = tiny
     plots = root / "plots"
     from recognition.cli import run_eval
-    result = run_eval(dataset, method="r3", cache=root / "forms", processes=2, plots=plots, progress=False)
+    result = run_eval(dataset, method="r3", cache=root / "forms", processes=2, plots=plots, progress=False,
+                      n_points=POINTS)
     return root, dataset, result
 
 
@@ -56,13 +58,14 @@ def test_eval_json_has_the_contract_keys_and_plots(evaluated):
     assert len(forms) == 4
     form = CanonicalForm.load(forms[0])
     assert {"clean", "landmarks", "crop", "geodesics", "embed", "total"} <= set(form.meta["timings"])
-    assert form.space == "r3" and 1000 < form.n_points < 4000
+    assert form.space == "r3" and 0.8 * POINTS < form.n_points < 1.3 * POINTS
 
 
 def test_eval_cli_reuses_the_cache(evaluated, capsys):
     root, dataset, result = evaluated
     before = {p: p.stat().st_mtime_ns for p in (root / "forms").glob("*.npz")}
-    code, out, _ = run(["eval", "--dataset", dataset, "--method", "r3", "--cache", root / "forms", "--json"], capsys)
+    code, out, _ = run(["eval", "--dataset", dataset, "--method", "r3", "--cache", root / "forms", "--json",
+                      "--points", POINTS], capsys)
     assert code == 0
     again = json.loads(out)
     assert again["rank1_error"] == result["rank1_error"] and again["eer"] == result["eer"]
@@ -72,7 +75,7 @@ def test_eval_cli_reuses_the_cache(evaluated, capsys):
 def test_canonize_enroll_identify_verify(evaluated, capsys, tmp_path):
     root, dataset, _ = evaluated
     form_path = tmp_path / "s000_e00.npz"
-    code, out, _ = run(["canonize", dataset / "s000_e00.ply", "--out", form_path, "--json"], capsys)
+    code, out, _ = run(["canonize", dataset / "s000_e00.ply", "--out", form_path, "--json", "--points", POINTS], capsys)
     assert code == 0 and form_path.is_file()
     summary = json.loads(out)
     assert summary["space"] == "r3" and summary["timings"]["total"] > 0
@@ -84,7 +87,8 @@ def test_canonize_enroll_identify_verify(evaluated, capsys, tmp_path):
     assert code == 2 and "--replace" in err
     assert run(["enroll", "--gallery", gallery, "--name", "one", neutral_1, "--replace"], capsys)[0] == 0
 
-    code, out, _ = run(["identify", "--gallery", gallery, dataset / "s000_e01.ply", "--json"], capsys)  # full pipeline
+    code, out, _ = run(["identify", "--gallery", gallery, dataset / "s000_e01.ply", "--json", "--points", POINTS],
+                       capsys)  # the full pipeline from a PLY
     assert code == 0
     ranked = json.loads(out)["matches"]
     assert [m["name"] for m in ranked][0] == "zero" and len(ranked) == 2
