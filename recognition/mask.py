@@ -265,44 +265,62 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     return crop
 
 
-def _crop(mesh: Surface, inside: np.ndarray) -> FaceCrop:
-    """Keep the vertices inside the mask, check the result is one piece containing nose and sellion."""
-    if not (inside[0] and inside[1]):
-        raise FacescanError("the geodesic mask does not contain the nose tip and the sellion")
-    sub = mesh.submesh(inside)
-    n, label = face_components(sub)
-    used = np.zeros(sub.n_vertices, bool)
-    used[sub.faces.ravel()] = True
+def check_connected(surface: Surface, *, anchors=(0, 1), speck_fraction: float = SPECK_FRACTION) -> Surface:
+    """The piece of `surface` holding the `anchors` vertices; FacescanError if the mesh is really in pieces.
+
+    Specks (pieces under `speck_fraction` of the vertices) are dropped; a
+    larger second piece, or anchors in different pieces, is an error: a
+    disconnected mask would make some geodesic distances infinite.
+    """
+    n, label = face_components(surface)
+    used = np.zeros(surface.n_vertices, bool)
+    used[surface.faces.ravel()] = True
     size = np.bincount(label[used], minlength=n)
-    main = label[0]
-    if label[1] != main:
+    main = label[anchors[0]]
+    if any(label[a] != main for a in anchors):
         raise FacescanError("the geodesic mask is disconnected: nose tip and sellion fall in different pieces "
                             "(a hole across the nasal bridge?); check the scan and the landmarks")
     others = size.copy()
     others[main] = 0
-    if others.max(initial=0) > SPECK_FRACTION * sub.n_vertices:
+    if others.max(initial=0) > speck_fraction * surface.n_vertices:
         raise FacescanError(f"the geodesic mask is disconnected: a second piece of {int(others.max())} vertices "
                             f"beside the face's {int(size[main])}; the lip cut or a hole splits the face")
-    sub = sub.submesh(label == main)
+    return surface.submesh(label == main) if (label != main).any() else surface
+
+
+def _crop(mesh: Surface, inside: np.ndarray) -> FaceCrop:
+    """Keep the vertices inside the mask, check the result is one piece containing nose and sellion."""
+    if not (inside[0] and inside[1]):
+        raise FacescanError("the geodesic mask does not contain the nose tip and the sellion")
+    sub = check_connected(mesh.submesh(inside))
     return FaceCrop(surface=sub, landmarks={"nose_tip": 0, "sellion": 1}, lip_cut=np.zeros(0, np.int64))
 
 
 def _lip_landmarks(surface: Surface, lip_cut: np.ndarray, landmarks: Landmarks) -> dict:
-    """Cut-border vertices nearest the midline upper/lower lip points and the two mouth corners."""
+    """Cut-border vertices: upper_lip / lower_lip (nearest the midline on each side of the mouth line), corners.
+
+    A border vertex is on the upper side when it lies above the mouth line
+    (the middle of the inner lip contour's upper and lower lines) at its
+    lateral position, in the face-aligned frame of the landmarks.
+    """
     if lip_cut.size == 0:
         return {}
     P = landmarks.positions
-    upper, lower = np.asarray(P["lip_upper"]), np.asarray(P["lip_lower"])
-    targets = {"upper_lip": upper[len(upper) // 2], "lower_lip": lower[len(lower) // 2],
-               "mouth_left": P["mouth_corners"][0], "mouth_right": P["mouth_corners"][1]}
-    V = surface.vertices[lip_cut]
-    out = {k: int(lip_cut[np.argmin(np.linalg.norm(V - p, axis=1))]) for k, p in targets.items()}
-    if out["upper_lip"] == out["lower_lip"]:
-        # Both lips met at one vertex: take the lower from the border vertices below the upper one.
-        below = (V - surface.vertices[out["upper_lip"]]) @ landmarks.frame[1] < 0
-        if below.any():
-            cand = lip_cut[below]
-            out["lower_lip"] = int(cand[np.argmin(np.linalg.norm(surface.vertices[cand] - targets["lower_lip"], axis=1))])
+    frame, origin = landmarks.frame, P["nose_tip"]
+    local = lambda X: (np.asarray(X).reshape(-1, 3) - origin) @ frame.T  # noqa: E731
+    upper, lower = local(P["lip_upper"]), local(P["lip_lower"])
+    v = local(surface.vertices[lip_cut])
+    order = np.argsort(upper[:, 0])
+    middle = 0.5 * (np.interp(v[:, 0], upper[order, 0], upper[order, 1])
+                    + np.interp(v[:, 0], lower[np.argsort(lower[:, 0]), 0], lower[np.argsort(lower[:, 0]), 1]))
+    above = v[:, 1] > middle
+    out = {}
+    for name, side in (("upper_lip", above), ("lower_lip", ~above)):
+        if side.any():
+            out[name] = int(lip_cut[side][np.argmin(np.abs(v[side, 0]))])
+    corners = local(P["mouth_corners"])
+    for name, corner in (("mouth_left", corners[0]), ("mouth_right", corners[1])):
+        out[name] = int(lip_cut[np.argmin(np.linalg.norm(v[:, :2] - corner[:2], axis=1))])
     return out
 
 

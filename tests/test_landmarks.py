@@ -6,7 +6,7 @@ import pytest
 from facescan.errors import FacescanError
 from recognition import preprocess as pp
 from recognition.landmarks import Landmarks, find_landmarks
-from test_preprocess_support import model_scan
+from test_preprocess_support import model_scan, prepared
 
 CASES = [("neutral", (0.0, 0.0, 0.0)), ("open", (4.0, -3.0, 3.0)), ("smile", (-4.0, 2.0, -3.0))]
 
@@ -14,9 +14,8 @@ CASES = [("neutral", (0.0, 0.0, 0.0)), ("open", (4.0, -3.0, 3.0)), ("smile", (-4
 @pytest.fixture(scope="module", params=CASES, ids=[c[0] for c in CASES])
 def found(request, face_model):
     expression, pose = request.param
-    surface, truth, _ = model_scan(face_model, seed=5, expression=expression, pose=pose)
-    cleaned = pp.clean(surface)
-    return expression, cleaned, find_landmarks(cleaned), truth
+    cleaned, landmarks, truth, _ = prepared(face_model, seed=5, expression=expression, pose=pose)
+    return expression, cleaned, landmarks, truth
 
 
 def test_nose_tip_and_sellion(found):

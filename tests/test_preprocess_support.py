@@ -48,3 +48,19 @@ def test_model_scan_sees_the_face(face_model):
     # Without defects the scan passes within a pixel of the true nose tip, ~600 mm in front of the camera.
     assert np.linalg.norm(surface.vertices - truth["nose_tip"], axis=1).min() < 1.0
     assert 590 < truth["nose_tip"][2] < 610
+
+
+_PREPARED = {}
+
+
+def prepared(model, *, seed=5, expression="neutral", pose=(0.0, 0.0, 0.0)):
+    """(cleaned Surface, Landmarks, truth, camera-frame model vertices), cached per session (tests share scans)."""
+    from recognition.landmarks import find_landmarks
+    from recognition.preprocess import clean
+
+    key = (seed, expression, tuple(pose))
+    if key not in _PREPARED:
+        surface, truth, cam = model_scan(model, seed=seed, expression=expression, pose=pose)
+        cleaned = clean(surface)
+        _PREPARED[key] = (cleaned, find_landmarks(cleaned), truth, cam)
+    return _PREPARED[key]
