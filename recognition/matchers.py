@@ -269,15 +269,15 @@ def _squared_distances(p: np.ndarray, g: np.ndarray) -> np.ndarray:
 class LearnedMatcher(Matcher):
     """A vector signature compared in a subspace learned on a training split: Fisher LDA ('lda') or PCA ('pca').
 
-    `fit` centres the training signatures, keeps the principal axes holding `variance` of the
-    variance (at most N - C of them for LDA, so the within-class scatter is invertible), and for
-    LDA solves the generalized eigenproblem S_b v = lambda (S_w + eps) v, keeping C - 1 axes
+    `fit` centres the training signatures and keeps their principal axes: for PCA those holding
+    `variance` of the variance, for LDA all up to N - C (so the within-class scatter is invertible);
+    LDA then solves the generalized eigenproblem S_b v = lambda (S_w + eps) v, keeping C - 1 axes
     (within-class whitened). Dissimilarity: squared Euclidean distance of projections.
     """
 
     trainable = True
 
-    def __init__(self, kind: str, base: Matcher, *, variance: float = 0.99, regularization: float = 1e-3):
+    def __init__(self, kind: str, base: Matcher, *, variance: float = 0.99, regularization: float = 1e-6):
         if kind not in ("lda", "pca"):
             raise FacescanError(f"learned metric kind must be 'lda' or 'pca', got {kind!r}")
         self.kind, self.base = kind, base
@@ -303,10 +303,14 @@ class LearnedMatcher(Matcher):
         xc = x - self.mean
         u, s, vt = np.linalg.svd(xc, full_matrices=False)
         var = s ** 2
-        keep = int(np.searchsorted(np.cumsum(var) / var.sum(), self.variance) + 1)
+        rank = int((var > var[0] * 1e-12).sum())
         if self.kind == "lda":
-            keep = min(keep, len(x) - len(classes))
-        keep = max(1, min(keep, int((var > var[0] * 1e-12).sum())))
+            # every non-degenerate axis the scatter allows: a variance cut would drop exactly the
+            # low-variance axes where identity often lives
+            keep = min(rank, len(x) - len(classes))
+        else:
+            keep = int(np.searchsorted(np.cumsum(var) / var.sum(), self.variance) + 1)
+        keep = max(1, min(keep, rank))
         basis = vt[:keep].T  # (d, r)
         if self.kind == "pca":
             self.projection = basis
