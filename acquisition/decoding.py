@@ -106,13 +106,14 @@ def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, ma
     That sum is zero for linear optics, so its spread (robust: 1.4826 MAD) is
     the noise of four frames: sigma = spread / 2. Returns 0 without lit pixels.
     """
-    flat = np.flatnonzero(lit)
-    if flat.size == 0:
+    # A regular subgrid of pixels is a fair sample and costs no index arrays.
+    step = max(1, int(np.sqrt(lit.size / max_samples)))
+    sub = lit[::step, ::step]
+    if not sub.any():
         return 0.0
-    sample = flat[:: max(1, flat.size // max_samples)]
-    wb = frames[spec.white_index].ravel()[sample] + frames[spec.black_index].ravel()[sample]
-    pairs = spec.gray_pairs("columns")[:4]
-    r = np.concatenate([frames[i].ravel()[sample] + frames[j].ravel()[sample] - wb for i, j in pairs])
+    wb = (frames[spec.white_index, ::step, ::step] + frames[spec.black_index, ::step, ::step])[sub]
+    pairs = spec.gray_pairs("columns")[:2]
+    r = np.concatenate([(frames[i, ::step, ::step] + frames[j, ::step, ::step])[sub] - wb for i, j in pairs])
     return float(1.4826 * np.median(np.abs(r - np.median(r))) / 2.0)
 
 

@@ -51,7 +51,9 @@ def _distort(x, y, d):
     """OpenCV's distortion of normalized coordinates (x, y) -> (xd, yd), d = `_padded_dist`."""
     r2 = x * x + y * y
     r4 = r2 * r2
-    radial = (1.0 + d[0] * r2 + d[1] * r4 + d[4] * r4 * r2) / (1.0 + d[5] * r2 + d[6] * r4 + d[7] * r4 * r2)
+    radial = 1.0 + d[0] * r2 + d[1] * r4 + d[4] * r4 * r2
+    if d[5] != 0.0 or d[6] != 0.0 or d[7] != 0.0:     # the rational model's denominator, rarely used
+        radial /= 1.0 + d[5] * r2 + d[6] * r4 + d[7] * r4 * r2
     xd = x * radial + 2.0 * d[2] * x * y + d[3] * (r2 + 2.0 * x * x) + d[8] * r2 + d[9] * r4
     yd = y * radial + d[2] * (r2 + 2.0 * y * y) + 2.0 * d[3] * x * y + d[10] * r2 + d[11] * r4
     return xd, yd
@@ -94,7 +96,7 @@ def _column_t(r0, r1, r2, u, v, R, T, K, Kinv, d):
     """Distance factor t along camera ray r such that t*r projects (with distortion) onto projector column u.
 
     Starts from the plane of the undistorted column at row v, then Newton's
-    method on the distorted projected column (finite-difference slope).
+    method on the distorted projected column (chord method: finite-difference slope of the first step).
     """
     a0 = R[0, 0] * r0 + R[0, 1] * r1 + R[0, 2] * r2
     a1 = R[1, 0] * r0 + R[1, 1] * r1 + R[1, 2] * r2
@@ -105,20 +107,24 @@ def _column_t(r0, r1, r2, u, v, R, T, K, Kinv, d):
     if abs(denom) < 1e-12:
         return np.nan
     t = -(T[0] - xn * T[2]) / denom
+    slope = 0.0
     for _ in range(30):
         z = t * a2 + T[2]
         if not z > 0.0:
             return np.nan
         xd, yd = _distort((t * a0 + T[0]) / z, (t * a1 + T[1]) / z, d)
         g = K[0, 0] * xd + K[0, 1] * yd + K[0, 2] - u
-        if abs(g) < 1e-9:
+        if abs(g) < 1e-7:      # px; ~1e-7 mm of depth, far below any decoder's noise
             return t
-        dt = 1e-7 * abs(t) + 1e-9
-        z2 = (t + dt) * a2 + T[2]
-        xd2, yd2 = _distort(((t + dt) * a0 + T[0]) / z2, ((t + dt) * a1 + T[1]) / z2, d)
-        slope = (K[0, 0] * (xd2 - xd) + K[0, 1] * (yd2 - yd)) / dt
         if slope == 0.0:
-            return np.nan
+            # Chord method: the slope from the first step serves all later ones (it barely changes
+            # over the sub-pixel steps that follow), one distortion evaluation per step.
+            dt = 1e-7 * abs(t) + 1e-9
+            z2 = (t + dt) * a2 + T[2]
+            xd2, yd2 = _distort(((t + dt) * a0 + T[0]) / z2, ((t + dt) * a1 + T[1]) / z2, d)
+            slope = (K[0, 0] * (xd2 - xd) + K[0, 1] * (yd2 - yd)) / dt
+            if slope == 0.0:
+                return np.nan
         step = g / slope
         t -= step
         if abs(step) < 1e-13 * abs(t):
@@ -307,17 +313,30 @@ def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, pixel_angle: fl
     -------
     (H, W) bool
     """
+    out = np.empty_like(valid)
+    _edges_kernel(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(valid), max_slope * pixel_angle, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _edges_kernel(points, valid, limit_per_mm, out):
     H, W = valid.shape
-    r = np.where(valid, np.linalg.norm(points, axis=2), np.nan)
-    rp = np.pad(r, 1, constant_values=np.nan)
-    jump = np.zeros((H, W), bool)
-    limit = max_slope * pixel_angle * r
-    with np.errstate(invalid="ignore"):
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                if dr or dc:
-                    jump |= np.abs(rp[1 + dr:1 + dr + H, 1 + dc:1 + dc + W] - r) > limit
-    return valid & ~jump
+    rng = np.empty((H, W))
+    for r in range(H):
+        for c in range(W):
+            rng[r, c] = np.sqrt(points[r, c, 0] ** 2 + points[r, c, 1] ** 2 + points[r, c, 2] ** 2) \
+                if valid[r, c] else np.nan
+    for r in range(H):
+        for c in range(W):
+            keep = valid[r, c]
+            if keep:
+                limit = limit_per_mm * rng[r, c]
+                for dr in range(-1, 2):
+                    for dc in range(-1, 2):
+                        rr, cc = r + dr, c + dc
+                        if 0 <= rr < H and 0 <= cc < W and valid[rr, cc] and abs(rng[rr, cc] - rng[r, c]) > limit:
+                            keep = False
+            out[r, c] = keep
 
 
 def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "column",
