@@ -696,6 +696,25 @@ class SimulatedRig:
             frames[k] = camera.capture(radiance[k], rng=rng).astype(np.float32) * scale
         return frames
 
+    def capture_frame(self, spec, k: int, *, camera, ambient: float = 0.0, seed: int = 0) -> np.ndarray:
+        """Frame `k` of pattern set `spec` alone (for streaming one frame at a time, e.g. through firmware).
+
+        Equal to frame k of ``capture(spec, ...)`` with the same camera, ambient and seed.
+
+        Returns
+        -------
+        (H, W) float32 in [0, 1]
+        """
+        from acquisition.patterns import generate_patterns
+
+        if not 0 <= int(k) < spec.n_frames:
+            raise FacescanError(f"frame index {k} is outside the pattern set (0..{spec.n_frames - 1})")
+        cached = getattr(self, "_pattern_cache", (None, None))
+        if cached[0] != spec:
+            cached = (spec, generate_patterns(spec))
+            self._pattern_cache = cached
+        return self.capture(cached[1][int(k)], camera=camera, ambient=ambient, seed=seed, first_index=int(k))[0]
+
     def describe(self) -> dict:
         """JSON-ready description of the rig (geometry, rendering and projector settings)."""
         g = self.geometry

@@ -185,6 +185,15 @@ def test_single_frames_equal_the_batch(rig):
                         for k in range(4)])
     np.testing.assert_allclose(singles, batch, atol=1.5 / camera.max_code)
     assert not np.array_equal(batch[0], batch[1])
+    # The same through a pattern spec, frame by frame.
+    from acquisition.patterns import PatternSpec
+    spec = PatternSpec(*PROJECTOR, stripe=8, rows=False, phase_steps=4)
+    full = rig.capture(spec, camera=camera, seed=4)
+    for k in (0, spec.white_index, spec.n_frames - 1):
+        np.testing.assert_allclose(rig.capture_frame(spec, k, camera=camera, seed=4), full[k],
+                                   atol=1.5 / camera.max_code)
+    with pytest.raises(FacescanError, match="outside the pattern set"):
+        rig.capture_frame(spec, spec.n_frames, camera=camera)
 
 
 def test_gray_code_plane_decodes_to_the_right_depth(rig):
