@@ -20,10 +20,16 @@ what make it exact (each is checked by a test that renders a known point):
 Rendering is linear in the projected image and the camera is monochrome, so
 three patterns travel in one render as the R, G and B channels of the
 projector bitmap (the subject's albedo is gray, the same in every channel):
-a 46-pattern scan costs 16 renders. Every render of one scan uses the same
-sampler seed, so each camera pixel integrates the same sub-pixel positions in
-every frame, as a real pixel integrates the same area; noise that differs from
-frame to frame is the camera model's job (`sim.camera_model`).
+the default 38-pattern set costs 13 renders. The sampler puts each pixel's
+samples on a fixed regular sub-pixel grid, so every frame integrates the same
+pixel area around the pixel centre, as a real pixel does; noise that differs
+from frame to frame is the camera model's job (`sim.camera_model`).
+
+The projector bitmap has 2x2 texels per projector pixel, blurred by the lens
+(0.5 px) and looked up bilinearly: crisp nearest-neighbour texels would make
+the projected sinusoids staircases and bias phase decoding by up to half a
+projector pixel. Ground truth is a ray cast through each pixel centre on the
+same mesh (exact), with projector visibility by a shadow ray.
 
 Radiance units: the projector's scale is set so that a white projector pixel
 on a white (albedo 1) Lambertian surface facing it at the convergence point
@@ -36,7 +42,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
