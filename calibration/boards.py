@@ -231,7 +231,7 @@ def detect_board(image: np.ndarray, board: BoardSpec, *, min_corners: int = 6) -
     size = (gray.shape[1], gray.shape[0])
     if board.kind == "chessboard":
         return _detect_chessboard(gray, board, size)
-    return _detect_charuco(gray, board, size, min_corners=min_corners)
+    return _detect_charuco(gray, np.asarray(image), board, size, min_corners=min_corners)
 
 
 def _detect_chessboard(gray: np.ndarray, board: BoardSpec, size: tuple[int, int]) -> BoardDetection:
@@ -265,7 +265,8 @@ def _subpix_window(corners: np.ndarray, pattern: tuple[int, int]) -> tuple[int, 
     return (half, half)
 
 
-def _detect_charuco(gray: np.ndarray, board: BoardSpec, size: tuple[int, int], *, min_corners: int) -> BoardDetection:
+def _detect_charuco(gray: np.ndarray, image: np.ndarray, board: BoardSpec, size: tuple[int, int], *,
+                    min_corners: int) -> BoardDetection:
     aruco_board = board.charuco_board()
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -278,10 +279,33 @@ def _detect_charuco(gray: np.ndarray, board: BoardSpec, size: tuple[int, int], *
                                  f"{max(int(min_corners), 4)}: check the board and dictionary given with --board, "
                                  "and that the board is lit and in focus")
     ids = ids.reshape(-1).astype(np.int64)
-    points = corners.reshape(-1, 2).astype(np.float64)
-    # The detector interpolates corners from the markers and refines them with cornerSubPix.
     object_points = np.asarray(aruco_board.getChessboardCorners(), dtype=np.float64)[ids]
+    points = _refine_charuco(image, corners.reshape(-1, 2).astype(np.float64), object_points, board)
     return BoardDetection(points, object_points, ids, (board.rows - 1, board.cols - 1), size)
+
+
+def _refine_charuco(image: np.ndarray, points: np.ndarray, object_points: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """Sharpen ChArUco corners with cornerSubPix on the full-precision image.
+
+    The detector refines on the 8-bit image with a fixed window. Here the window
+    is as large as the white margin between a corner and the nearest marker
+    allows (a marker inside the window would pull the corner), measured in this
+    image from the corner spacing, and the image keeps its full bit depth.
+    """
+    if len(points) < 2:
+        return points
+    d_obj = np.linalg.norm(object_points[:, None, :2] - object_points[None, :, :2], axis=2)
+    d_img = np.linalg.norm(points[:, None] - points[None], axis=2)
+    one_square = np.abs(d_obj - board.square_mm) < 1e-6 * board.square_mm
+    if not one_square.any():
+        return points
+    px_per_square = float(np.median(d_img[one_square]))
+    margin_px = px_per_square * (board.square_mm - board.marker_mm) / (2.0 * board.square_mm)
+    half = int(np.clip(np.floor(0.85 * margin_px), 2, 15))
+    gray = np.asarray(image, dtype=np.float32)
+    refined = cv2.cornerSubPix(gray, points.astype(np.float32).reshape(-1, 1, 2), (half, half), (-1, -1),
+                               _SUBPIX_CRITERIA)
+    return refined.reshape(-1, 2).astype(np.float64)
 
 
 def render_board(board: BoardSpec, *, px_per_mm: float, margin_mm: float = 0.0) -> np.ndarray:

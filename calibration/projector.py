@@ -95,9 +95,10 @@ def _surrounds(offsets: np.ndarray, minimum: int) -> bool:
     two opposite quadrants; samples there bracket the corner so the homography
     interpolates rather than extrapolates.
     """
-    right, down = offsets[:, 0] > 0, offsets[:, 1] > 0
-    q = [np.count_nonzero(right & down), np.count_nonzero(~right & ~down),
-         np.count_nonzero(~right & down), np.count_nonzero(right & ~down)]
+    right, left = offsets[:, 0] > 0, offsets[:, 0] < 0
+    down, up = offsets[:, 1] > 0, offsets[:, 1] < 0
+    q = [np.count_nonzero(right & down), np.count_nonzero(left & up),
+         np.count_nonzero(left & down), np.count_nonzero(right & up)]
     return (min(q[0], q[1]) >= minimum) or (min(q[2], q[3]) >= minimum)
 
 

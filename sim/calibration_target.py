@@ -37,7 +37,7 @@ from calibration.boards import BoardSpec, board_origin_mm, parse_board, render_b
 from calibration.model import save_calibration
 from facescan.errors import FacescanError
 
-DEFAULT_BOARD = "charuco:7x9:24:18:DICT_4X4_50"
+DEFAULT_BOARD = "charuco:7x9:30:18:DICT_4X4_50"
 TARGET_JSON = "target.json"
 TRUTH_FILE = "true_calibration.yaml"
 TEXTURE_PX_PER_MM = 8.0
@@ -48,10 +48,13 @@ PAPER_ALBEDO = 0.85
 # Tilts (about x, about y, in-plane) in degrees and depth offsets (mm) of the standard pose set: every
 # view tilted differently so focal length, principal point and distortion are all observable.
 _BASE_POSES = (
-    (0.0, 0.0, 0.0, 0.0), (28.0, 0.0, 4.0, -40.0), (-28.0, 0.0, -4.0, 40.0), (0.0, 30.0, 6.0, -20.0),
-    (0.0, -30.0, -6.0, 20.0), (20.0, 22.0, 12.0, 60.0), (-20.0, -22.0, -12.0, -60.0), (22.0, -20.0, 8.0, 0.0),
-    (-22.0, 20.0, -8.0, 30.0), (12.0, 12.0, 20.0, -50.0), (-12.0, -12.0, -20.0, 70.0), (32.0, 10.0, 0.0, 10.0),
+    (0.0, 0.0, 0.0, 0.0), (40.0, 0.0, 4.0, -40.0), (-40.0, 0.0, -4.0, 40.0), (0.0, 40.0, 6.0, -20.0),
+    (0.0, -40.0, -6.0, 20.0), (30.0, 30.0, 12.0, 60.0), (-30.0, -30.0, -12.0, -60.0), (30.0, -30.0, 8.0, 0.0),
+    (-30.0, 30.0, -8.0, 30.0), (15.0, 15.0, 20.0, -50.0), (-15.0, -15.0, -20.0, 70.0), (42.0, 12.0, 0.0, 10.0),
 )
+# Calibration exposure: white paper at the convergence distance near 70 % of full scale, because clipped
+# whites shift the corners a sensor finds.
+TARGET_EXPOSURE = 0.8
 
 
 @dataclass(frozen=True)
@@ -158,7 +161,7 @@ def render_target(out_dir: str | Path, *, n_poses: int = 8, board: BoardSpec | s
     n_poses : int
         Board poses (>= 6 for a calibration that pins every parameter down).
     board : BoardSpec or str
-        The printed board (default a ChArUco 7x9, 24 mm squares, 4x4 markers).
+        The printed board (default a ChArUco 7x9, 30 mm squares, 18 mm 4x4 markers).
     resolution, projector : (int, int)
         Camera and projector (width, height), px (used when `rig` is None).
     spp : int
@@ -168,6 +171,7 @@ def render_target(out_dir: str | Path, *, n_poses: int = 8, board: BoardSpec | s
     patterns : PatternSpec, optional
         Default `acquisition.patterns.default_spec(*projector)` (Gray code + 4-step phase on both axes).
     camera : sim.camera_model.CameraModel, optional
+        Default: the standard camera at exposure TARGET_EXPOSURE (no clipped whites).
     ambient : float
         Ambient light level (fraction of the projector's white).
     rig : sim.mitsuba_rig.SimulatedRig, optional
@@ -194,7 +198,7 @@ def render_target(out_dir: str | Path, *, n_poses: int = 8, board: BoardSpec | s
     if tuple(spec.projector_size) != tuple(rig.geometry.projector_size):
         raise FacescanError(f"the pattern spec is for a {spec.projector_width}x{spec.projector_height} projector, the "
                             f"rig's is {rig.geometry.projector_size[0]}x{rig.geometry.projector_size[1]}")
-    camera = camera or CameraModel()
+    camera = camera or CameraModel(exposure=TARGET_EXPOSURE)
     geometry = rig.geometry
     # Centre the boards between the camera axis and the projector's, where both see them whole.
     poses = target_poses(board, n_poses, distance_mm=geometry.convergence_mm, lateral_mm=0.0, seed=seed)
