@@ -529,11 +529,13 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
         name = title or getattr(matcher, "name", "matcher")
         plot_roc({name: (genuine, impostor)}, plots_dir / f"roc_{name}.png", title=f"ROC: {name}")
         plot_cmc({name: summary["cmc"]}, plots_dir / f"cmc_{name}.png", title=f"CMC: {name}")
-        # Fig. 6 wants all-vs-all: keep whole subjects until the matrix would get too costly.
+        # Fig. 6 wants all-vs-all: keep whole subjects until a pairwise (ICP-style) matrix would
+        # get too costly; vectorized signatures are cheap enough for every scan.
+        cap = mds_max_scans if not hasattr(matcher, "matrix") else max(mds_max_scans, len(ok))
         chosen, subjects_seen = [], []
         for i in ok:
             if labels[i].subject not in subjects_seen:
-                if len(chosen) + sum(1 for j in ok if labels[j].subject == labels[i].subject) > mds_max_scans:
+                if len(chosen) + sum(1 for j in ok if labels[j].subject == labels[i].subject) > cap:
                     continue
                 subjects_seen.append(labels[i].subject)
             if labels[i].subject in subjects_seen:
