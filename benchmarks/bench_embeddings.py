@@ -89,13 +89,27 @@ def load_crops(cache: Path):
     return crops
 
 
+CPU = {}  # id(result) -> CPU seconds (all threads) of the best run
+
+
 def best_time(function, repeat):
+    """(best wall seconds, value); the CPU seconds of that run (all threads) go to CPU[id(value)].
+
+    On a shared machine the wall time is inflated by other jobs; CPU time is the work done.
+    """
     best, value = math.inf, None
     for _ in range(repeat):
-        t = time.perf_counter()
-        value = function()
-        best = min(best, time.perf_counter() - t)
+        t, c = time.perf_counter(), time.process_time()
+        candidate = function()
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+        if wall < best:
+            best, value = wall, candidate
+            CPU[id(value)] = cpu
     return best, value
+
+
+def cpu_of(value):
+    return round(CPU.get(id(value), math.nan), 3)
 
 
 def bench_geodesics(crops, repeat):
@@ -106,7 +120,7 @@ def bench_geodesics(crops, repeat):
         E = crop["exact"]
         off = ~np.eye(len(E), dtype=bool)
         rel = np.abs(D - E)[off] / E[off]
-        rows[name] = dict(n=len(E), seconds=round(seconds, 3), mean_relative_error=float(rel.mean()),
+        rows[name] = dict(n=len(E), seconds=round(seconds, 3), cpu_seconds=cpu_of(D), mean_relative_error=float(rel.mean()),
                           median_relative_error=float(np.median(rel)), p99_relative_error=float(np.percentile(rel, 99)),
                           mean_signed_relative_error=float(((D - E)[off] / E[off]).mean()),
                           exact_mmp_seconds=round(crop["exact_seconds"], 1))
@@ -119,11 +133,14 @@ def bench_smacof(D, repeat):
     tc, ec = best_time(lambda: smacof.embed_euclidean(D, iterations=2000, tol=1e-6), 1)
     init = smacof.classical_mds(D, dim=3)
     t_init, _ = best_time(lambda: smacof.classical_mds(D, dim=3), repeat)
-    t40_only, _ = best_time(lambda: smacof.embed_euclidean(D, iterations=40, init=init), repeat)
-    return dict(n=len(D), iterations_40=dict(seconds=round(t40, 3), seconds_without_init=round(t40_only, 3),
+    t40_only, e40_only = best_time(lambda: smacof.embed_euclidean(D, iterations=40, init=init), repeat)
+    return dict(n=len(D), iterations_40=dict(seconds=round(t40, 3), cpu_seconds=cpu_of(e40),
+                                             seconds_without_init=round(t40_only, 3),
+                                             cpu_seconds_without_init=cpu_of(e40_only),
                                              classical_mds_seconds=round(t_init, 3), stress=e40.stress),
                 to_convergence=dict(tol=1e-6, iterations=ec.iterations, converged=ec.converged,
-                                    seconds=round(tc, 3), stress=ec.stress, stress_d=ec.stress_d)), ec
+                                    seconds=round(tc, 3), cpu_seconds=cpu_of(ec), stress=ec.stress,
+                                    stress_d=ec.stress_d)), ec
 
 
 def bench_s3(D, radii, r3_converged, r3_40):
@@ -134,12 +151,10 @@ def bench_s3(D, radii, r3_converged, r3_40):
                              iterations=r3_converged.iterations, converged=r3_converged.converged,
                              seconds=None, note="R^3 SMACOF to tol 1e-6"))
             continue
-        t = time.perf_counter()
-        e = spherical.embed_s3(D, radius=radius, init=r3_converged.points)
-        seconds = time.perf_counter() - t
+        seconds, e = best_time(lambda: spherical.embed_s3(D, radius=radius, init=r3_converged.points), 1)
         rows.append(dict(radius=radius, stress=e.stress, stress_d=e.stress_d, iterations=e.iterations,
                          chordal_steps=e.meta["chordal_steps"], evaluations=e.meta["evaluations"],
-                         converged=e.converged, seconds=round(seconds, 3),
+                         converged=e.converged, seconds=round(seconds, 3), cpu_seconds=cpu_of(e),
                          ratio_to_r3_converged=e.stress / r3_converged.stress,
                          ratio_to_r3_40_iterations=e.stress / r3_40.stress))
     return rows
@@ -164,7 +179,9 @@ def main() -> int:
     spherical.embed_s3(Dw, radius=90.0, iterations=3)
     spherical.embed_s2(Dw, radius=90.0, anchor=0, iterations=3)
 
-    result = dict(machine_note="2-core machine shared with other jobs: times are upper bounds",
+    import numba
+    result = dict(machine_note="2-core machine shared with other jobs: wall times are upper bounds; "
+                               "cpu_seconds sums all threads", numba_threads=numba.get_num_threads(),
                   crop=f"ICT narrow face within {CROP_RADIUS_MM:g} mm of the nose tip, isotropic remesh",
                   geodesics=bench_geodesics(crops, args.repeat))
     print("[bench] geodesics done", file=sys.stderr)
@@ -174,14 +191,13 @@ def main() -> int:
         smacof_row, r3 = bench_smacof(D, args.repeat)
         r3_40 = smacof.embed_euclidean(D, iterations=40)
         s3_rows = bench_s3(D, radii, r3, r3_40)
-        t = time.perf_counter()
-        s2 = spherical.embed_s2(D, radius=90.0, anchor=crops[name]["nose"])
-        s2_seconds = time.perf_counter() - t
+        s2_seconds, s2 = best_time(lambda: spherical.embed_s2(D, radius=90.0, anchor=crops[name]["nose"]), 1)
         r2 = smacof.embed_euclidean(D, dim=2, iterations=2000, tol=1e-6)
         embeddings[name] = dict(
             smacof=smacof_row, s3=s3_rows,
             s2_radius_90=dict(stress=s2.stress, raw_stress=s2.raw_stress, iterations=s2.iterations,
-                              converged=s2.converged, seconds=round(s2_seconds, 3), r2_converged_stress=r2.stress))
+                              converged=s2.converged, seconds=round(s2_seconds, 3), cpu_seconds=cpu_of(s2),
+                              r2_converged_stress=r2.stress))
         print(f"[bench] embeddings of {name} done", file=sys.stderr)
     result["embeddings"] = embeddings
     result["stress_note"] = ("stress = sum (d - delta)^2 / sum delta^2 (same denominator for every space); "

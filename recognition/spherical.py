@@ -11,21 +11,29 @@ Objectives (delta = input distance / R, d_ij = arc length between unit vectors x
   A in mm^2 after scaling by R^2, one point (the nose tip) fixed at the north pole.
 
 Distances and gradient, derived here (the printed eqs. 11, 14, 15 have typos).
-With c = <x_i, x_j> and u = x_j - c x_i (the component of x_j tangent at x_i),
-|u| = sin d_ij, so d_ij = atan2(|u|, c): accurate for tiny and for near-antipodal
-arcs alike (arccos is not near d = 0, where c rounds to 1). The derivative of
-d_ij with respect to x_i along the sphere is the unit tangent vector -u / |u|
-(moving x_i away from x_j), so it stays bounded as d -> 0 and d -> pi. Hence
-the Riemannian gradients at x_k
+For unit vectors with chord rho = |x_i - x_j| the arc is d_ij = 2 asin(rho / 2)
+(no cancellation for close points, unlike arccos<x_i, x_j>, where the cosine rounds
+to 1; evaluated by a branch-free series so the pair loop vectorizes). With
+c = <x_i, x_j> = 1 - rho^2 / 2 and u = x_j - c x_i (x_j's component tangent at
+x_i), |u| = sin d_ij, and the derivative of d_ij along the sphere at x_i is the
+unit tangent vector -u / |u| (moving x_i away from x_j): bounded as d -> 0 and
+d -> pi. Hence the Riemannian gradients at x_k
 
     grad A = 2 sum_j (d_kj - delta_kj) (-u_kj / |u_kj|)
     grad B = 2 sum_j d_kj (-u_kj / |u_kj|)
-    grad sigma = (grad A - sigma grad B) / B.
+    grad sigma = (grad A - sigma grad B) / B      (quotient rule on sigma = A / B).
 
-The optimizer is L-BFGS (scipy) on unconstrained y in R^(n x m) with x = y / |y|:
-the chain rule through the normalization is the tangent projection divided by |y|,
-so the Euclidean gradient in y is (I - x x^T) grad / |y|. The objective and
-gradient are one fused numba pass over all pairs (parallel over points).
+Optimization, in two stages:
+
+1. A chordal majorization warm start (at most `CHORD_ITERATIONS` cheap steps): the
+   SMACOF majorizer of sum (|x_i - x_j| - 2 sin(delta_ij / 2))^2, minimized per point
+   over the unit sphere by normalizing (sqrt only, no arc functions).
+2. L-BFGS (scipy) on the true objective, over unconstrained y in R^(n x m) with
+   x = y / |y|: the chain rule through the normalization is the tangent projection
+   divided by |y|, so the Euclidean gradient in y is (I - x x^T) grad / |y|. The
+   objective and gradient are one fused numba pass over all pairs. It stops when an
+   iteration lowers the objective by less than `tol` relative to its start value
+   (scipy's ftol on the objective scaled to 1 at the start).
 
 Initialization: S^3 from the R^3 canonical form mapped by the exponential map at
 the pole, x = (sin(|p|/R) p/|p|, cos(|p|/R)) with p centred; S^2 by the
@@ -321,19 +329,23 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
 
     options = {"maxiter": int(iterations), "maxcor": 20, "gtol": 0.0,
                "ftol": tol if tol is not None else 1e-15}
-    result = minimize(objective, y0, jac=True, method="L-BFGS-B", callback=record, options=options)
-    Y = result.x.reshape(m, n)
+    if iterations > 0:
+        result = minimize(objective, y0, jac=True, method="L-BFGS-B", callback=record, options=options)
+        y_final, nit, status, message = result.x, int(result.nit), result.status, str(result.message)
+    else:
+        y_final, nit, status, message = y0, 0, 1, "no iterations asked for"
+    Y = y_final.reshape(m, n)
     U = (Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))).T.copy()
     if anchor is not None:
         U[anchor] = (0.0, 0.0, 1.0)
     A, B = _sphere_value(np.ascontiguousarray(U.T), Dn)
-    iterations_done = int(result.nit)
+    iterations_done = nit
     # With the scaled objective L-BFGS's ftol is (nearly) our relative rule; check it on the history too.
     converged = False
     if tol is not None and len(history) >= 2:
         previous, last = history[-2][1 if normalized else 0], history[-1][1 if normalized else 0]
         converged = bool(previous > 0 and (previous - last) / previous < tol) or \
-            (result.status == 0 and iterations_done < iterations)
+            (status == 0 and iterations_done < iterations)
     raw = A * radius ** 2
     return Embedding(points=U * radius, stress=A / denom, raw_stress=raw, stress_d=A / B if B > 0 else math.inf,
                      iterations=iterations_done, converged=converged,
@@ -343,7 +355,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
                            "method": "L-BFGS on x = y/|y|", "tol": tol, "evaluations": evaluations[0],
                            "objective_history": [float(h[1]) for h in history],
                            "chordal_steps": chord_iterations,
-                           "optimizer_message": str(result.message), "anchor": anchor,
+                           "optimizer_message": message, "anchor": anchor,
                            "seconds": time.perf_counter() - started})
 
 
