@@ -202,8 +202,8 @@ def observe_capture(capture_dir: str | Path, board: BoardSpec, *, patterns=None,
                             "needs rows too: capture the board with a pattern set that codes rows")
     decoded = decode(capture.frames, spec, **(decode_options or {}))
     camera_size = capture.camera_size
-    frames_white = capture.frames[spec.white_index]
-    del capture  # the frame stack is large; the maps below are all that is needed
+    frames_white = capture.frames[spec.white_index].copy()
+    del capture  # the frame stack is large (a copy of the white frame and the decoded maps are all that is kept)
     # Among pixels whose code was read cleanly (lit, every Gray bit distinct), those outside the projector.
     reason = decoded.diagnostics["reason"]
     clean = (reason & (REASON_SHADOW | REASON_CONTRAST)) == 0
