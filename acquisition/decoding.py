@@ -100,7 +100,7 @@ def _as_float_frames(frames) -> np.ndarray:
     return frames.astype(np.float32, copy=False)
 
 
-def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, max_samples: int = 50_000) -> float:
+def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, max_samples: int = 20_000) -> float:
     """Standard deviation of one frame's noise, from pattern + inverse - white - black on lit pixels.
 
     That sum is zero for linear optics, so its spread (robust: 1.4826 MAD) is
@@ -117,7 +117,8 @@ def estimate_noise(frames: np.ndarray, spec: PatternSpec, lit: np.ndarray, *, ma
     return float(1.4826 * np.median(np.abs(r - np.median(r))) / 2.0)
 
 
-def _axis_numpy(frames, pairs, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual, shadow):
+def _axis_numpy(frames, pairs, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual, shadow,
+                min_shadow):
     """Reference implementation of one axis (numpy, array at a time); same outputs as `_axis_numba`."""
     H, W = shadow.shape
     code = np.zeros((H, W), dtype=np.int64)
@@ -155,6 +156,14 @@ def _axis_numpy(frames, pairs, phase_idx, stripe, size, threshold, min_modulatio
         coord = centre
     coord = coord.astype(np.float32)
     reason |= np.where((coord >= -0.5) & (coord < size - 0.5), 0, REASON_RANGE).astype(np.uint8)
+    # Unlit pixels carry only the caller's shadow flag, as in the numba kernel.
+    lit = shadow > min_shadow
+    reason[~lit] = 0
+    coord[~lit] = np.nan
+    if modulation is not None:
+        modulation[~lit] = 0.0
+        residual[~lit] = np.nan
+        fixed[~lit] = False
     return coord, reason, weakest, modulation, residual, fixed
 
 
@@ -175,9 +184,30 @@ def run_in_row_bands(kernel, n_rows: int, *args) -> None:
             f.result()
 
 
+@numba.njit(cache=True, inline="always")
+def _fast_atan2(y, x):
+    """atan2 within 1e-5 rad (Abramowitz & Stegun 4.4.49 on one octant): 2.5e-5 px at a 16 px period.
+
+    np.arctan2 was a third of the decoder's time; this is exact enough by two
+    orders of magnitude below the phase noise of any capture.
+    """
+    ax, ay = abs(x), abs(y)
+    big, small = (ax, ay) if ax >= ay else (ay, ax)
+    if big == 0.0:
+        return 0.0
+    a = small / big
+    s = a * a
+    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
+    if ay > ax:
+        r = 0.5 * np.pi - r
+    if x < 0:
+        r = np.pi - r
+    return -r if y < 0 else r
+
+
 @numba.njit(cache=True, nogil=True)
-def _axis_kernel(r_start, r_stop, frames, pi, pj, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual,
-                 shadow, coord, reason, weakest, modulation, residual, fixed):
+def _axis_kernel(r_start, r_stop, frames, pi, pj, phase_idx, stripe, size, threshold, min_modulation, mod_floor,
+                 max_residual, shadow, min_shadow, coord, reason, weakest, modulation, residual, fixed):
     K, H, W = frames.shape
     nb = pi.shape[0]
     N = phase_idx.shape[0]
@@ -212,6 +242,16 @@ def _axis_kernel(r_start, r_stop, frames, pi, pj, phase_idx, stripe, size, thres
                 S[c] += sn[n] * f[c]
                 C[c] += cs[n] * f[c]
         for c in range(W):
+            if not shadow[r, c] > min_shadow:
+                # Unlit (the caller flags it): skip the costly per-pixel phase arithmetic.
+                coord[r, c] = np.nan
+                reason[r, c] = 0
+                weakest[r, c] = weak[c]
+                if N > 0:
+                    modulation[r, c] = 0.0
+                    residual[r, c] = np.nan
+                    fixed[r, c] = False
+                continue
             g = code[c]
             shift = 1
             while shift < 63:           # Gray -> binary (prefix XOR)
@@ -221,7 +261,7 @@ def _axis_kernel(r_start, r_stop, frames, pi, pj, phase_idx, stripe, size, thres
             why = 0 if nweak[c] <= tolerated else 2
             x = centre
             if N > 0:
-                frac = np.arctan2(S[c], C[c]) / (2 * np.pi)
+                frac = _fast_atan2(S[c], C[c]) / (2 * np.pi)
                 if frac < 0:
                     frac += 1.0
                 mod = 2.0 / N * np.sqrt(S[c] * S[c] + C[c] * C[c])
@@ -242,7 +282,8 @@ def _axis_kernel(r_start, r_stop, frames, pi, pj, phase_idx, stripe, size, thres
             weakest[r, c] = weak[c]
 
 
-def _axis_numba(frames, pairs, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual, shadow):
+def _axis_numba(frames, pairs, phase_idx, stripe, size, threshold, min_modulation, mod_floor, max_residual, shadow,
+                min_shadow):
     """One axis with the fused numba kernel (one pass over the frames)."""
     H, W = shadow.shape
     pi = np.array([p[0] for p in pairs], np.int64)
@@ -255,7 +296,7 @@ def _axis_numba(frames, pairs, phase_idx, stripe, size, threshold, min_modulatio
     residual = np.empty((H, W), np.float32) if has_phase else np.empty((1, 1), np.float32)
     fixed = np.empty((H, W), np.bool_) if has_phase else np.empty((1, 1), np.bool_)
     run_in_row_bands(_axis_kernel, H, frames, pi, pj, np.asarray(phase_idx, np.int64), int(stripe), float(size), float(threshold),
-                 float(min_modulation), float(mod_floor), float(max_residual), shadow,
+                 float(min_modulation), float(mod_floor), float(max_residual), shadow, float(min_shadow),
                  coord, reason, weakest, modulation, residual, fixed)
     if not has_phase:
         modulation = residual = fixed = None
@@ -341,7 +382,7 @@ def decode(frames, spec: PatternSpec, *, min_shadow: float = 0.02, min_contrast:
         run = _axis_numba if engine == "numba" else _axis_numpy
         coord, axis_reason, weakest, modulation, residual, fixed = run(
             frames, spec.gray_pairs(axis), phase_idx, spec.stripe, size, threshold, min_modulation, mod_floor,
-            max_gray_phase_residual, shadow)
+            max_gray_phase_residual, shadow, min_shadow)
         diagnostics[f"contrast_{tag}"] = weakest
         if phase_idx:
             diagnostics[f"modulation_{tag}"] = modulation

@@ -102,24 +102,26 @@ def speed_640x480(repeats: int) -> dict:
     decode(cap.frames, spec)  # warm the numba cache
     rays = camera_rays(calib)
     rows = {"decode": [], "triangulate": [], "triangulate_precomputed_rays": []}
+    cpu = {k: [] for k in rows}
+    # CPU seconds (all threads) beside wall seconds: on a machine shared with other jobs the wall
+    # clock measures the queue as much as the code.
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        d = decode(cap.frames, spec)
-        t1 = time.perf_counter()
-        triangulate(d, calib)
-        t2 = time.perf_counter()
-        triangulate(d, calib, rays=rays)
-        t3 = time.perf_counter()
-        rows["decode"].append(t1 - t0)
-        rows["triangulate"].append(t2 - t1)
-        rows["triangulate_precomputed_rays"].append(t3 - t2)
+        for key, run in (("decode", lambda: decode(cap.frames, spec)), ("triangulate", lambda: triangulate(d, calib)),
+                         ("triangulate_precomputed_rays", lambda: triangulate(d, calib, rays=rays))):
+            c0, t0 = time.process_time(), time.perf_counter()
+            out = run()
+            rows[key].append(time.perf_counter() - t0)
+            cpu[key].append(time.process_time() - c0)
+            if key == "decode":
+                d = out
     med = {k: float(np.median(v)) for k, v in rows.items()}
+    med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
     return {"camera": [640, 480], "frames": spec.n_frames, "repeats": repeats, "valid_fraction": d.valid_fraction,
             "decode_s": med["decode"], "triangulate_s": med["triangulate"],
             "triangulate_precomputed_rays_s": med["triangulate_precomputed_rays"],
             "decode_plus_triangulate_s": med["decode"] + med["triangulate"],
             "decode_plus_triangulate_precomputed_rays_s": med["decode"] + med["triangulate_precomputed_rays"],
-            "threads": os.cpu_count()}
+            "cpu_s": med_cpu, "threads": os.cpu_count(), "load_average": os.getloadavg()[0]}
 
 
 def main(argv=None) -> int:
