@@ -92,7 +92,7 @@ def test_board_printed_on_the_simulated_rig_is_detected_where_it_projects():
     from sim.mitsuba_rig import RigGeometry, SimulatedRig
 
     board = parse_board(DEFAULT_BOARD)
-    rig = SimulatedRig(RigGeometry(), spp=8)
+    rig = SimulatedRig(RigGeometry(), spp=16)
     R = _rotation(25.0, -15.0, 5.0)
     width, height = board.size_mm
     centre = np.array([width / 2, height / 2, 0.0])
