@@ -35,9 +35,10 @@ from recognition.preprocess import NOSE_PROTRUSION_MM, HeightMap, height_map, no
 PIXEL_MM = 0.5                  # height-map resolution for landmarks
 NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
 MOUTH_WINDOW_MM = ((-42.0, 42.0), (-82.0, -20.0))  # lateral, vertical (below the nose tip) extent searched
-CAVITY_DEPTH_MM = 4.0           # a pixel this far behind the closed-over lip surface is inside the mouth
+CAVITY_DEPTH_MM = 8.0           # a pixel this far behind the closed-over lip surface is inside the mouth
 OPEN_GAP_MM = 6.0               # lips this far apart on the midline: mouth open
 OPEN_AREA_MM2 = 25.0
+MIN_OPENING_WIDTH_MM = 10.0     # a mouth opening is at least this wide (dropout holes are rounder, smaller)
 OPEN_SLIT_EXTENSION_MM = 5.0    # an open mouth's slit goes at most this far beyond the opening
 MAX_CORNER_ASYMMETRY_MM = 8.0   # one corner at most this much farther from the midline than the other
 MIN_MOUTH_WINDOW_SEEN = 0.6     # fraction of the mouth window that must have data
@@ -99,8 +100,17 @@ def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.
     """(row, col) float pixel of the nose tip in `hm`."""
     coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=hm.frame)
     protrusion = nose_protrusion(coarse)
-    r, c = np.unravel_index(np.argmax(protrusion), protrusion.shape)
-    if not protrusion[r, c] >= NOSE_PROTRUSION_MM:
+    best = protrusion.max()
+    # Puckered lips or a chin can score close to the nose: of the strong local peaks, the nose is the upper one.
+    peaks = (protrusion == ndimage.maximum_filter(protrusion, size=int(15.0 / coarse.pixel_mm) | 1)) & \
+        (protrusion >= max(0.5 * best, 0.75 * NOSE_PROTRUSION_MM))
+    rows, cols = np.nonzero(peaks)
+    if rows.size:
+        k = int(np.argmax(rows))      # rows grow with the view frame's up axis
+        r, c = rows[k], cols[k]
+    else:
+        r, c = np.unravel_index(np.argmax(protrusion), protrusion.shape)
+    if not protrusion[r, c] >= 0.75 * NOSE_PROTRUSION_MM:
         raise FacescanError("no nose found: no point stands out of its surroundings on every side; "
                             "is a face in view?")
     peak = hm.to_pixel(coarse.to_points(np.array([[r, c]], dtype=float)))[0]
@@ -200,8 +210,13 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
         area = ndimage.sum(np.ones_like(labels), labels, index=touching) * px * px
         # Not the window border (a face edge or neck), and big enough to be an opening.
         border = np.unique(np.r_[labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-        keep = [lab for lab, a in zip(touching, area) if a >= OPEN_AREA_MM2 * 0.3 and lab not in border]
-        opening = np.isin(labels, keep)
+        cols = np.arange(len(s))[None, :]
+        width = {lab: (np.ptp(np.broadcast_to(cols, labels.shape)[labels == lab]) + 1) * px for lab in touching}
+        keep = [(width[lab], lab) for lab, a in zip(touching, area)
+                if a >= OPEN_AREA_MM2 * 0.3 and lab not in border and width[lab] >= MIN_OPENING_WIDTH_MM]
+        # The mouth is one opening, wide and flat: the widest; a round dropout hole near it is not part of it.
+        if keep:
+            opening = labels == max(keep)[1]
     cols_open = opening.any(axis=0)
     gap = 0.0
     upper = np.full(len(s), np.nan)
@@ -219,8 +234,12 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     concavity = np.zeros_like(hs)
     concavity[1:-1] = (hs[2:] - 2 * hs[1:-1] + hs[:-2]) / (px * px)
     concavity[~valid] = 0.0
-    lip_like = _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity)
-    _track_slit(s, t, concavity, upper, lower, cols_open, lip_like)
+    texture = None
+    if hm.albedo is not None:
+        texture = hm.sample(np.nan_to_num(hm.albedo, nan=0.0), grid.reshape(-1, 2)).reshape(valid.shape)
+        texture = np.where(valid, texture, np.nan)
+    lip_like = _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, texture)
+    _track_slit(s, t, concavity, upper, lower, cols_open, lip_like, texture)
     if is_open:
         # Parted lips part nearly to the corners: the slit beyond the opening is short.
         open_s = s[cols_open]
@@ -251,7 +270,7 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     return _Mouth(s[keep], upper[keep], lower[keep], gap, is_open)
 
 
-def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity):
+def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, texture=None):
     """(T, S) bool 'darker like lips' image of the mouth window, or None without usable texture contrast.
 
     Lips are darker than the skin around them; the slit ends at the mouth
@@ -267,9 +286,7 @@ def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity):
     if cols_open.any():
         t_mid = float(np.nanmedian(0.5 * (upper + lower)[cols_open]))
     else:
-        mid = np.abs(s) < 5.0
-        rows = (t > -70.0) & (t < -22.0)
-        t_mid = float(t[np.flatnonzero(rows)[int(np.argmax(concavity[np.ix_(rows, mid)].mean(axis=1)))]])
+        t_mid = float(t[_central_slit_row(s, t, concavity, texture)])
     box = (np.abs(s)[None, :] < 5.0) & (np.abs(t - t_mid)[:, None] < 3.0) & valid
     if box.sum() < 10 or valid.sum() < 100:
         return None
@@ -279,7 +296,31 @@ def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity):
     return tex < skin - 0.25 * (skin - lip)
 
 
-def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None):
+def _central_slit_row(s, t, concavity, texture=None):
+    """Row of the slit at the centre: of the three strongest valleys in the middle 10 mm, 22-70 mm below the
+    tip, the one with the darkest surroundings (lips) when there is texture, else the strongest.
+
+    The groove under the lower lip and the one under the nose are valleys too; the lips around the slit are
+    what tells them apart.
+    """
+    mid = np.abs(s) < 5.0
+    rows = np.flatnonzero((t > -70.0) & (t < -22.0))
+    score = concavity[np.ix_(rows, mid)].mean(axis=1)
+    peaks = np.flatnonzero((score >= np.r_[-np.inf, score[:-1]]) & (score >= np.r_[score[1:], -np.inf])
+                           & (score > 0))
+    if peaks.size == 0:
+        return int(rows[int(np.argmax(score))])
+    peaks = peaks[np.argsort(-score[peaks])][:3]
+    peaks = peaks[score[peaks] >= 0.3 * score[peaks[0]]]
+    if texture is None or peaks.size == 1:
+        return int(rows[peaks[0]])
+    px = t[1] - t[0]
+    k = int(round(4.0 / px))
+    dark = [np.nanmean(texture[max(rows[p] - k, 0):rows[p] + k + 1][:, mid]) for p in peaks]
+    return int(rows[peaks[int(np.argmin(dark))]])
+
+
+def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture=None):
     """Fill columns without an opening with the slit valley, tracked outwards from the opening or the centre.
 
     Tracking stops where the valley fades (below SLIT_FADE of where it started)
@@ -295,11 +336,7 @@ def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None):
         starts = [(j, -1) for j in left_ends] + [(j, +1) for j in right_ends]
         ref_strength = None
     else:
-        # The slit at the centre: the strongest valley in the middle 10 mm, 22-70 mm below the tip.
-        mid = np.abs(s) < 5.0
-        rows = (t > -70.0) & (t < -22.0)
-        score = concavity[np.ix_(rows, mid)].mean(axis=1)
-        r = np.flatnonzero(rows)[int(np.argmax(score))]
+        r = _central_slit_row(s, t, concavity, texture)
         upper[centre] = lower[centre] = t[r]
         starts = [(centre, -1), (centre, +1)]
         ref_strength = concavity[r, centre]

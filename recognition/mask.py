@@ -246,6 +246,7 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     lips = _lip_border(mesh, hm, mouth, 1.5 * spacing / pixel_mm)
     margin, dist = _geodesic_margin(mesh, 2, lips, radius_mm, lip_radius_mm)
     crop = _crop(mesh, margin >= 0)
+    crop.surface = check_connected(remove_pinches(crop.surface))
     lip_cut = _lip_border(crop.surface, hm, mouth, 1.5 * spacing / pixel_mm)
     # Small loops left by the resampling (a missing triangle or two) would change the topology: close them.
     crop.surface, closed = fill_holes(crop.surface, max_perimeter_mm=SMALL_LOOP_MM, keep_open=lip_cut)
@@ -286,6 +287,28 @@ def check_connected(surface: Surface, *, anchors=(0, 1), speck_fraction: float =
         raise FacescanError(f"the geodesic mask is disconnected: a second piece of {int(others.max())} vertices "
                             f"beside the face's {int(size[main])}; the lip cut or a hole splits the face")
     return surface.submesh(label == main) if (label != main).any() else surface
+
+
+def remove_pinches(surface: Surface, *, rounds: int = 5) -> Surface:
+    """Drop border vertices where two border loops touch (a bow-tie), so every border is a simple loop.
+
+    Cropping by a per-vertex threshold can leave triangles meeting at a
+    single vertex; such pinches make the loop count and the topology depend
+    on the scan. Removing the pinch vertex (and its triangles) repeats until
+    none is left. Vertex 0 and 1 (nose tip, sellion) are never removed.
+    """
+    for _ in range(rounds):
+        starts = boundary_half_edges(surface.faces)[:, 0]
+        count = np.bincount(starts, minlength=surface.n_vertices)
+        pinch = count > 1
+        pinch[:2] = False
+        if not pinch.any():
+            break
+        surface = surface.submesh(~pinch)
+    used = np.zeros(surface.n_vertices, bool)
+    used[surface.faces.ravel()] = True
+    used[:2] = True
+    return surface.submesh(used) if not used.all() else surface
 
 
 def _crop(mesh: Surface, inside: np.ndarray) -> FaceCrop:

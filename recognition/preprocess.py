@@ -40,8 +40,10 @@ MIN_POINTS = 1000              # fewer vertices than this cannot hold a face at 
 MIN_FACES = 1000
 MIN_FACE_EXTENT_MM = 80.0      # a face (forehead to chin, cheek to cheek) is 150-250 mm across
 METRES_EXTENT = (0.04, 1.5)    # a face measured in metres spans 0.15-0.25 "units"
-NOSE_PROTRUSION_MM = 12.0      # the nose tip stands 20-35 mm above the ring of cheeks/brow around it
+NOSE_PROTRUSION_MM = 8.0       # the nose tip stands 12-35 mm above the highest side of a 30-42 mm ring around it
 NOSE_RING_MM = (30.0, 42.0)    # ring radii used to measure that protrusion
+NOSE_SHARPNESS_MM = 5.0        # ... and 8-15 mm above the mean of a 12-18 mm ring (a sphere or cheek: 1-3 mm)
+NOSE_NEAR_RING_MM = (12.0, 18.0)
 SPIKE_MIN_MM = 1.0             # never call a vertex a spike for less than this off its neighbours
 SPIKE_SIGMAS = 6.0             # ... or for less than this many robust sigmas of the umbrella residual
 MAX_HOLE_PERIMETER_MM = 20.0   # holes up to ~6 mm across are filled; the open mouth (>= 60 mm) stays open
@@ -112,8 +114,10 @@ def _edge_components(edges: np.ndarray, n_vertices: int) -> np.ndarray:
     """Component label of each edge in the graph the edges form."""
     graph = sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
     _, vertex_label = connected_components(graph, directed=False)
-    _, labels = np.unique(vertex_label[edges[:, 0]], return_inverse=True)
-    return labels.ravel()
+    lab = vertex_label[edges[:, 0]]
+    present = np.zeros(int(lab.max()) + 1, bool)
+    present[lab] = True
+    return (np.cumsum(present) - 1)[lab]   # dense 0..k-1 labels (np.unique is slow here)
 
 
 def face_components(surface: Surface) -> tuple[int, np.ndarray]:
@@ -256,7 +260,8 @@ def height_map(surface: Surface, *, pixel_mm: float = 1.0, frame: np.ndarray | N
     if len(faces) == 0:
         raise FacescanError("nothing to rasterize: the surface has no triangles in the requested region")
     local = surface.vertices @ frame.T
-    used = np.unique(faces)
+    used = np.zeros(len(local), bool)
+    used[faces.ravel()] = True
     lo, hi = local[used, :2].min(0) - pixel_mm, local[used, :2].max(0) + pixel_mm
     cols, rows = (np.ceil((hi - lo) / pixel_mm).astype(int) + 1)
     if rows * cols > 40_000_000:
@@ -303,19 +308,26 @@ def sector_means(image: np.ndarray, valid: np.ndarray, radii_px: tuple, n_sector
 
 
 def nose_protrusion(hm: HeightMap, *, min_sectors: int = 6) -> np.ndarray:
-    """(R, C) height of each pixel above the highest of 8 sector means of a 30-42 mm ring around it.
+    """(R, C) nose score (mm): how far each pixel stands out of its near and far surroundings.
 
-    A nose tip stands out of its surroundings on every side (cheeks, brow,
-    upper lip); a chin does not (the lips above it are nearly as high), nor
-    does a plane or a large sphere. Pixels with fewer than `min_sectors`
-    sectors at least 30 % seen get -inf.
+    The score is the smaller of (a) the height above the highest of 8 sector
+    means of a 30-42 mm ring, scaled so that NOSE_PROTRUSION_MM is the same
+    bar, and (b) the height above the mean of a 12-18 mm ring times
+    NOSE_PROTRUSION_MM / NOSE_SHARPNESS_MM. A nose tip passes both: it stands
+    out on every side (a chin does not: the lips above are nearly as high) and
+    falls off within 15 mm (a large sphere or a puffed cheek does not).
+    Pixels with fewer than `min_sectors` sectors at least 30 % seen get -inf.
     """
     means, fractions = sector_means(hm.height, hm.valid, (NOSE_RING_MM[0] / hm.pixel_mm,
                                                           NOSE_RING_MM[1] / hm.pixel_mm))
     seen = fractions >= 0.3
     highest = np.max(np.where(seen, means, -np.inf), axis=0)
-    protrusion = np.where(hm.valid & (seen.sum(0) >= min_sectors), hm.height - highest, -np.inf)
-    return protrusion
+    near, near_fraction = sector_means(hm.height, hm.valid, (NOSE_NEAR_RING_MM[0] / hm.pixel_mm,
+                                                             NOSE_NEAR_RING_MM[1] / hm.pixel_mm), n_sectors=1)
+    sharp = (hm.height - near[0]) * (NOSE_PROTRUSION_MM / NOSE_SHARPNESS_MM)
+    score = np.minimum(hm.height - highest, sharp)
+    ok = hm.valid & (seen.sum(0) >= min_sectors) & (near_fraction[0] > 0.5)
+    return np.where(ok & np.isfinite(score), score, -np.inf)
 
 
 # ----------------------------------------------------------------------------- input checks
@@ -337,7 +349,8 @@ def check_scan(surface: Surface, *, min_points: int = MIN_POINTS, min_faces: int
         raise FacescanError(f"the scan has {surface.n_vertices} vertices and {surface.n_faces} triangles; a face "
                             f"needs at least {min_points} and {min_faces}: too few points (is the face in view, "
                             "lit and in focus?)")
-    used = np.unique(surface.faces)
+    used = np.zeros(surface.n_vertices, bool)
+    used[surface.faces.ravel()] = True
     lo, hi = np.percentile(surface.vertices[used], [1, 99], axis=0)
     extent = float((hi - lo).max())
     if METRES_EXTENT[0] <= extent <= METRES_EXTENT[1]:
@@ -350,8 +363,9 @@ def check_scan(surface: Surface, *, min_points: int = MIN_POINTS, min_faces: int
     protrusion = nose_protrusion(hm)
     best = float(protrusion.max()) if np.isfinite(protrusion).any() else float("nan")
     if not best >= NOSE_PROTRUSION_MM:
-        raise FacescanError(f"no face in view: nothing stands out of the surface like a nose (largest protrusion "
-                            f"{best:.1f} mm above its 30-42 mm surroundings, a nose gives >= {NOSE_PROTRUSION_MM:.0f}); "
+        raise FacescanError(f"no face in view: nothing stands out of the surface like a nose (best nose score "
+                            f"{best:.1f} mm; a nose scores >= {NOSE_PROTRUSION_MM:.0f}: it stands out of its 30-42 mm "
+                            "surroundings on every side and falls off within 15 mm); "
                             "check that the subject faces the scanner")
 
 
@@ -584,7 +598,8 @@ def _flip_to_delaunay(P: np.ndarray, F: np.ndarray, uv: np.ndarray, max_rounds: 
         e = unique_edges(F)
         existing = e[:, 0] * len(P) + e[:, 1]
         new_key = np.minimum(c, d) * len(P) + np.maximum(c, d)
-        fresh = ~np.isin(new_key, existing)
+        pos = np.minimum(np.searchsorted(existing, new_key), len(existing) - 1)  # `existing` is sorted
+        fresh = existing[pos] != new_key
         f1, f2 = face[idx], face[t]
         # An independent set: each triangle takes part in at most one flip per round (the one with the largest excess).
         priority = np.where(fresh, excess, -np.inf)
@@ -595,7 +610,6 @@ def _flip_to_delaunay(P: np.ndarray, F: np.ndarray, uv: np.ndarray, max_rounds: 
         # Ties could still let one triangle take two flips: keep the first per triangle.
         sel = np.flatnonzero(take)
         both = np.concatenate([f1[sel], f2[sel]])
-        _, first = np.unique(both, return_index=True)
         count = np.bincount(both, minlength=m)
         sel = sel[(count[f1[sel]] == 1) & (count[f2[sel]] == 1)]
         if sel.size == 0:
@@ -684,7 +698,7 @@ def resample(hm: HeightMap, region: np.ndarray, spacing_mm: float, *, seeds: np.
     fixed[:n_forced] = True
     for _ in range(relax_iterations):
         P, rc = _relax(hm, region, P, rc, F, fixed)
-        F = _flip_to_delaunay(P, F, P[:, :2])
+        F = _flip_to_delaunay(P, F, P[:, :2], max_rounds=10)
     lengths = np.stack([np.linalg.norm(P[F[:, k]] - P[F[:, (k + 1) % 3]], axis=1) for k in range(3)], 1)
     F = F[lengths.max(1) <= MAX_EDGE_SPACINGS * spacing_mm]
     used = np.zeros(len(P), bool)
