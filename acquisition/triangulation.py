@@ -292,7 +292,7 @@ def intersect_rays(rays: np.ndarray, proj_xy: np.ndarray, calib: RigCalibration)
 
 
 def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, pixel_angle: float,
-                       max_slope: float = 10.0) -> np.ndarray:
+                       max_slope: float = 10.0, min_jump_mm: np.ndarray | float = 0.0) -> np.ndarray:
     """Valid mask without pixels next to a depth jump.
 
     A camera pixel straddling a silhouette sees two surfaces at once and
@@ -301,25 +301,31 @@ def reject_depth_edges(points: np.ndarray, valid: np.ndarray, *, pixel_angle: fl
     far more than a surface does, so every pixel with one of its 8 valid
     neighbours farther than `max_slope` pixel footprints (range x
     `pixel_angle`) is dropped, on both sides of the jump. The default 10 keeps
-    surfaces up to ~84 deg from facing the camera.
+    surfaces up to ~84 deg from facing the camera. Jumps up to `min_jump_mm`
+    (per pixel) are always allowed: with Gray code alone the range is
+    quantized by whole stripes, and neighbours a stripe apart are no blend.
 
     Parameters
     ----------
     points : (H, W, 3) float64 mm; valid : (H, W) bool
     pixel_angle : float
         Angle one pixel subtends, rad (1 / fx).
+    min_jump_mm : float or (H, W) float64
+        Jumps always tolerated, mm.
 
     Returns
     -------
     (H, W) bool
     """
     out = np.empty_like(valid)
-    _edges_kernel(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(valid), max_slope * pixel_angle, out)
+    floor = np.ascontiguousarray(np.broadcast_to(np.asarray(min_jump_mm, np.float64), valid.shape))
+    _edges_kernel(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(valid), max_slope * pixel_angle,
+                  floor, out)
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _edges_kernel(points, valid, limit_per_mm, out):
+def _edges_kernel(points, valid, limit_per_mm, floor, out):
     H, W = valid.shape
     rng = np.empty((H, W))
     for r in range(H):
@@ -330,7 +336,7 @@ def _edges_kernel(points, valid, limit_per_mm, out):
         for c in range(W):
             keep = valid[r, c]
             if keep:
-                limit = limit_per_mm * rng[r, c]
+                limit = max(limit_per_mm * rng[r, c], floor[r, c])
                 for dr in range(-1, 2):
                     for dc in range(-1, 2):
                         rr, cc = r + dr, c + dc
@@ -374,17 +380,30 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
     mask = decoded.valid if method == "ray-ray" else decoded.valid_x
     if rays is not None and rays.shape != (H, W, 3):
         raise FacescanError(f"precomputed rays have shape {rays.shape}, the capture needs {(H, W, 3)}")
-    points = np.empty((H, W, 3))
     Kp = calib.projector_matrix
-    run_in_row_bands(_grid_kernel, H, rays is not None, np.empty((1, 1, 3)) if rays is None else np.ascontiguousarray(rays, np.float64),
-                 np.linalg.inv(calib.camera_matrix), _padded_dist(calib.camera_dist),
-                 np.ascontiguousarray(decoded.proj_x), np.ascontiguousarray(decoded.proj_y),
-                 np.ascontiguousarray(mask), method == "ray-ray", calib.R, calib.T, Kp, np.linalg.inv(Kp),
-                 _padded_dist(calib.projector_dist), float(Kp[1, 2]), float(min_depth_mm),
-                 float(np.inf if max_depth_mm is None else max_depth_mm), points)
+    ray_table = np.empty((1, 1, 3)) if rays is None else np.ascontiguousarray(rays, np.float64)
+
+    def run(proj_x, proj_y, valid_mask):
+        out = np.empty((H, W, 3))
+        run_in_row_bands(_grid_kernel, H, rays is not None, ray_table,
+                         np.linalg.inv(calib.camera_matrix), _padded_dist(calib.camera_dist),
+                         np.ascontiguousarray(proj_x, np.float32), np.ascontiguousarray(proj_y, np.float32),
+                         np.ascontiguousarray(valid_mask), method == "ray-ray", calib.R, calib.T, Kp, np.linalg.inv(Kp),
+                         _padded_dist(calib.projector_dist), float(Kp[1, 2]), float(min_depth_mm),
+                         float(np.inf if max_depth_mm is None else max_depth_mm), out)
+        return out
+
+    points = run(decoded.proj_x, decoded.proj_y, mask)
     valid = ~np.isnan(points[..., 2])
     if max_slope is not None:
-        valid = reject_depth_edges(points, valid, pixel_angle=1.0 / calib.camera_matrix[0, 0], max_slope=max_slope)
+        floor = 0.0
+        if not decoded.spec.phase_steps:
+            # Gray code alone quantizes the column by whole stripes: measure the range step of 1.5 stripes
+            # per pixel so the flying-pixel test does not take quantization steps for depth jumps.
+            shifted = run(decoded.proj_x + np.float32(1.5 * decoded.spec.stripe), decoded.proj_y, valid)
+            floor = np.nan_to_num(np.abs(np.linalg.norm(shifted, axis=2) - np.linalg.norm(points, axis=2)), nan=0.0)
+        valid = reject_depth_edges(points, valid, pixel_angle=1.0 / calib.camera_matrix[0, 0], max_slope=max_slope,
+                                   min_jump_mm=floor)
         points[~valid] = np.nan
     return RangeGrid(points, valid, decoded.texture,
                      meta={"source": "coded-light", "triangulation": method, "patterns": decoded.spec.name,

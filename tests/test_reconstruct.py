@@ -73,3 +73,15 @@ def test_too_few_valid_pixels(sphere_capture):
     cap = Capture(frames, SPEC, sphere_capture.calibration)
     with pytest.raises(FacescanError, match="only .* pixels decoded"):
         reconstruct(cap)
+
+
+def test_gray_code_only_capture_keeps_its_quantized_surface():
+    """Gray code alone quantizes depth by whole stripes; the flying-pixel test must not take those steps for edges."""
+    from acquisition.patterns import opencv_graycode_spec
+
+    calib = example_calibration((200, 150))
+    spec = opencv_graycode_spec(1024, 768)
+    cap = simulate_capture(calib, spec, plane=((0.0, 0.0, 1.0), 650.0), supersample=1, noise=0.003, rng=2)
+    _, report = reconstruct(cap)
+    assert report["object_valid_fraction"] > 0.8
+    assert report["median_error_mm"] < 1.0
