@@ -204,8 +204,8 @@ class SimRig:
 
         patterns = generate_patterns(spec)
         frames = []
-        for k, pattern in enumerate(patterns):
-            frames.append(self.world.expose(pattern, k))
+        for k in range(len(patterns)):
+            frames.append(self.world.expose(patterns, k, key=repr(spec.to_dict())))
             if progress:
                 progress(k + 1, len(patterns))
         frames = np.stack(frames)

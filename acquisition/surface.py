@@ -25,6 +25,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from facescan.errors import FacescanError
@@ -168,29 +169,13 @@ class RangeGrid:
                 f"range grid has {int(self.valid.sum())} valid pixels of {H * W}: nothing to triangulate "
                 "(is anything in front of the scanner, and is it lit?)"
             )
-        idx = np.arange(H * W).reshape(H, W)
-        p = self.points.reshape(-1, 3)
-        a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
-        v = self.valid.ravel()
-
-        def length(i, j):
-            return np.linalg.norm(p[i] - p[j], axis=1)
-
+        points = np.ascontiguousarray(self.points)
         if max_edge_mm is None:
-            horizontal = length(a, b)[v[a] & v[b]]
+            horizontal = np.linalg.norm(points[:, 1:] - points[:, :-1], axis=-1)[self.valid[:, 1:] & self.valid[:, :-1]]
             if horizontal.size == 0:
                 raise FacescanError("range grid has no two horizontally adjacent valid pixels: nothing to triangulate")
             max_edge_mm = DEPTH_JUMP_EDGE_FACTOR * float(np.median(horizontal))
-        with np.errstate(invalid="ignore"):
-            ab, ac, bd, cd, ad, bc = (length(a, b), length(a, c), length(b, d), length(c, d), length(a, d), length(b, c))
-        split_ad = np.nan_to_num(ad, nan=np.inf) <= np.nan_to_num(bc, nan=np.inf)
-        # Image rows grow downward, so (a, c, d) is counter-clockwise seen from the camera.
-        tri1 = np.where(split_ad[:, None], np.stack([a, c, d], 1), np.stack([a, c, b], 1))
-        tri2 = np.where(split_ad[:, None], np.stack([a, d, b], 1), np.stack([b, c, d], 1))
-        e1 = np.where(split_ad, np.fmax(np.fmax(ac, cd), ad), np.fmax(np.fmax(ac, bc), ab))
-        e2 = np.where(split_ad, np.fmax(np.fmax(ad, bd), ab), np.fmax(np.fmax(bc, cd), bd))
-        faces = np.concatenate([tri1[v[tri1].all(1) & (e1 <= max_edge_mm)],
-                                tri2[v[tri2].all(1) & (e2 <= max_edge_mm)]])
+        faces = _grid_triangles(points, np.ascontiguousarray(self.valid), float(max_edge_mm))
         used = np.zeros(H * W, dtype=bool)
         used[faces.ravel()] = True
         new_index = np.full(H * W, -1, dtype=np.int64)
@@ -199,7 +184,42 @@ class RangeGrid:
         albedo = None if self.texture is None else self.texture.ravel()[used]
         meta = dict(self.meta, frame=self.meta.get("frame", "camera"), units="mm",
                     grid_shape=[H, W], max_edge_mm=float(max_edge_mm))
+        p = self.points.reshape(-1, 3)
         return Surface(p[used], new_index[faces], albedo, meta, pixel=np.stack([rows, cols], 1))
+
+
+@numba.njit(cache=True)
+def _grid_triangles(points, valid, max_edge):
+    """(m, 3) int64 triangles of a range grid: per 2x2 cell (a b / c d), up to two, split on the shorter diagonal.
+
+    A triangle needs its three pixels valid and every edge <= `max_edge`. Image
+    rows grow downward, so (a, c, d) is counter-clockwise seen from the camera.
+    """
+    H, W = valid.shape
+    out = np.empty((2 * (H - 1) * (W - 1), 3), np.int64)
+    n = 0
+    for r in range(H - 1):
+        for col in range(W - 1):
+            a, b, c, d = r * W + col, r * W + col + 1, (r + 1) * W + col, (r + 1) * W + col + 1
+            va, vb, vc, vd = valid[r, col], valid[r, col + 1], valid[r + 1, col], valid[r + 1, col + 1]
+            if va + vb + vc + vd < 3:
+                continue
+            pa, pb, pc, pd = points[r, col], points[r, col + 1], points[r + 1, col], points[r + 1, col + 1]
+            ad = np.sqrt(((pa - pd) ** 2).sum()) if va and vd else np.inf
+            bc = np.sqrt(((pb - pc) ** 2).sum()) if vb and vc else np.inf
+            if ad <= bc:
+                candidates = ((a, c, d, va and vc and vd), (a, d, b, va and vd and vb))
+            else:
+                candidates = ((a, c, b, va and vc and vb), (b, c, d, vb and vc and vd))
+            for i, j, k, ok in candidates:
+                if not ok:
+                    continue
+                pi, pj, pk = points[i // W, i % W], points[j // W, j % W], points[k // W, k % W]
+                if (np.sqrt(((pi - pj) ** 2).sum()) <= max_edge and np.sqrt(((pj - pk) ** 2).sum()) <= max_edge
+                        and np.sqrt(((pk - pi) ** 2).sum()) <= max_edge):
+                    out[n, 0], out[n, 1], out[n, 2] = i, j, k
+                    n += 1
+    return out[:n]
 
 
 # --------------------------------------------------------------------------- PLY

@@ -195,3 +195,35 @@ def _jsonable(value):
     if isinstance(value, (int, float, str, bool)) or value is None:
         return value
     return str(value)
+
+
+def assemble_form(crop, landmarks, embedding, *, space: str, radius: float, timings: dict | None = None,
+                  source_meta: dict | None = None) -> CanonicalForm:
+    """The `CanonicalForm` of a crop and its embedding (`embedding` None: the rigid crop itself).
+
+    Split out of `canonize` so a streaming pipeline can run the geodesics and the
+    embedding as stages of their own and still build the same form.
+    """
+    crop_surface = crop.surface
+    crop_landmarks = {str(k): int(v) for k, v in dict(crop.landmarks).items()}
+    meta = dict(source=dict(source_meta if source_meta is not None else crop_surface.meta),
+                n_points=int(crop_surface.n_vertices), mouth_open=bool(getattr(landmarks, "mouth_open", False)),
+                lip_cut=np.asarray(getattr(crop, "lip_cut", []), dtype=np.int64).tolist(),
+                crop=_jsonable(getattr(crop, "meta", {})), method=space)
+    radius = float(radius)
+    if embedding is None:
+        points, stress, used, converged, stored_space = crop_surface.vertices, 0.0, 0, True, "r3"
+    else:
+        points = np.asarray(embedding.points, dtype=np.float64)
+        stress = float(getattr(embedding, "stress", math.nan))
+        used = int(getattr(embedding, "iterations", 0))
+        converged = bool(getattr(embedding, "converged", False))
+        stored_space = ("r3" if space == "s3" and math.isinf(radius)
+                        else "r2" if space == "s2" and math.isinf(radius) else space)
+        meta.update(stress_kind=str(getattr(embedding, "stress_kind", "normalized")),
+                    stress_raw=_finite(getattr(embedding, "raw_stress", None)),
+                    stress_d=_finite(getattr(embedding, "stress_d", None)))
+    meta.update(converged=converged, timings=dict(timings or {}))
+    return CanonicalForm(points=points, faces=crop_surface.faces, space=stored_space, radius=radius,
+                         surface_points=crop_surface.vertices, albedo=crop_surface.albedo,
+                         landmarks=crop_landmarks, stress=stress, iterations=used, meta=meta)

@@ -45,7 +45,8 @@ class SimWorld:
         self.seed = int(seed)
         self.albedo = albedo
         self.subject_info: dict | None = None
-        self._exposures = 0
+        self._placements = 0  # each subject placed is a new scene: new noise, no stale frames
+        self._frames: dict = {}
         self._lock = threading.Lock()  # one render at a time: Mitsuba's scene is shared
 
     @property
@@ -60,17 +61,37 @@ class SimWorld:
         with self._lock:
             self.rig.set_mesh(surface, labels=labels, label_names=info["label_names"])
             self.subject_info = info
+            self._placements += 1
+            self._frames = {}
         return info
 
-    def expose(self, pattern: np.ndarray, index: int = 0, **_) -> np.ndarray:
-        """(H, W) float32 in [0, 1]: the camera frame while the projector shows `pattern` (Hp, Wp)."""
+    def expose(self, patterns: np.ndarray, index: int, *, key=None) -> np.ndarray:
+        """(H, W) float32 in [0, 1]: the camera frame while the projector shows ``patterns[index]``.
+
+        `patterns` (K, Hp, Wp) is the loaded pattern set and `key` identifies it.
+        The Mitsuba rig renders three projector images per render (one per colour
+        channel), so the frame is rendered together with its two neighbours in
+        the set and those are kept: the scene is deterministic, so a kept frame is
+        exactly the render of that pattern whenever it is shown.
+        """
         if self.subject_info is None:
             raise FacescanError("nobody is in front of the simulated rig: call place(subject_seed) first")
+        patterns = np.asarray(patterns, np.float32)
+        if not 0 <= index < len(patterns):
+            raise FacescanError(f"pattern {index} of a set of {len(patterns)}")
+        first = index - index % 3
+        cache_key = (self._placements, key if key is not None else id(patterns), first)
         with self._lock:
-            self._exposures += 1
-            frame = self.rig.capture(np.asarray(pattern, np.float32)[None], camera=self.camera, ambient=self.ambient,
-                                     seed=self.seed + 7919 * self._exposures, first_index=index)[0]
-        return frame
+            if cache_key not in self._frames:
+                self._frames = {cache_key: self.rig.capture(
+                    patterns[first:first + 3], camera=self.camera, ambient=self.ambient,
+                    seed=self.seed + 7919 * self._placements, first_index=first)}
+            return self._frames[cache_key][index - first]
+
+    def dark_frame(self) -> np.ndarray:
+        """The camera frame with the projector blank (ambient light only)."""
+        shape = self.rig.geometry.projector_size[::-1]
+        return self.expose(np.zeros((1, *shape), np.float32), 0, key="blank")
 
     def ground_truth(self) -> dict:
         truth = self.rig.ground_truth()
@@ -98,7 +119,7 @@ class FirmwareCamera:
             self._patterns = generate_patterns(PatternSpec.from_dict(spec))
             self._spec_key = key
         if pattern_index == fr.BLANK_PATTERN:
-            pattern = np.zeros_like(self._patterns[0])
+            frame = self.world.dark_frame()
         else:
-            pattern = self._patterns[pattern_index]
-        self.spool.put(frame_counter, self.world.expose(pattern, pattern_index))
+            frame = self.world.expose(self._patterns, pattern_index, key=key)
+        self.spool.put(frame_counter, frame)

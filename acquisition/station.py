@@ -1,0 +1,265 @@
+"""The scanning station: a rig, a gallery and the stages between them, for the console, `stream` and the demo.
+
+The stages of one scan, each a plain function of the previous one's output
+(so each can be timed alone and run as a pipeline stage):
+
+=========== =============================================== ================================
+stage       function                                        gives
+=========== =============================================== ================================
+capture     ``Rig.capture(spec)``                           Capture (frames, spec, calibration)
+decode      `decode_and_triangulate`                        RangeGrid, mm, camera frame
+surface     `surface_from_grid`                             cleaned Surface
+mask        `landmarks_and_mask`                            (FaceCrop, Landmarks)
+geodesics   ``recognition.geodesics.all_pairs``             (n, n) geodesic distances, mm
+embedding   `embed_crop`                                    CanonicalForm
+signature   ``Matcher.signature``                           Signature
+match       `ScanStation.decide`                            decision dict (enroll/identify/verify)
+=========== =============================================== ================================
+
+`ScanStation.scan()` runs them one after another for the console;
+`ScanStation.stream()` runs them as a `acquisition.pipeline.StreamingPipeline`,
+capture of scan k+1 overlapping the processing of scan k.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from acquisition.capture import Capture
+from acquisition.patterns import PatternSpec, default_spec
+from acquisition.pipeline import Stage, StreamingPipeline, TimingLog
+from acquisition.surface import RangeGrid, Surface
+from facescan.errors import FacescanError
+
+STAGES = ("capture", "decode", "surface", "mask", "geodesics", "embedding", "signature", "match")
+
+# Seconds per stage on this 2-core machine with N = 2500 (the paper's, for 2007 hardware:
+# reconstruction 0.9 s, smoothing+subsampling 0.41 s, mask+crop 0.18 s, FMM 1.6 s, SMACOF 2.08 s).
+# Capture is the rig's: 42 patterns at 60 Hz take 0.7 s on hardware; the Mitsuba rig renders them.
+DEFAULT_BUDGETS = {"capture": 12.0, "decode": 0.15, "surface": 0.35, "mask": 0.35, "geodesics": 0.5,
+                   "embedding": 0.4, "signature": 0.05, "match": 0.02}
+
+
+# ------------------------------------------------------------------ the stages
+
+def decode_and_triangulate(capture: Capture) -> RangeGrid:
+    """Frames -> projector coordinates -> points: the range grid of one capture (needs its calibration)."""
+    from acquisition.decoding import decode
+    from acquisition.triangulation import triangulate
+
+    if capture.calibration is None:
+        raise FacescanError("the capture has no calibration: give the rig's calibration file (--calib)")
+    decoded = decode(capture.frames, capture.spec)
+    return triangulate(decoded, capture.calibration)
+
+
+def surface_from_grid(grid: RangeGrid) -> Surface:
+    """Range grid -> triangle mesh -> spike removal, hole filling, smoothing."""
+    from recognition.preprocess import clean
+
+    return clean(grid.to_surface())
+
+
+def landmarks_and_mask(surface: Surface):
+    """Nose tip, sellion, lips; the geodesic mask crop with its lip cut: (FaceCrop, Landmarks)."""
+    from recognition.canonize import crop_stage, landmarks_stage
+
+    landmarks = landmarks_stage(surface)
+    return crop_stage(surface, landmarks), landmarks
+
+
+def embed_crop(crop, landmarks, distances: np.ndarray, *, space: str = "r3", radius: float = math.inf):
+    """Geodesic distances of the crop -> canonical form in `space` (R^3 with the paper's 40 SMACOF iterations)."""
+    from recognition.canonize import assemble_form, embed_stage
+
+    anchor = dict(crop.landmarks).get("nose_tip")
+    embedding = embed_stage(distances, space=space, radius=radius, anchor=anchor)
+    return assemble_form(crop, landmarks, embedding, space=space, radius=radius)
+
+
+# ------------------------------------------------------------------ one scan in flight
+
+@dataclass
+class ScanJob:
+    """One scan moving through the stages: what was asked, and what each stage made of it."""
+
+    action: str = "identify"            # 'capture', 'enroll', 'identify' or 'verify'
+    name: str | None = None              # who to enroll / verify
+    before_capture: Callable[[], None] | None = None  # the simulated world's "subject steps in"
+    label: dict = field(default_factory=dict)  # ground truth of a simulated scan, for reports
+    capture: Capture | None = None
+    grid: RangeGrid | None = None
+    surface: Surface | None = None
+    crop: object = None
+    landmarks: object = None
+    distances: np.ndarray | None = None
+    form: object = None
+    signature: object = None
+    decision: dict | None = None
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class ScanResult:
+    """What the console shows of a finished scan."""
+
+    frame: np.ndarray | None
+    depth: np.ndarray | None
+    timings: dict
+    decision: dict | None
+    job: ScanJob | None = None
+
+
+class ScanStation:
+    """A rig, a gallery file and the recognition stages, with a budget per stage.
+
+    Parameters
+    ----------
+    rig : acquisition.rig.Rig
+    gallery_path : path
+        SQLite gallery (created if missing).
+    spec : PatternSpec, optional
+        Default: `default_spec` at the rig's projector size.
+    matcher : str, optional
+        Matcher name (default: the best one for R^3 canonical forms).
+    threshold : float, optional
+        Verification threshold (default: the gallery's stored one).
+    budgets : dict, optional
+        Seconds per stage (defaults: `DEFAULT_BUDGETS`).
+    """
+
+    def __init__(self, rig, gallery_path: str | Path, *, spec: PatternSpec | None = None, matcher: str | None = None,
+                 threshold: float | None = None, budgets: dict | None = None, space: str = "r3",
+                 radius: float = math.inf):
+        from recognition.gallery import Gallery
+        from recognition.matchers import default_matcher, get_matcher
+
+        self.rig = rig
+        self.gallery_path = Path(gallery_path)
+        Gallery.open(self.gallery_path, create=True).close()  # refuse a non-gallery file now, not mid-scan
+        self.spec = spec or default_spec(*rig.calibration.projector_size)
+        self.space, self.radius = space, radius
+        self.matcher_name = matcher or default_matcher(space)
+        self.matcher = get_matcher(self.matcher_name)
+        self.threshold = threshold
+        self.budgets = dict(DEFAULT_BUDGETS, **(budgets or {}))
+        unknown = set(self.budgets) - set(STAGES)
+        if unknown:
+            raise FacescanError(f"unknown stages in budgets: {sorted(unknown)}; stages are {', '.join(STAGES)}")
+
+    # ------------------------------------------------------------------ stage wrappers on a job
+    def _capture(self, job: ScanJob) -> ScanJob:
+        if job.before_capture is not None:
+            job.before_capture()
+        job.capture = self.rig.capture(self.spec, progress=getattr(job, "_progress", None))
+        return job
+
+    def _decode(self, job):
+        job.grid = decode_and_triangulate(job.capture)
+        return job
+
+    def _surface(self, job):
+        job.surface = surface_from_grid(job.grid)
+        return job
+
+    def _mask(self, job):
+        job.crop, job.landmarks = landmarks_and_mask(job.surface)
+        return job
+
+    def _geodesics(self, job):
+        from recognition.geodesics import all_pairs
+        job.distances = all_pairs(job.crop.surface)
+        return job
+
+    def _embedding(self, job):
+        job.form = embed_crop(job.crop, job.landmarks, job.distances, space=self.space, radius=self.radius)
+        job.distances = None  # 50 MB at N = 2500: free it once embedded
+        return job
+
+    def _signature(self, job):
+        job.signature = self.matcher.signature(job.form)
+        return job
+
+    def _match(self, job):
+        job.decision = self.decide(job.action, job.signature, name=job.name, form=job.form)
+        return job
+
+    def stages(self) -> list[Stage]:
+        funcs = [self._capture, self._decode, self._surface, self._mask, self._geodesics, self._embedding,
+                 self._signature, self._match]
+        return [Stage(name, func, self.budgets[name]) for name, func in zip(STAGES, funcs)]
+
+    # ------------------------------------------------------------------ decisions
+    def decide(self, action: str, signature, *, name: str | None = None, form=None) -> dict | None:
+        """Enroll, identify or verify `signature` against the gallery; None for a plain capture."""
+        from recognition.gallery import Gallery
+        from recognition.matchers import dissimilarity_matrix
+
+        if action == "capture":
+            return None
+        with Gallery.open(self.gallery_path) as gallery:
+            if action == "enroll":
+                if not name:
+                    raise FacescanError("enroll needs a name")
+                gallery.enroll(name, [signature], form_meta={"n_points": int(form.n_points) if form is not None else None})
+                return {"action": "enroll", "verdict": "ENROLLED", "name": name, "score": 0.0}
+            if len(gallery) == 0:
+                raise FacescanError(f"the gallery {self.gallery_path} is empty: enroll someone first")
+            if action == "identify":
+                ranked = gallery.identify(signature, matrix=lambda p, g: dissimilarity_matrix(self.matcher, p, g), top=3)
+                best = ranked[0]
+                return {"action": "identify", "verdict": "IDENTIFIED", "name": best.name, "score": best.score,
+                        "ranked": [(m.name, m.score) for m in ranked]}
+            if action == "verify":
+                if not name:
+                    raise FacescanError("verify needs the name to verify against")
+                result = gallery.verify(name, signature, threshold=self.threshold)
+                return {"action": "verify", "verdict": "ACCEPT" if result.accepted else "REJECT", "name": name,
+                        "score": result.score, "threshold": result.threshold}
+        raise FacescanError(f"unknown action {action!r}: capture, enroll, identify or verify")
+
+    # ------------------------------------------------------------------ the console's entry points
+    def rig_status(self) -> dict:
+        from recognition.gallery import Gallery
+
+        status = dict(self.rig.status())
+        try:
+            with Gallery.open(self.gallery_path) as gallery:
+                status["enrolled"] = len(gallery)
+        except FacescanError:
+            status["enrolled"] = "?"
+        status["gallery"] = self.gallery_path.name
+        return status
+
+    def scan(self, action: str = "identify", *, name: str | None = None, progress=None,
+             before_capture: Callable[[], None] | None = None) -> ScanResult:
+        """One scan through every stage, one after another; raises on the first failing stage."""
+        job = ScanJob(action=action, name=name, before_capture=before_capture)
+        job._progress = progress
+        for stage in self.stages():
+            start = time.perf_counter()
+            stage.func(job)
+            job.timings[stage.name] = time.perf_counter() - start
+        return self.result_of(job)
+
+    def stream(self, jobs: list[ScanJob], *, log: TimingLog | None = None, streaming: bool = True,
+               queue_size: int = 1, run_id: str | None = None):
+        """Run `jobs` through the stages as a pipeline; returns the pipeline's finished items."""
+        pipeline = StreamingPipeline(self.stages(), queue_size=queue_size, log=log, streaming=streaming, run_id=run_id)
+        return pipeline.run(jobs)
+
+    @staticmethod
+    def result_of(job: ScanJob) -> ScanResult:
+        frame = depth = None
+        if job.capture is not None:
+            white = job.capture.spec.white_index
+            frame = job.capture.frames[white]
+        if job.grid is not None:
+            depth = np.where(job.grid.valid, job.grid.points[..., 2], np.nan)
+        return ScanResult(frame=frame, depth=depth, timings=dict(job.timings), decision=job.decision, job=job)
