@@ -79,9 +79,13 @@ def test_gray_code_only_capture_keeps_its_quantized_surface():
     """Gray code alone quantizes depth by whole stripes; the flying-pixel test must not take those steps for edges."""
     from acquisition.patterns import opencv_graycode_spec
 
-    calib = example_calibration((200, 150))
+    from dataclasses import replace
+
+    # A long lens (as on the real procam rig): one projector column spans many camera pixels of depth.
+    calib = replace(example_calibration((200, 150), distortion=False),
+                    camera_matrix=np.array([[20000.0, 0, 99.5], [0, 20000.0, 74.5], [0, 0, 1]]))
     spec = opencv_graycode_spec(1024, 768)
     cap = simulate_capture(calib, spec, plane=((0.0, 0.0, 1.0), 650.0), supersample=1, noise=0.003, rng=2)
     _, report = reconstruct(cap)
-    assert report["object_valid_fraction"] > 0.8
+    assert report["object_valid_fraction"] > 0.95   # without the quantization allowance: 0.86
     assert report["median_error_mm"] < 1.0
