@@ -312,12 +312,27 @@ def _central_slit_row(s, t, concavity, texture=None):
         return int(rows[int(np.argmax(score))])
     peaks = peaks[np.argsort(-score[peaks])][:3]
     peaks = peaks[score[peaks] >= 0.3 * score[peaks[0]]]
-    if texture is None or peaks.size == 1:
+    if peaks.size == 1:
         return int(rows[peaks[0]])
+    # The slit runs from corner to corner (40-60 mm); the grooves above and below the lips are shorter.
     px = t[1] - t[0]
-    k = int(round(4.0 / px))
-    dark = [np.nanmean(texture[max(rows[p] - k, 0):rows[p] + k + 1][:, mid]) for p in peaks]
-    return int(rows[peaks[int(np.argmin(dark))]])
+    k = max(int(round(1.0 / px)), 1)
+    extent = []
+    for p in peaks:
+        r = rows[p]
+        band = concavity[max(r - k, 0):r + k + 1].max(axis=0)
+        strong = band >= 0.3 * score[p]
+        centre = int(np.argmin(np.abs(s)))
+        left = centre - np.argmax(~strong[centre::-1]) if (~strong[centre::-1]).any() else 0
+        right = centre + np.argmax(~strong[centre:]) if (~strong[centre:]).any() else len(s) - 1
+        extent.append(right - left)
+    if texture is not None:
+        m = int(round(4.0 / px))
+        dark = np.array([np.nanmean(texture[max(rows[p] - m, 0):rows[p] + m + 1][:, mid]) for p in peaks])
+        # Ties in extent (within 6 mm) go to the darker surroundings (lips).
+        best = np.flatnonzero(np.asarray(extent) >= max(extent) - int(6.0 / px))
+        return int(rows[peaks[best[int(np.argmin(dark[best]))]]])
+    return int(rows[peaks[int(np.argmax(extent))]])
 
 
 def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture=None):
