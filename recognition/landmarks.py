@@ -1,19 +1,23 @@
 """Automatic facial landmarks on a cleaned scan: nose tip, sellion, mouth corners, the lip contour and open/closed mouth.
 
-The paper segmented the lips by hand; here everything comes from geometry
-(texture only as a tie-breaker is not needed on the scans measured), on a
-height map of the surface seen from the viewer (`preprocess.height_map`):
+The paper segmented the lips by hand; here they come from geometry, with
+texture (lips are darker) as a guide, on a height map of the surface seen
+from the viewer (`preprocess.height_map`):
 
-- nose tip: the most protruding point (height above a 30-42 mm ring around
-  it), refined to the highest point nearby;
+- nose tip: the point that stands out most of both a 12-18 mm and a 30-42 mm
+  ring around it (the upper of the strong peaks: puckered lips can compete),
+  refined to the highest point nearby;
 - face midline: a line fitted through the nasal ridge (handles head roll);
-- sellion: the deepest point of the midline profile between nose and brows;
+- sellion: where the midline profile above the nose first comes within 1 mm
+  of the bridge's deepest point (the valley is flat, its argmin wanders);
 - mouth: a window below the nose in the face-aligned frame. An open mouth is
-  a hole (no return from the cavity) or a pit far behind the lips; its upper
-  and lower borders are the inner lip lines. Where the lips touch (a closed
-  mouth, or the corners of a half-open one) the mouth is a slit: the valley
-  of largest concavity along the vertical, tracked column by column out to
-  the corners, where it fades.
+  the widest hole (no return from the cavity) or pit far behind the lips
+  there; its upper and lower borders are the inner lip lines. Where the lips
+  touch (a closed mouth, or the corners of a half-open one) the mouth is a
+  slit: the valley of largest concavity along the vertical (of the candidate
+  valleys, the one running widest from side to side, then the darkest), tracked
+  column by column out to the corners, where it fades or leaves the dark lips.
+  `mouth_open` means the lips are at least OPEN_GAP_MM apart.
 
 `lip_contour` is the inner lip contour (the mouth opening's border, the line
 the lip cut follows), ordered: upper lip from the left corner (image left) to

@@ -16,8 +16,11 @@
 3. The final isotropic resampling (`preprocess.resample`) over the mask plus
    a margin, geodesics again on that mesh, and the crop at the exact radii.
    Nose tip and sellion are forced vertices 0 and 1.
-4. Checks: the crop must be one connected piece with one outer border and
-   the mouth hole.
+4. Topology: small enclosed holes of the height map (eyes, nostrils,
+   dropouts) are filled before resampling, bow-tie vertices and small loops
+   left by the crop are removed/closed, so the crop is one connected piece
+   with exactly two border loops (outer + mouth), Euler characteristic 0, for
+   open and closed mouths alike (`check_connected` raises otherwise).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from acquisition.surface import RangeGrid, Surface
+from acquisition.surface import RangeGrid
 from facescan.errors import FacescanError
 from recognition import preprocess as pp
 from test_preprocess_support import model_scan
