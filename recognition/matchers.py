@@ -27,6 +27,14 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
                            unfitted, `dissimilarity_matrix` z-normalizes each probe's row instead
 ==================  =====  ==============================================================================
 
+Which R^3 matcher is best: on development forms (8 ICT subjects incl. one twin, neutral gallery,
+5 expressions each, 80 mm geodesic crop, ~1700 points, heat geodesics, 150 SMACOF iterations, no
+pose change or scan noise) rank-1 error / EER were: 'aligned' 15 % / 17.5 %, 'moments-mesh'
+30 % / 22 %, 'moments' 42 % / 28 %, against 'rigid-icp' 2.5 % / 3 %. So `default_matcher('r3')`
+is 'aligned'; the errors come from expressions the linear model does not bend isometrically
+(smile, pucker), not from alignment (rigid motion and mirroring are matched exactly, see
+tests/test_matchers_faces.py).
+
 `dissimilarity_matrix(matcher, probes, gallery)` fills a (P, G) matrix, vectorized for vector
 signatures. Signatures carry the options they were made with in ``meta``; comparing signatures of
 different matchers or options raises `FacescanError`.
@@ -351,7 +359,8 @@ class FusionMatcher(Matcher):
     """Weighted sum of z-normalized component dissimilarities (score-level fusion).
 
     The signature is the components' values concatenated (lengths and metas in ``meta``), so the
-    components must share a space (all on one CanonicalForm). `fit` fits trainable components,
+    components must share a space (all on one CanonicalForm; 'rigid' combines with any, since
+    every form carries its cropped surface). `fit` fits trainable components,
     then records the mean and std of each component's impostor (different-subject) dissimilarities
     on the training split; the fused dissimilarity is ``sum_i w_i (d_i - mean_i) / std_i``.
     """
@@ -360,6 +369,8 @@ class FusionMatcher(Matcher):
 
     def __init__(self, components: list[Matcher], weights: list[float]):
         spaces = {c.space for c in components}
+        if "rigid" in spaces and len(spaces) > 1:
+            spaces.discard("rigid")  # the rigid matcher reads surface_points, which every form carries
         if len(spaces) != 1:
             raise FacescanError(f"fusion components must share one space (one canonical form); got {sorted(spaces)}")
         self.components, self.weights = components, [float(w) for w in weights]

@@ -4,15 +4,14 @@ The same face under rigid motion (rotation + translation + reflection), resampli
 different N) and scan-like noise (0.2 mm) must give nearly the same signature, compared with the
 distance to other subjects; a flat sheet rolled onto cylinders of several radii must give nearly
 the same canonical form. Forms are built here from the ICT model with a small pipeline
-(geodesic crop, isotropic remesh, heat-method geodesics, SMACOF), at N ~ 600 for speed.
-The SMACOF here is a plain numpy Guttman iteration from classical MDS (`smacof`, a test helper that
-keeps this file independent of the embedding module's speed and threading).
+(geodesic crop, isotropic remesh, heat-method geodesics, recognition.smacof), at N ~ 500 for speed.
 
-Measured on these forms (dissimilarity to face A; resampled = remeshed to another N):
-moments (order 4): resampled ~1700, noise ~15, other subjects 590 / 6100 (point moments follow
-the sampling density at the crop border); moments-mesh: 22 / 1.9 vs 300 / 4750; aligned (RMS mm):
-0.70 / 0.11 vs 0.91 / 1.86 (heat-method geodesic errors of ~1 mm move the canonical form);
-rigid-icp: 0.36 / 0.17 vs 1.2 / 2.6. The thresholds below encode those margins.
+Measured on these forms (dissimilarity to face A: resampled = remeshed to another N, noisy =
+0.2 mm noise, vs other subjects B / C): moments (order 3) 18 / 0.11 vs 264 / 310 (at order 4 point
+moments follow the border sampling about as much as B differs); moments-mesh 62 / 2.3 vs 420 / 6300;
+aligned (RMS mm) 1.02 / 0.15 vs 3.6 / 1.6 (heat-method geodesic errors of ~1 mm move the canonical
+form itself); rigid-icp 0.25 / 0.16 vs 1.3 / 2.7. Rigid motion and mirroring: 0 for all.
+The thresholds below encode those margins.
 """
 
 import math
@@ -26,6 +25,7 @@ from scipy.spatial import cKDTree
 from recognition.alignment import random_isometry
 from recognition.canonical import CanonicalForm
 from recognition.matchers import get_matcher
+from recognition.smacof import embed_euclidean
 
 CROP_RADIUS = 80.0   # mm, geodesic from the nose tip
 NOISE = 0.2          # mm, scan-like depth noise
@@ -37,22 +37,12 @@ def all_pairs_heat(vertices, faces):
     return 0.5 * (D + D.T)
 
 
-def smacof(D, *, iterations=150):
-    """(n, 3) SMACOF embedding of distances D (n, n): classical MDS start, Guttman transforms (test helper)."""
-    n = len(D)
-    J = np.eye(n) - 1.0 / n
-    w, V = np.linalg.eigh(-0.5 * J @ (D ** 2) @ J)
-    X = V[:, -3:] * np.sqrt(np.maximum(w[-3:], 0))
-    for _ in range(iterations):
-        sq = (X * X).sum(1)
-        d = np.sqrt(np.maximum(sq[:, None] + sq[None, :] - 2 * X @ X.T, 0.0))
-        B = -np.divide(D, d, out=np.zeros_like(D), where=d > 1e-12)
-        B[np.diag_indices(n)] = -B.sum(1)
-        X = B @ X / n
-    return X
+def smacof(D, *, iterations=120):
+    """(n, 3) SMACOF canonical form of distances D (n, n), classical MDS start."""
+    return embed_euclidean(D, dim=3, iterations=iterations).points
 
 
-def make_form(vertices, faces, landmarks, *, iterations=150):
+def make_form(vertices, faces, landmarks, *, iterations=120):
     D = all_pairs_heat(vertices, faces)
     X = smacof(D, iterations=iterations)
     return CanonicalForm(points=X, faces=faces, space="r3", radius=math.inf, surface_points=vertices,
@@ -93,11 +83,11 @@ def moved(form, rng, *, reflect):
 def faces(face_model):
     ids = [np.random.default_rng(s).normal(size=40) for s in (11, 12, 13)]
     forms = {}
-    forms["A"] = make_form(*face_crop(face_model, ids[0], 400))
-    forms["A resampled"] = make_form(*face_crop(face_model, ids[0], 520))
-    forms["A noisy"] = make_form(*face_crop(face_model, ids[0], 400, noise=NOISE, seed=5))
-    forms["B"] = make_form(*face_crop(face_model, ids[1], 400))
-    forms["C"] = make_form(*face_crop(face_model, ids[2], 400))
+    forms["A"] = make_form(*face_crop(face_model, ids[0], 300))
+    forms["A resampled"] = make_form(*face_crop(face_model, ids[0], 390))
+    forms["A noisy"] = make_form(*face_crop(face_model, ids[0], 300, noise=NOISE, seed=5))
+    forms["B"] = make_form(*face_crop(face_model, ids[1], 300))
+    forms["C"] = make_form(*face_crop(face_model, ids[2], 300))
     rng = np.random.default_rng(7)
     forms["A moved"] = moved(forms["A"], rng, reflect=False)
     forms["A mirrored"] = moved(forms["A"], rng, reflect=True)
@@ -187,7 +177,7 @@ def test_rolled_sheets_give_the_same_canonical_form():
     radii = (math.inf, 40.0, 25.0, 15.0)
     forms, extrinsic = {}, {}
     for k, r in enumerate(radii):
-        plane, tri = sheet(60.0, 40.0, 2.5, seed=k)  # a different sampling for every radius
+        plane, tri = sheet(60.0, 40.0, 3.0, seed=k)  # a different sampling for every radius
         surface = roll(plane, r)
         D = all_pairs_heat(surface, tri)
         exact = np.linalg.norm(plane[:, None] - plane[None], axis=2)  # geodesics on a cylinder: unrolled plane
@@ -196,7 +186,7 @@ def test_rolled_sheets_give_the_same_canonical_form():
         X = smacof(D, iterations=100)
         forms[r] = CanonicalForm(points=X, faces=tri, space="r3", radius=math.inf, surface_points=surface)
         extrinsic[r] = CanonicalForm(points=surface, faces=tri, space="r3", radius=math.inf, surface_points=surface)
-    plane, tri = sheet(70.0, 34.0, 2.5, seed=9)  # another sheet of about the same area
+    plane, tri = sheet(69.0, 36.0, 3.0, seed=9)  # another sheet of about the same area
     other = roll(plane, 30.0)
     forms["other"] = CanonicalForm(points=smacof(all_pairs_heat(other, tri), iterations=100),
                                    faces=tri, space="r3", radius=math.inf, surface_points=other)
