@@ -17,6 +17,7 @@ distortion models on both sides. Two methods:
     decoded (column, row): the midpoint of their closest approach. Needs rows.
 
 Both are vectorized: per-pixel kernels compiled with numba (cached), run on row bands in threads.
+`triangulate` then drops "flying pixels" that straddle depth jumps (`reject_depth_edges`).
 Lens undistortion inverts OpenCV's model (k1 k2 p1 p2 k3 k4 k5 k6 s1..s4) by
 Newton's method to ~1e-15 in normalized coordinates, where cv2.undistortPoints
 by default stops after 5 fixed-point steps; so the known-answer tests recover
