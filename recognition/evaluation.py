@@ -372,6 +372,13 @@ def _canonize_job(job: tuple) -> tuple:
         return index, str(cache_path), None
     except FacescanError as error:
         return index, None, str(error)
+    except Exception as error:  # a bug in a stage: report it with the scan instead of losing the whole run
+        import traceback
+        frames = traceback.extract_tb(error.__traceback__)
+        ours = [f for f in frames if "/site-packages/" not in f.filename and "/lib/python" not in f.filename]
+        where = (ours or frames)[-1]
+        return index, None, (f"unexpected {type(error).__name__} in {Path(where.filename).name}:{where.lineno} "
+                             f"({where.name}): {error}")
 
 
 def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: float, n_points: int = 2500,
