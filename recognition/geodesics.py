@@ -19,8 +19,12 @@ The all-pairs matrix runs one march per source, in parallel over sources
 remaining one-sided error.
 
 Measured (``benchmarks/bench_embeddings.py``) against pygeodesic's exact MMP
-geodesics on isotropically remeshed ICT face crops: see the benchmark output;
-the contract is a mean relative error <= 2 % over all pairs i != j.
+geodesics on the same isotropically remeshed ICT face crops (90 mm around the
+nose tip), all pairs i != j: mean relative error 0.53 % at n = 997, 0.42 % and
+0.39 % at n = 2507 / 2512 (99th percentile 1.2-1.7 %; the error is a slight
+overestimate, +0.4 % on average, from edge-path fallbacks). The contract is <= 2 %.
+Cost: one march is O(n log n); n = 2500 took 2.1 CPU-seconds on a heavily shared
+2-core machine (about 0.4-1 ms per source per core).
 """
 
 from __future__ import annotations
