@@ -56,6 +56,7 @@ PIXEL_MM = 0.5
 COARSE_FACTOR = 2.2     # spacing of the coarse pass relative to the final one
 MAX_FILL_AREA_MM2 = 400.0   # enclosed holes up to this size (an eye's dropout) are filled in the crop
 SMALL_LOOP_MM = 80.0        # border loops of the crop shorter than this, other than the mouth, are closed
+SLIVER_DEG = 12.0            # border triangles with a smaller angle are trimmed from the crop
 SPECK_FRACTION = 0.02   # loose bits of the crop smaller than this (of the vertices) are dropped, larger is an error
 
 
@@ -245,11 +246,11 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
 
     # Holes of the coarse mesh (a dropped triangle) must not become holes of the crop: fill them.
     region2 = region & ndimage.binary_fill_holes(np.nan_to_num(grow, nan=-np.inf) >= -2.0 * COARSE_FACTOR * spacing)
-    mesh = resample(hm, region2, spacing, seeds=anchors, barrier=mouth)
+    mesh = resample(hm, region2, spacing, seeds=anchors, barrier=mouth, relax_iterations=3)
     lips = _lip_border(mesh, hm, mouth, 1.5 * spacing / pixel_mm)
     margin, dist = _geodesic_margin(mesh, 2, lips, radius_mm, lip_radius_mm)
     crop = _crop(mesh, margin >= 0)
-    crop.surface = check_connected(remove_pinches(crop.surface))
+    crop.surface = check_connected(remove_pinches(trim_border_slivers(crop.surface)))
     lip_cut = _lip_border(crop.surface, hm, mouth, 1.5 * spacing / pixel_mm)
     # Small loops left by the resampling (a missing triangle or two) would change the topology: close them.
     crop.surface, closed = fill_holes(crop.surface, max_perimeter_mm=SMALL_LOOP_MM, keep_open=lip_cut)
@@ -290,6 +291,28 @@ def check_connected(surface: Surface, *, anchors=(0, 1), speck_fraction: float =
         raise FacescanError(f"the geodesic mask is disconnected: a second piece of {int(others.max())} vertices "
                             f"beside the face's {int(size[main])}; the lip cut or a hole splits the face")
     return surface.submesh(label == main) if (label != main).any() else surface
+
+
+def trim_border_slivers(surface: Surface, *, min_angle_deg: float = SLIVER_DEG, rounds: int = 3) -> Surface:
+    """Drop triangles on the border with an angle below `min_angle_deg` (slivers left along the crop's edge).
+
+    Interior triangles are never touched (the resampling keeps them well
+    shaped); vertex 0 and 1 stay.
+    """
+    from recognition.preprocess import triangle_angles
+
+    for _ in range(rounds):
+        edges = boundary_half_edges(surface.faces)
+        if len(edges) == 0:
+            break
+        on_border = np.zeros(surface.n_vertices, bool)
+        on_border[edges.ravel()] = True
+        border_face = on_border[surface.faces].sum(1) >= 2
+        thin = border_face & (triangle_angles(surface.vertices, surface.faces).min(1) < min_angle_deg)
+        if not thin.any():
+            break
+        surface = Surface(surface.vertices, surface.faces[~thin], surface.albedo, surface.meta, surface.pixel)
+    return surface
 
 
 def remove_pinches(surface: Surface, *, rounds: int = 5) -> Surface:
