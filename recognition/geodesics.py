@@ -34,11 +34,6 @@ import numpy as np
 
 from facescan.errors import FacescanError
 
-# A heap holds at most this many entries per vertex (lazy deletion pushes a vertex again
-# each time its tentative distance improves; a vertex has about 6 triangles, 12 updates).
-_HEAP_ENTRIES_PER_VERTEX = 16
-
-
 def all_pairs(surface) -> np.ndarray:
     """Geodesic distances between all vertex pairs of a triangle mesh.
 
@@ -172,7 +167,9 @@ def _wedges(vertices, faces):
 def _march_sources(vertices, faces, sources, out):
     w_ptr, w_x, w_y, w_geo = _wedges(vertices, faces)
     n_chunks = max(1, min(len(sources), 4 * nb.get_num_threads()))
-    _march_all(w_ptr, w_x, w_y, w_geo, sources, out, n_chunks, _HEAP_ENTRIES_PER_VERTEX * out.shape[1])
+    # A push needs a strict improvement found while scanning one wedge, and each wedge is
+    # scanned once per march (when its vertex is popped): wedges + 1 entries always suffice.
+    _march_all(w_ptr, w_x, w_y, w_geo, sources, out, n_chunks, len(w_x) + 1)
 
 
 def _raise_if_disconnected(D, sources):
