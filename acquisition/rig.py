@@ -217,3 +217,72 @@ class SimRig:
 
     def close(self) -> None:
         pass
+
+
+# ------------------------------------------------------------------ choosing a rig by name
+
+class EmulatedSerialRig(SerialScanRig):
+    """The emulated firmware on a real pty in this process, driven over the serial line like hardware.
+
+    The simulated world is shared: the host may change who stands in front of
+    the rig (`world.place`), but every frame still travels the protocol:
+    LOAD, SHOW k, TRIGGER, the camera's frame from the firmware's spool.
+    """
+
+    def __init__(self, world, *, faults=None, reply_timeout: float = 5.0, retries: int = 3, exposure_us: int = 20000):
+        import tempfile
+
+        from sim.firmware import FirmwareServer, FirmwareState
+        from sim.world import FirmwareCamera
+
+        self._spool_dir = tempfile.TemporaryDirectory(prefix="facescan-spool-")
+        spool = FrameSpool(self._spool_dir.name)
+        width, height = world.calibration.projector_size
+        state = FirmwareState(projector_width=width, projector_height=height, on_expose=FirmwareCamera(world, spool))
+        self.server = FirmwareServer(state, faults).start()
+        self.world = world
+        try:
+            super().__init__(self.server.port, SimulatedCamera(spool), world.calibration, exposure_us=exposure_us,
+                             reply_timeout=reply_timeout, retries=retries)
+        except Exception:
+            self.server.stop()
+            raise
+        self.name = f"emulated:{self.server.port}"
+
+    def close(self) -> None:
+        super().close()
+        self.server.stop()
+        self._spool_dir.cleanup()
+
+
+def open_rig(text: str, *, camera: str | None = None, calib: str | None = None, resolution=(640, 480),
+             projector=(1024, 768), spp: int = 4, faults=None):
+    """A rig from its name: 'sim' (in process), 'emulated' (firmware on a pty here) or 'serial:PORT'.
+
+    Returns (rig, world): `world` is the `sim.world.SimWorld` of a simulated rig
+    (place a subject in it before capturing), None for hardware.
+    """
+    from calibration.model import load_calibration
+
+    if text in ("sim", "emulated"):
+        from sim.world import SimWorld
+
+        world = SimWorld(resolution=resolution, projector=projector, spp=spp)
+        rig = SimRig(world) if text == "sim" else EmulatedSerialRig(world, faults=faults)
+        return rig, world
+    if text.startswith("serial:"):
+        port = text.split(":", 1)[1]
+        if not calib:
+            raise FacescanError("a serial rig needs its calibration: --calib FILE (from 'facescan calibrate', or "
+                                "'facescan sim firmware --calib-out FILE' for the emulator)")
+        if not camera:
+            raise FacescanError("a serial rig needs a camera: --camera sim:SPOOL_DIR (the emulator's) or opencv:INDEX")
+        kind, _, where = camera.partition(":")
+        if kind == "sim":
+            backend = SimulatedCamera(FrameSpool(where))
+        elif kind == "opencv":
+            backend = OpenCVCamera(int(where) if where.isdigit() else where)
+        else:
+            raise FacescanError(f"unknown camera {camera!r}: use sim:SPOOL_DIR or opencv:INDEX")
+        return SerialScanRig(port, backend, load_calibration(calib)), None
+    raise FacescanError(f"unknown rig {text!r}: use sim, emulated or serial:PORT")

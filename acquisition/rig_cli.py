@@ -1,11 +1,60 @@
-"""Subcommands for the scanner hardware and its run logs: `facescan rig probe`, `facescan report timing`."""
+"""Subcommands for the scanner and its run logs: `rig probe`, `scan`, `stream`, `console`, `report timing`."""
 
 from __future__ import annotations
 
 import json
+import sys
+
+
+def _rig_options(parser, *, default="sim"):
+    parser.add_argument("--rig", default=default, help="sim (Mitsuba in process), emulated (the emulated firmware on a "
+                        f"real pty, in process) or serial:PORT (default {default})")
+    parser.add_argument("--camera", default=None, help="for serial:PORT: sim:SPOOL_DIR (the emulator's) or opencv:INDEX")
+    parser.add_argument("--calib", default=None, help="for serial:PORT: the rig calibration (YAML)")
+    parser.add_argument("--resolution", default="640x480", help="simulated camera WxH (default 640x480)")
+    parser.add_argument("--projector", default="1024x768", help="simulated projector WxH (default 1024x768)")
+    parser.add_argument("--spp", type=int, default=4, help="simulated render samples per pixel (default 4)")
+
+
+def _open_rig(args):
+    from acquisition.rig import open_rig
+    from sim.firmware_cli import parse_size
+
+    return open_rig(args.rig, camera=args.camera, calib=args.calib, spp=args.spp,
+                    resolution=parse_size(args.resolution, "--resolution"),
+                    projector=parse_size(args.projector, "--projector"))
 
 
 def register(tree):
+    scan = tree.add("scan", help="capture one scan with a rig and write the capture directory")
+    _rig_options(scan)
+    scan.add_argument("--subject-seed", type=int, default=0, help="simulated rigs: who is in view (default 0)")
+    scan.add_argument("--expression", default=None, help="simulated rigs: standard expression name (default neutral)")
+    scan.add_argument("--out", required=True, help="capture directory to write (must not exist or be empty)")
+    scan.set_defaults(func=_scan)
+
+    stream = tree.add("stream", help="stream scans through the whole pipeline with a time budget per stage")
+    _rig_options(stream, default="emulated")
+    stream.add_argument("--gallery", required=True, help="SQLite gallery file")
+    action = stream.add_mutually_exclusive_group(required=True)
+    action.add_argument("--enroll", metavar="NAME", help="enroll every scan under NAME (simulated: NAME-<seed>)")
+    action.add_argument("--identify", action="store_true", help="identify every scan against the gallery")
+    stream.add_argument("--runs", type=int, default=3, help="number of scans (default 3)")
+    stream.add_argument("--subject-seeds", default="0", help="simulated rigs: subjects cycled through, e.g. 1,2,3")
+    stream.add_argument("--expressions", default="neutral", help="simulated rigs: expressions cycled through")
+    stream.add_argument("--sequential", action="store_true", help="one scan at a time (the baseline for throughput)")
+    stream.add_argument("--log", default=None, help="append JSON-lines timing records here")
+    stream.set_defaults(func=_stream)
+
+    console = tree.add("console", help="the live capture console (keyboard-driven terminal UI)")
+    _rig_options(console)
+    console.add_argument("--gallery", required=True, help="SQLite gallery file (created if missing)")
+    console.add_argument("--subject-seeds", default="0,1,2", help="simulated rigs: subjects the 'n' key cycles through")
+    console.add_argument("--expressions", default="neutral,smile_mild,jaw_open_half",
+                         help="simulated rigs: expressions the 'n' key cycles through")
+    console.add_argument("--threshold", type=float, default=None, help="verification threshold (default: the gallery's)")
+    console.set_defaults(func=_console)
+
     probe = tree.add("probe", group="rig", help="handshake with a rig controller and print its status")
     probe.add_argument("--port", required=True, help="serial device, e.g. /dev/ttyACM0 or a pty from 'facescan sim firmware'")
     probe.add_argument("--timeout", type=float, default=1.0, help="seconds to wait per reply (default 1.0)")
@@ -44,4 +93,108 @@ def _timing(args) -> int:
         budget = f"{s['budget_s']:.3f}" if s["budget_s"] is not None else "-"
         print(f"{name:<{width}}  {s['median_s']:8.3f}  {s['p95_s']:8.3f}  {budget:>8}  {paper:>8}  {s['overruns']}")
     print(f"report: {args.out}/timing.html")
+    return 0
+
+
+def _scan(args) -> int:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from acquisition.capture import write_capture
+    from acquisition.patterns import default_spec
+    from facescan.errors import FacescanError
+
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise FacescanError(f"{out} exists and is not empty: choose a new capture folder")
+    rig, world = _open_rig(args)
+    try:
+        if world is not None:
+            world.place(args.subject_seed, expression=args.expression)
+        spec = default_spec(*rig.calibration.projector_size)
+        with tqdm(total=spec.n_frames, desc="capture", unit="frame", file=sys.stderr) as bar:
+            capture = rig.capture(spec, progress=lambda done, total: bar.update(done - bar.n))
+        meta = dict(capture.meta, subject=world.subject_info if world is not None else None)
+        write_capture(out, capture.frames, spec, calibration=capture.calibration, meta=meta,
+                      ground_truth=world.ground_truth() if world is not None else None)
+    finally:
+        rig.close()
+    print(f"wrote {out} ({spec.n_frames} frames, {capture.camera_size[0]}x{capture.camera_size[1]})")
+    return 0
+
+
+def stream_jobs(world, *, runs: int, action: str, name: str | None, subject_seeds, expressions):
+    """The scan jobs of a stream: simulated rigs cycle through subjects x expressions."""
+    from acquisition.station import ScanJob
+
+    jobs = []
+    for k in range(runs):
+        seed = subject_seeds[k % len(subject_seeds)]
+        expression = expressions[(k // len(subject_seeds)) % len(expressions)]
+        expression = None if expression == "neutral" else expression
+        job_name = name if world is None or name is None else f"{name}-{seed}"
+        place = None if world is None else (lambda s=seed, e=expression: world.place(s, expression=e))
+        jobs.append(ScanJob(action=action, name=job_name, before_capture=place,
+                            label={"subject_seed": seed, "expression": expression or "neutral"}))
+    return jobs
+
+
+def _stream(args) -> int:
+    from acquisition.pipeline import TimingLog
+    from acquisition.station import ScanStation
+
+    def on_record(record):
+        if record.get("type") == "stage" and record.get("overrun"):
+            print(f"  scan {record['scan']}: {record['stage']} took {record['seconds']:.3f} s, "
+                  f"over its {record['budget_s']:.3f} s budget", file=sys.stderr)
+        elif record.get("type") == "scan":
+            status = "ok" if record["status"] == "ok" else f"FAILED ({record['error']})"
+            print(f"scan {record['scan']}: {status}, latency {record['latency_s']:.2f} s", file=sys.stderr)
+
+    seeds = [int(s) for s in args.subject_seeds.split(",") if s.strip()]
+    expressions = [e.strip() for e in args.expressions.split(",") if e.strip()]
+    rig, world = _open_rig(args)
+    log = TimingLog(args.log, on_record=on_record)
+    try:
+        station = ScanStation(rig, args.gallery)
+        action = "identify" if args.identify else "enroll"
+        jobs = stream_jobs(world, runs=args.runs, action=action, name=args.enroll, subject_seeds=seeds,
+                           expressions=expressions)
+        done = station.stream(jobs, log=log, streaming=not args.sequential)
+    finally:
+        log.close()
+        rig.close()
+    correct = 0
+    for item in done:
+        job = item.value
+        decision = job.decision or {}
+        truth = job.label.get("subject_seed")
+        hit = action == "identify" and decision.get("name", "").rsplit("-", 1)[-1] == str(truth)
+        correct += hit
+        print(f"{item.scan:>3}  subject {truth}  {job.label.get('expression', ''):<16} "
+              f"{decision.get('verdict', 'FAILED'):<10} {decision.get('name', item.error or '')}"
+              f"{'  (correct)' if hit else ''}")
+    summary = log.records[-1]
+    print(f"{summary['ok']}/{summary['scans']} scans in {summary['seconds']:.1f} s "
+          f"({summary['throughput_scans_per_s']:.3f} scans/s)"
+          + (f"; {correct}/{len(done)} identified correctly" if action == "identify" and world is not None else ""))
+    if args.log:
+        print(f"timing log: {args.log} (report: facescan report timing {args.log} --out DIR)")
+    return 0 if summary["ok"] == summary["scans"] else 1
+
+
+def _console(args) -> int:
+    from acquisition.console import CaptureConsole
+    from acquisition.station import ScanStation
+
+    rig, world = _open_rig(args)
+    try:
+        station = ScanStation(rig, args.gallery, threshold=args.threshold)
+        if world is not None:
+            station.cycle_subjects([int(s) for s in args.subject_seeds.split(",")],
+                                   [e.strip() for e in args.expressions.split(",")])
+        CaptureConsole(station).run()
+    finally:
+        rig.close()
     return 0

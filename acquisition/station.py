@@ -235,7 +235,26 @@ class ScanStation:
         except FacescanError:
             status["enrolled"] = "?"
         status["gallery"] = self.gallery_path.name
+        world = getattr(self.rig, "world", None)
+        if world is not None and world.subject_info:
+            info = world.subject_info
+            status["in_view"] = f"simulated subject {info['subject_seed']}, {info['expression']}"
         return status
+
+    def cycle_subjects(self, seeds, expressions=("neutral",)) -> None:
+        """Simulated rigs: `next_subject()` steps through seeds x expressions (the console's 'n' key)."""
+        world = getattr(self.rig, "world", None)
+        if world is None:
+            raise FacescanError("only a simulated rig has subjects to cycle through")
+        self._cycle = [(s, e) for e in expressions for s in seeds]
+        self._cycle_at = -1
+        self.next_subject()
+
+    def next_subject(self) -> str:
+        seed, expression = self._cycle[(self._cycle_at + 1) % len(self._cycle)]
+        self._cycle_at += 1
+        info = self.rig.world.place(seed, expression=None if expression == "neutral" else expression)
+        return f"simulated subject {info['subject_seed']}, {info['expression']}"
 
     def scan(self, action: str = "identify", *, name: str | None = None, progress=None,
              before_capture: Callable[[], None] | None = None) -> ScanResult:

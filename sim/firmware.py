@@ -157,8 +157,14 @@ class FirmwareState:
         if not self.pattern_count:
             return self._nak(command, 4, "no pattern set loaded")
         self.state = 3
+        (exposure_us,) = struct.unpack("<I", command.payload)
+        start = time.monotonic()
         if self.on_expose is not None:
             self.on_expose(self.spec, self.shown, self.frame_counter)
+        # An exposure takes its time on hardware; a render faster than that waits the rest of it.
+        remaining = exposure_us * 1e-6 - (time.monotonic() - start)
+        if remaining > 0:
+            time.sleep(remaining)
         self.frame_counter += 1
         self.state = 2
         return self._reply(command, fr.ACK, fr.ack_payload(self.frame_counter))
