@@ -20,6 +20,9 @@ import numpy as np
 
 from facescan.errors import FacescanError
 
+EUCLIDEAN_MAX_ITERATIONS = 2000  # SMACOF budget at R = inf when the sweep runs to convergence
+EUCLIDEAN_TOL = 1e-6             # relative stress decrease per iteration that counts as converged
+
 
 def register(tree) -> None:
     """Add `facescan sweep`."""
@@ -78,8 +81,12 @@ def _sweep_job(job: tuple) -> tuple:
             if Path(out).is_file():
                 continue
             t = StageTimer()
-            embedding = t.run("embed", embed_stage, distances, space=method, radius=radius, iterations=iterations,
-                              tol=tol, anchor=base.landmarks.get("nose_tip"))
+            its, stop = iterations, tol
+            if math.isinf(radius) and iterations is None:
+                # "to convergence" must hold at R = inf too: an unconverged R^3 baseline inflates the spheres' gain
+                its, stop = EUCLIDEAN_MAX_ITERATIONS, (tol if tol is not None else EUCLIDEAN_TOL)
+            embedding = t.run("embed", embed_stage, distances, space=method, radius=radius, iterations=its,
+                              tol=stop, anchor=base.landmarks.get("nose_tip"))
             space = method if math.isfinite(radius) else ("r3" if method == "s3" else "r2")
             meta = dict(base.meta, method=space, converged=bool(embedding.converged),
                         stress_raw=float(embedding.raw_stress), stress_d=float(embedding.stress_d),
