@@ -31,7 +31,7 @@ COMMAND_MODULES = (
 
 GROUPS = {
     "sim": "simulated subjects, datasets and the simulated rig",
-    "rig": "the scanner hardware: probe, scan",
+    "rig": "the scanner hardware: probe a controller on a serial line",
     "report": "reports from run logs",
 }
 

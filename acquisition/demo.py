@@ -1,0 +1,83 @@
+"""The demo: the whole scanner loop on embedded defaults, from a pattern on a pseudo-terminal to an identity.
+
+The emulated rig firmware runs on a real pty; the host drives it over the
+serial protocol (LOAD, SHOW k, TRIGGER) and the simulated camera delivers the
+Mitsuba render of whatever pattern is shown. A few simulated subjects are
+enrolled from neutral scans, then identified from expressive ones (open mouth
+included), all streamed through the pipeline with a budget per stage. It
+prints a results table and writes the timing report.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+SUBJECTS = (3, 8, 21)
+PROBE_EXPRESSIONS = ("smile_broad", "jaw_open_half")
+
+
+def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRESSIONS, resolution=(640, 480),
+             spp: int = 4, echo=print) -> dict:
+    """Enroll `subjects` from neutral scans, identify them in `expressions`; returns the results and paths."""
+    from acquisition.pipeline import TimingLog
+    from acquisition.rig import open_rig
+    from acquisition.rig_cli import stream_jobs
+    from acquisition.station import ScanStation
+    from acquisition.timing_report import write_report
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    gallery = out_dir / "gallery.sqlite"
+    gallery.unlink(missing_ok=True)
+    log_path = out_dir / "run.jsonl"
+    log_path.unlink(missing_ok=True)
+    start = time.monotonic()
+    rig, world = open_rig("emulated", resolution=resolution, spp=spp)
+    echo(f"rig: emulated firmware {rig.info['firmware']!r} on {rig.device.port_name}, "
+         f"projector {rig.info['projector_width']}x{rig.info['projector_height']}, camera {resolution[0]}x{resolution[1]} "
+         f"(Mitsuba {world.rig.variant}, spp {spp})")
+
+    def report(record):
+        if record.get("type") == "scan":
+            state = "ok" if record["status"] == "ok" else f"FAILED: {record['error']}"
+            over = f", over budget: {', '.join(record['overruns'])}" if record["overruns"] else ""
+            echo(f"  scan {record['scan']} {state} in {record['latency_s']:.1f} s{over}")
+
+    log = TimingLog(log_path, on_record=report)
+    rows = []
+    try:
+        station = ScanStation(rig, gallery)
+        echo(f"\nenrolling {len(subjects)} subjects from neutral scans")
+        enroll = stream_jobs(world, runs=len(subjects), action="enroll", name="subject", subject_seeds=list(subjects),
+                             expressions=["neutral"])
+        station.stream(enroll, log=log, run_id="enroll")
+        echo(f"\nidentifying {len(subjects) * len(expressions)} expressive scans")
+        probes = stream_jobs(world, runs=len(subjects) * len(expressions), action="identify", name=None,
+                             subject_seeds=list(subjects), expressions=list(expressions))
+        for item in station.stream(probes, log=log, run_id="identify"):
+            job, decision = item.value, item.value.decision or {}
+            truth = f"subject-{job.label['subject_seed']}"
+            rows.append({"probe": item.scan, "subject": truth, "expression": job.label["expression"],
+                         "identified": decision.get("name", f"(failed: {item.error})"),
+                         "score": decision.get("score"), "correct": decision.get("name") == truth,
+                         "runner_up": (decision.get("ranked") or [None, None])[1]})
+    finally:
+        log.close()
+        rig.close()
+    summary = write_report(log_path, out_dir / "timing-report")
+    echo(f"\n{'probe':>5}  {'subject':<11} {'expression':<15} {'identified as':<14} {'score':>8}")
+    for row in rows:
+        score = "-" if row["score"] is None else f"{row['score']:.4f}"
+        echo(f"{row['probe']:>5}  {row['subject']:<11} {row['expression']:<15} {row['identified']:<14} {score:>8}"
+             f"  {'ok' if row['correct'] else 'WRONG'}")
+    correct = sum(r["correct"] for r in rows)
+    echo(f"\n{correct}/{len(rows)} identified correctly; processing median "
+         f"{summary['processing_median_s']:.2f} s per scan (all stages but capture; the paper: ~5 s end to end)")
+    echo(f"gallery: {gallery}\ntiming report: {out_dir / 'timing-report' / 'timing.html'}")
+    echo(f"demo took {time.monotonic() - start:.0f} s")
+    result = {"rows": rows, "correct": correct, "probes": len(rows), "gallery": str(gallery),
+              "timing_report": str(out_dir / "timing-report" / "timing.html"), "log": str(log_path)}
+    (out_dir / "demo.json").write_text(json.dumps(result, indent=2, default=str))
+    return result
