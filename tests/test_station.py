@@ -1,0 +1,65 @@
+"""The scanning station over the emulated serial rig: faults never leave a half scan enrolled, and never hang."""
+
+import time
+
+import pytest
+
+from acquisition.pipeline import TimingLog
+from acquisition.rig import EmulatedSerialRig
+from acquisition.rig_cli import stream_jobs
+from acquisition.station import STAGES, ScanStation
+from facescan.errors import FacescanError
+from recognition.gallery import Gallery
+from sim.firmware import FaultPlan
+from sim.world import SimWorld
+
+
+@pytest.fixture(scope="module")
+def world(data_dir):
+    return SimWorld(resolution=(320, 240), projector=(512, 384), spp=1)
+
+
+def enroll_stream(world, gallery_path, faults, *, reply_timeout=1.0, retries=1, runs=2):
+    rig = EmulatedSerialRig(world, faults=faults, reply_timeout=reply_timeout, retries=retries, exposure_us=0)
+    log = TimingLog(None)
+    try:
+        station = ScanStation(rig, gallery_path)
+        jobs = stream_jobs(world, runs=runs, action="enroll", name="subject", subject_seeds=[5, 6], expressions=["neutral"])
+        done = station.stream(jobs, log=log)
+    finally:
+        rig.close()
+    return done, log
+
+
+def test_disconnect_mid_scan_enrolls_nothing(world, tmp_path):
+    gallery = tmp_path / "g.sqlite"
+    done, log = enroll_stream(world, gallery, FaultPlan(disconnect_at=20))
+    assert all(item.error and item.error.startswith("capture:") for item in done)
+    assert "scan aborted at pattern" in done[0].error
+    with Gallery.open(gallery) as g:
+        assert len(g) == 0
+    assert not any(r["stage"] == "match" for r in log.records if r.get("type") == "stage")
+
+
+def test_stall_fails_within_the_configured_timeout(world, tmp_path):
+    start = time.monotonic()
+    done, _ = enroll_stream(world, tmp_path / "g.sqlite", FaultPlan(stall_s=30, stall_at=5), reply_timeout=0.5,
+                            retries=1, runs=1)
+    assert time.monotonic() - start < 20  # the stall is 30 s; (retries + 1) x timeout decides
+    assert "no valid reply" in done[0].error
+
+
+def test_budgets_must_name_real_stages(world, tmp_path):
+    from acquisition.rig import SimRig
+    with pytest.raises(FacescanError, match="unknown stages"):
+        ScanStation(SimRig(world), tmp_path / "g.sqlite", budgets={"geodesic": 1.0})
+    assert len(STAGES) == 8
+
+
+def test_station_refuses_a_file_that_is_not_a_gallery(world, tmp_path):
+    from acquisition.rig import SimRig
+    path = tmp_path / "notes.sqlite"
+    path.write_bytes(b"this is not a gallery" * 100)
+    with pytest.raises(FacescanError):
+        ScanStation(SimRig(world), path)
+    assert path.read_bytes() == b"this is not a gallery" * 100  # nothing overwritten
