@@ -15,7 +15,7 @@ from the viewer (`preprocess.height_map`):
   there; its upper and lower borders are the inner lip lines. Where the lips
   touch (a closed mouth, or the corners of a half-open one) the mouth is a
   slit: the valley of largest concavity along the vertical (of the candidate
-  valleys, the one running widest from side to side, then the darkest), tracked
+  valleys, the one between the darkest surroundings, else the strongest), tracked
   column by column out to the corners, where it fades or leaves the dark lips.
   `mouth_open` means the lips are at least OPEN_GAP_MM apart.
 
@@ -106,7 +106,7 @@ def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.
     protrusion = nose_protrusion(coarse)
     best = protrusion.max()
     # Puckered lips or a chin can score close to the nose: of the strong local peaks, the nose is the upper one.
-    peaks = (protrusion == ndimage.maximum_filter(protrusion, size=int(15.0 / coarse.pixel_mm) | 1)) & \
+    peaks = (protrusion == ndimage.maximum_filter(protrusion, size=int(30.0 / coarse.pixel_mm) | 1)) & \
         (protrusion >= max(0.5 * best, 0.75 * NOSE_PROTRUSION_MM))
     rows, cols = np.nonzero(peaks)
     if rows.size:
@@ -302,7 +302,8 @@ def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, text
 
 def _central_slit_row(s, t, concavity, texture=None):
     """Row of the slit at the centre: of the three strongest valleys in the middle 10 mm, 22-70 mm below the
-    tip, the one with the darkest surroundings (lips) when there is texture, else the strongest.
+    tip (each at least 0.3 of the strongest), the one with the darkest surroundings (lips) when the texture
+    tells them apart, else the strongest.
 
     The groove under the lower lip and the one under the nose are valleys too; the lips around the slit are
     what tells them apart.
@@ -316,27 +317,14 @@ def _central_slit_row(s, t, concavity, texture=None):
         return int(rows[int(np.argmax(score))])
     peaks = peaks[np.argsort(-score[peaks])][:3]
     peaks = peaks[score[peaks] >= 0.3 * score[peaks[0]]]
-    if peaks.size == 1:
+    if peaks.size == 1 or texture is None:
         return int(rows[peaks[0]])
-    # The slit runs from corner to corner (40-60 mm); the grooves above and below the lips are shorter.
     px = t[1] - t[0]
-    k = max(int(round(1.0 / px)), 1)
-    extent = []
-    for p in peaks:
-        r = rows[p]
-        band = concavity[max(r - k, 0):r + k + 1].max(axis=0)
-        strong = band >= 0.3 * score[p]
-        centre = int(np.argmin(np.abs(s)))
-        left = centre - np.argmax(~strong[centre::-1]) if (~strong[centre::-1]).any() else 0
-        right = centre + np.argmax(~strong[centre:]) if (~strong[centre:]).any() else len(s) - 1
-        extent.append(right - left)
-    if texture is not None:
-        m = int(round(4.0 / px))
-        dark = np.array([np.nanmean(texture[max(rows[p] - m, 0):rows[p] + m + 1][:, mid]) for p in peaks])
-        # Ties in extent (within 6 mm) go to the darker surroundings (lips).
-        best = np.flatnonzero(np.asarray(extent) >= max(extent) - int(6.0 / px))
-        return int(rows[peaks[best[int(np.argmin(dark[best]))]]])
-    return int(rows[peaks[int(np.argmax(extent))]])
+    m = int(round(4.0 / px))
+    dark = np.array([np.nanmean(texture[max(rows[p] - m, 0):rows[p] + m + 1][:, mid]) for p in peaks])
+    if not np.isfinite(dark).all() or np.ptp(dark) < LIP_CONTRAST:
+        return int(rows[peaks[0]])
+    return int(rows[peaks[int(np.argmin(dark))]])
 
 
 def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture=None):

@@ -54,8 +54,8 @@ LIP_RADIUS_MM = 30.0    # the paper's lip mask radius
 CUT_WIDTH_MM = 2.5      # width of the band removed along a closed mouth's slit
 PIXEL_MM = 0.5
 COARSE_FACTOR = 2.2     # spacing of the coarse pass relative to the final one
-MAX_FILL_AREA_MM2 = 400.0   # enclosed holes up to this size (an eye's dropout) are filled in the crop
-SMALL_LOOP_MM = 80.0        # border loops of the crop shorter than this, other than the mouth, are closed
+MAX_FILL_AREA_MM2 = 900.0   # enclosed holes up to this size (an eye's dropout) are filled in the crop
+SMALL_LOOP_MM = 150.0       # border loops of the crop shorter than this, other than the mouth, are closed
 SLIVER_DEG = 12.0            # border triangles with a smaller angle are trimmed from the crop
 SPECK_FRACTION = 0.02   # loose bits of the crop smaller than this (of the vertices) are dropped, larger is an error
 
