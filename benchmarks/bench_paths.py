@@ -249,7 +249,10 @@ def run(args) -> dict:
                                "spacing_mm": crop.meta.get("spacing_mm"),
                                "mean_geodesic_mm": mean_geodesic,
                                "albedo_mean": float(np.mean(crop.surface.albedo)),
-                               "mouth_open": bool(landmarks.mouth_open), "stress": float(r3.stress)}
+                               "mouth_open": bool(landmarks.mouth_open), "mouth_gap_mm": float(landmarks.mouth_gap_mm),
+                               "lip_cut_vertices": int(len(crop.lip_cut)),
+                               "boundary_loops": crop.meta.get("n_boundary_loops"),
+                               "holes_filled": crop.meta.get("holes_filled"), "stress": float(r3.stress)}
                 rec["landmark_error_mm"] = landmark_errors(model, planned.subject.identity, weights, pose, landmarks)
                 rec["_objects"] = (signatures, landmarks, crop)
                 scans.append(rec)
