@@ -62,14 +62,16 @@ def main() -> int:
                 matcher.dissimilarity(a, b)
                 pairs += 1
         matching[matcher.name] = dict(signature_s=t_sig, comparison_s=(time.perf_counter() - start) / pairs)
-    result = dict(space=args.space, n_points_target=args.points, faces=len(chosen), dataset=args.dataset,
+    result = dict(load_average=list(__import__("os").getloadavg()), space=args.space, n_points_target=args.points, faces=len(chosen), dataset=args.dataset,
                   n_points=[f.n_points for f in forms], stress=[f.stress for f in forms],
                   iterations=[f.iterations for f in forms], median_seconds=median, paper_seconds=PAPER,
                   matching=matching, target_total_s=1.0, meets_target=median["total"] <= 1.0)
     print(f"{'stage':<12} {'ours (s)':>9}   paper (s)", file=sys.stderr)
     for stage in stages:
-        paper = " + ".join(f"{k} {PAPER[k]:.2f}" for k in MAPPING.get(stage, [])) or \
-            f"{sum(PAPER[k] for k in PAPER if k != 'matching'):.2f} (sum)" if stage == "total" else ""
+        if stage == "total":
+            paper = f"{sum(v for k, v in PAPER.items() if k != 'matching'):.2f} (sum of stages)"
+        else:
+            paper = " + ".join(f"{k} {PAPER[k]:.2f}" for k in MAPPING.get(stage, []))
         print(f"{stage:<12} {median[stage]:>9.3f}   {paper}", file=sys.stderr)
     for name, m in matching.items():
         print(f"match {name:<14} signature {m['signature_s'] * 1e3:.1f} ms, comparison {m['comparison_s'] * 1e3:.2f} ms "
