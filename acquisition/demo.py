@@ -26,7 +26,9 @@ def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRES
     from acquisition.rig_cli import stream_jobs
     from acquisition.station import ScanStation
     from acquisition.timing_report import write_report
+    from sim.face_model import FaceModel
 
+    FaceModel.load()  # fail now, naming FACESCAN_DATA, rather than inside every scan
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     gallery = out_dir / "gallery.sqlite"

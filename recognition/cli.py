@@ -75,9 +75,12 @@ def register(tree) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
 
-    p = tree.add("demo", help="tiny end-to-end demo: simulate subjects, enroll neutrals, identify expressions")
-    p.add_argument("--out", help="working folder (default: a temporary one)")
-    p.add_argument("--subjects", type=int, default=3)
+    p = tree.add("demo", help="the whole scanner loop on embedded defaults: emulated firmware on a pty, simulated "
+                 "camera, enroll neutral scans, identify expressive ones, timing report")
+    p.add_argument("--out", help="working folder (default: a temporary one, removed afterwards)")
+    p.add_argument("--subjects", type=int, default=3, help="simulated subjects to enroll (default 3)")
+    p.add_argument("--virtual", action="store_true",
+                   help="skip the coded-light rig: scans from the fast virtual range scanner instead")
     p.set_defaults(func=cmd_demo)
 
 
@@ -319,9 +322,15 @@ def run_demo(out_dir: str | Path, *, n_subjects: int = 3, method: str = "r3", ma
 
 
 def cmd_demo(args) -> int:
+    if args.virtual:
+        demo = lambda out: run_demo(out, n_subjects=args.subjects)  # noqa: E731
+    else:
+        from acquisition.demo import SUBJECTS, run_demo as run_scanner_demo
+        seeds = (SUBJECTS + tuple(range(40, 40 + max(args.subjects - len(SUBJECTS), 0))))[: args.subjects]
+        demo = lambda out: run_scanner_demo(out, subjects=seeds)  # noqa: E731
     if args.out:
-        run_demo(args.out, n_subjects=args.subjects)
+        demo(args.out)
     else:
         with tempfile.TemporaryDirectory(prefix="facescan-demo-") as tmp:
-            run_demo(tmp, n_subjects=args.subjects)
+            demo(tmp)
     return 0
