@@ -117,7 +117,7 @@ def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.
     if not protrusion[r, c] >= 0.75 * NOSE_PROTRUSION_MM:
         raise FacescanError("no nose found: no point stands out of its surroundings on every side; "
                             "is a face in view?")
-    peak = hm.to_pixel(coarse.to_points(np.array([[r, c]], dtype=float)))[0]
+    peak = hm.to_pixel(coarse.to_points(np.array([[r, c]], dtype=float), height=coarse.height[r, c][None]))[0]
     # Refine: the highest (smoothed) point within 8 mm of the protrusion peak.
     k = int(8.0 / hm.pixel_mm)
     r, c = np.rint(peak).astype(int)
@@ -270,7 +270,11 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     # A face is nearly symmetric: a corner much farther from the midline than the other is a run-away
     # along a fold (nasolabial, chin); trim it.
     left, right = -s[keep].min(), s[keep].max()
-    keep &= np.abs(s) <= min(left, right) + MAX_CORNER_ASYMMETRY_MM
+    if min(left, right) > 5.0:  # a mouth pulled to one side (mouthLeft) is not trimmed
+        keep &= np.abs(s) <= min(left, right) + MAX_CORNER_ASYMMETRY_MM
+    if keep.sum() < 4:
+        raise FacescanError("no mouth found below the nose: the lip line found lies to one side of the face's "
+                            "midline; is the face turned too far, or the lower face hidden?")
     return _Mouth(s[keep], upper[keep], lower[keep], gap, is_open)
 
 
