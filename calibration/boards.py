@@ -35,6 +35,9 @@ DEFAULT_DICTIONARY = "DICT_5X5_100"
 # Termination of the classic detector's sub-pixel refinement: the corner moves
 # by less than 1e-3 px, or 100 iterations.
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-3)
+# Gaussian smoothing (px) before ChArUco corner refinement: sharp, aliased edges bias cornerSubPix
+# by +-0.07 px per checker parity; 2 px brings it to +-0.01 px (see `_refine_charuco`).
+CORNER_BLUR_PX = 2.0
 
 
 class BoardNotFoundError(FacescanError):
@@ -285,14 +288,29 @@ def _detect_charuco(gray: np.ndarray, image: np.ndarray, board: BoardSpec, size:
 
 
 def _refine_charuco(image: np.ndarray, points: np.ndarray, object_points: np.ndarray, board: BoardSpec) -> np.ndarray:
-    """Sharpen ChArUco corners with cornerSubPix on the full-precision image.
+    """Sharpen ChArUco corners with cornerSubPix on the full-precision image, flattened, cleared and smoothed.
 
-    The detector refines on the 8-bit image with a fixed window. Here the window
-    is as large as the white margin between a corner and the nearest marker
-    allows (a marker inside the window would pull the corner), measured in this
-    image from the corner spacing, and the image keeps its full bit depth.
+    The detector refines on the 8-bit image with a fixed window that a marker
+    can reach into on a tilted board (a marker's edge in the window pulls the
+    corner). Here the image keeps its full bit depth and three biases are
+    removed first (each measured against corners projected from the true pose
+    on renders of the simulated rig):
+
+    - uneven light: the board is lit more on one side (projector falloff, tilt),
+      and a brightness slope across the window pulls the corner toward the
+      brighter side; dividing by the paper's brightness (`flatten_illumination`)
+      flattens it.
+    - markers: they are painted over with paper white (mapped into the image by
+      the board-to-image homography of the detected corners, grown by a pixel),
+      so every corner sees a plain chessboard and its window can span 40 % of
+      its own square, measured per corner.
+    - sharp edges: on a focused, box-filtered image a square's edge is about one
+      pixel wide, the finite-difference gradients alias, and corners of the two
+      checker parities move by up to +-0.07 px in opposite directions (the same
+      on an exact numpy render, so it is the estimator, not the renderer); a
+      Gaussian of CORNER_BLUR_PX brings it to about +-0.01 px.
     """
-    if len(points) < 2:
+    if len(points) < 4:
         return points
     d_obj = np.linalg.norm(object_points[:, None, :2] - object_points[None, :, :2], axis=2)
     d_img = np.linalg.norm(points[:, None] - points[None], axis=2)
@@ -300,12 +318,62 @@ def _refine_charuco(image: np.ndarray, points: np.ndarray, object_points: np.nda
     if not one_square.any():
         return points
     px_per_square = float(np.median(d_img[one_square]))
-    margin_px = px_per_square * (board.square_mm - board.marker_mm) / (2.0 * board.square_mm)
-    half = int(np.clip(np.floor(0.85 * margin_px), 2, 15))
-    gray = np.asarray(image, dtype=np.float32)
-    refined = cv2.cornerSubPix(gray, points.astype(np.float32).reshape(-1, 1, 2), (half, half), (-1, -1),
-                               _SUBPIX_CRITERIA)
-    return refined.reshape(-1, 2).astype(np.float64)
+    # Each corner's own square size: the shortest image distance to a neighbour one square away.
+    local = np.where(one_square, d_img, np.inf).min(axis=1)
+    local = np.where(np.isfinite(local), local, px_per_square)
+    sigma = min(CORNER_BLUR_PX, 0.05 * px_per_square)
+    halves = np.clip(np.floor(0.4 * local - sigma), 2, 15).astype(int)
+    gray = flatten_illumination(np.asarray(image, dtype=np.float32), px_per_square)
+    _paint_out_markers(gray, points, object_points, board)
+    if sigma > 0.3:
+        gray = cv2.GaussianBlur(gray, (0, 0), sigma)
+    refined = points.copy()
+    for half in np.unique(halves):
+        rows = np.flatnonzero(halves == half)
+        out = cv2.cornerSubPix(gray, points[rows].astype(np.float32).reshape(-1, 1, 2), (int(half), int(half)),
+                               (-1, -1), _SUBPIX_CRITERIA)
+        refined[rows] = out.reshape(-1, 2)
+    return refined
+
+
+def _paint_out_markers(flat: np.ndarray, points: np.ndarray, object_points: np.ndarray, board: BoardSpec) -> None:
+    """Fill every marker of a flattened board image with paper white (1.0), in place.
+
+    Markers are mapped by the homography of the detected corners (board plane
+    to image, accurate to a pixel or so under moderate lens distortion) and grown
+    by a pixel; the white margin around a marker (a fifth of a square on
+    common boards) leaves room for that without touching the checkers.
+    """
+    H, _ = cv2.findHomography(object_points[:, :2], points, 0)
+    if H is None:
+        return
+    outlines = np.asarray(board.charuco_board().getObjPoints(), np.float64)[:, :, :2]   # (m, 4, 2) mm
+    mapped = cv2.perspectiveTransform(outlines.reshape(-1, 1, 2), H).reshape(-1, 4, 2)
+    mask = np.zeros(flat.shape, np.uint8)
+    shift = 4  # sub-pixel vertices for fillPoly
+    cv2.fillPoly(mask, list(np.rint(mapped * (1 << shift)).astype(np.int32)), 1, lineType=cv2.LINE_8, shift=shift)
+    mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    flat[mask.astype(bool)] = 1.0
+
+
+def flatten_illumination(image: np.ndarray, px_per_square: float) -> np.ndarray:
+    """(H, W) float32 image divided by its paper brightness (1 on lit white paper).
+
+    Parameters
+    ----------
+    image : (H, W) float32, linear intensity
+    px_per_square : float
+        Board square side in the image, px. A grey closing (max then min) with
+        a window larger than a square fills the black squares and markers with
+        the surrounding paper's level and leaves a smooth slope of light as it
+        is; a light blur of the result evens out its blocky steps.
+    """
+    size = int(2 * round(0.75 * px_per_square) + 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))
+    paper = cv2.morphologyEx(image, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_REPLICATE)
+    paper = cv2.GaussianBlur(paper, (0, 0), max(px_per_square / 4.0, 1.0))
+    floor = max(float(np.percentile(paper, 99)) * 1e-3, 1e-12)
+    return image / np.maximum(paper, floor)
 
 
 def render_board(board: BoardSpec, *, px_per_mm: float, margin_mm: float = 0.0) -> np.ndarray:

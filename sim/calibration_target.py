@@ -45,16 +45,26 @@ MARGIN_MM = 10.0
 # Printed reflectance: matte black ink and white paper (not 0 and 1, as no print is).
 INK_ALBEDO = 0.06
 PAPER_ALBEDO = 0.85
-# Tilts (about x, about y, in-plane) in degrees and depth offsets (mm) of the standard pose set: every
-# view tilted differently so focal length, principal point and distortion are all observable.
+# Standard pose set, one row per view: tilts about x and y and in-plane (degrees), then the board centre's
+# offset from the convergence point along camera z, x and y (mm). Every view is tilted differently and the
+# set spans 560-800 mm in depth and most of the image, so focal length, principal point and distortion are
+# all observable and do not trade off against each other (near-axis, constant-depth views let a
+# 0.03 px corner error move both focal lengths by 0.03 %, enough for a 0.13 mm depth bias).
 _BASE_POSES = (
-    (0.0, 0.0, 0.0, 0.0), (40.0, 0.0, 4.0, -40.0), (-40.0, 0.0, -4.0, 40.0), (0.0, 40.0, 6.0, -20.0),
-    (0.0, -40.0, -6.0, 20.0), (30.0, 30.0, 12.0, 60.0), (-30.0, -30.0, -12.0, -60.0), (30.0, -30.0, 8.0, 0.0),
-    (-30.0, 30.0, -8.0, 30.0), (15.0, 15.0, 20.0, -50.0), (-15.0, -15.0, -20.0, 70.0), (42.0, 12.0, 0.0, 10.0),
+    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (45.0, 0.0, 4.0, -60.0, -55.0, 20.0), (-45.0, 0.0, -4.0, 80.0, 75.0, -30.0),
+    (0.0, 45.0, 6.0, -40.0, 45.0, 0.0), (0.0, -45.0, -6.0, 90.0, -85.0, 10.0), (35.0, 35.0, 12.0, -90.0, 0.0, 0.0),
+    (-35.0, -35.0, -12.0, 110.0, 45.0, 45.0), (35.0, -35.0, 8.0, 20.0, 70.0, 50.0),
+    (-35.0, 35.0, -8.0, 20.0, -70.0, -55.0), (20.0, 15.0, 10.0, -110.0, 10.0, -10.0),
+    (-15.0, -20.0, -30.0, 120.0, -65.0, 50.0), (45.0, 15.0, 0.0, 40.0, 45.0, -65.0),
 )
 # Calibration exposure: white paper at the convergence distance near 70 % of full scale, because clipped
 # whites shift the corners a sensor finds.
 TARGET_EXPOSURE = 0.8
+# A pose whose board faces the projector squarely, or sits close to it, would clip at that exposure (two of
+# the ten standard views did: 2000-4000 saturated pixels); each view's exposure is lowered, like a camera's
+# auto-exposure, until its brightest paper (99.9th percentile of the white frame) is at this fraction of
+# full scale.
+WHITE_LEVEL = 0.85
 
 
 @dataclass(frozen=True)
@@ -141,10 +151,13 @@ def target_poses(board: BoardSpec, n: int, *, distance_mm: float, lateral_mm: fl
     centre_board = np.array([width / 2 + MARGIN_MM - ox, height / 2 + MARGIN_MM - oy, 0.0])
     poses = []
     for k in range(int(n)):
-        rx, ry, rz, dz = _BASE_POSES[k % len(_BASE_POSES)]
+        rx, ry, rz, dz, dx, dy = _BASE_POSES[k % len(_BASE_POSES)]
         jitter = rng.normal(0.0, 1.0, 3)
         R = _rotation(rx + jitter[0], ry + jitter[1], rz + jitter[2])
-        centre_camera = np.array([lateral_mm, 0.0, distance_mm + dz]) + rng.normal(0.0, 5.0, 3) * [1, 1, 0]
+        # Offsets scale with the distance, so a closer rig keeps the boards in view.
+        scale = distance_mm / 680.0
+        centre_camera = (np.array([lateral_mm + dx * scale, dy * scale, distance_mm + dz * scale])
+                         + rng.normal(0.0, 5.0, 3) * [1, 1, 0])
         poses.append(BoardPose(R, centre_camera - R @ centre_board))
     return poses
 
@@ -209,10 +222,11 @@ def render_target(out_dir: str | Path, *, n_poses: int = 8, board: BoardSpec | s
         for k, pose in enumerate(poses):
             surface, uv = board_mesh(board, pose)
             rig.set_mesh(surface, texture=texture, uv=uv)
-            frames = rig.capture(spec, camera=camera, ambient=ambient, seed=seed * 1000 + k)
+            view_camera = exposed_for_white(rig, camera, ambient=ambient, seed=seed * 1000 + k)
+            frames = rig.capture(spec, camera=view_camera, ambient=ambient, seed=seed * 1000 + k)
             truth = rig.ground_truth()
             meta = {"source": "sim.calibration_target", "board": board.to_text(), "pose_index": k,
-                    "pose": pose.to_dict(), "rig": rig.describe(), "camera_model": camera.to_dict(),
+                    "pose": pose.to_dict(), "rig": rig.describe(), "camera_model": view_camera.to_dict(),
                     "ambient": float(ambient), "seed": int(seed)}
             write_capture(tmp / f"pose_{k:02d}", frames, spec,
                           ground_truth={"depth": truth.depth, "points": truth.points, "mask": truth.mask},
@@ -236,6 +250,40 @@ def render_target(out_dir: str | Path, *, n_poses: int = 8, board: BoardSpec | s
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def exposed_for_white(rig, camera, *, ambient: float, seed: int, white_level: float = WHITE_LEVEL):
+    """`camera` with its exposure lowered (never raised) so the board's white paper stays below `white_level`.
+
+    Parameters
+    ----------
+    rig : sim.mitsuba_rig.SimulatedRig
+        With the board already set as its mesh.
+    camera : sim.camera_model.CameraModel
+    ambient : float
+        Ambient level the capture will use.
+    seed : int
+        Render seed (the ambient image is cached per seed, so the capture reuses it).
+    white_level : float
+        Fraction of full scale for the 99.9th percentile of the lit board under the white pattern.
+
+    Returns
+    -------
+    CameraModel
+    """
+    from dataclasses import replace
+
+    Wp, Hp = rig.geometry.projector_size
+    white = rig.render(np.ones((Hp, Wp), np.float32), seed=seed, spp=4)[0]
+    if ambient:
+        white = white + np.float32(ambient) * rig.ambient_image(seed=seed)
+    lit = white[white > 0]
+    if lit.size == 0:
+        return camera
+    peak = float(np.percentile(lit, 99.9))
+    if peak * camera.exposure <= white_level:
+        return camera
+    return replace(camera, exposure=white_level / peak)
 
 
 def target_captures(target_dir: str | Path) -> tuple[list, Path, BoardSpec]:

@@ -105,4 +105,21 @@ def test_board_printed_on_the_simulated_rig_is_detected_where_it_projects():
     K = rig.calibration.camera_matrix
     p = (detection.object_points @ pose.R.T + pose.t) @ K.T
     error = np.linalg.norm(detection.image_points - p[:, :2] / p[:, 2:], axis=1)
-    assert np.sqrt(np.mean(error ** 2)) < 0.15, error
+    # 0.020 px measured; cornerSubPix on the unsmoothed, unflattened image gives 0.057 px here (a bias of
+    # about +-0.07 px alternating with the checker parity on some views, enough to move the principal point).
+    assert np.sqrt(np.mean(error ** 2)) < 0.035, error
+
+
+def test_uneven_light_is_flattened_to_the_printed_contrast():
+    from calibration.boards import flatten_illumination
+
+    yy, xx = np.mgrid[0:240, 0:320].astype(np.float32)
+    printed = np.where(((xx // 40) + (yy // 40)) % 2 == 0, 0.06, 0.85).astype(np.float32)
+    light = 0.5 + 0.004 * xx + 0.002 * yy          # a 2.5x brightness slope across the board
+    flat = flatten_illumination(printed * light, 40.0)
+    white = printed > 0.5
+    inner = np.zeros_like(white)
+    inner[40:-40, 40:-40] = True  # a square in from the image border, where corners are
+    # White paper comes out near 1 everywhere (it spans 0.5-0.99 of its brightest before), so a corner
+    # window sees no brightness slope.
+    assert np.percentile(flat[white & inner], 1) > 0.98 and np.percentile(flat[white & inner], 99) < 1.05
