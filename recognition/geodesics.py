@@ -23,8 +23,11 @@ geodesics on the same isotropically remeshed ICT face crops (90 mm around the
 nose tip), all pairs i != j: mean relative error 0.53 % at n = 997, 0.42 % and
 0.39 % at n = 2507 / 2512 (99th percentile 1.2-1.7 %; the error is a slight
 overestimate, +0.4 % on average, from edge-path fallbacks). The contract is <= 2 %.
-Cost: one march is O(n log n); n = 2500 took 2.1 CPU-seconds on a heavily shared
-2-core machine (about 0.4-1 ms per source per core).
+Implementation: per-vertex stencils in CSR form (edges v -> x, each with its one or two
+triangles' unfolded geometry, computed once per mesh), a 4-ary min-heap with decrease-key
+holding only the front, division-free ray/edge test, and the second square root only when
+the candidate improves. Cost: one march is O(n log n); n = 2500 took 1.25 CPU-seconds for
+all pairs (0.5 ms per source; 2.0 before these changes) on a heavily shared 2-core machine.
 """
 
 from __future__ import annotations
@@ -125,20 +128,24 @@ def _face_edge_lengths(vertices, faces):
                      np.linalg.norm(b - a, axis=1)], axis=1)
 
 
-def _wedges(vertices, faces):
-    """Per-vertex update stencils, precomputed once per mesh.
+def _stencils(vertices, faces):
+    """Per-vertex update stencils in CSR form, precomputed once per mesh.
 
     Each triangle (v, x, y) gives vertex v two wedges: "update x, with y as the
-    second known corner" and the same with x and y swapped. A wedge stores the
-    target x, the partner y and the unfolded triangle: lengths |vx|, c = |vy|,
-    1 / (2c), the target's plane coordinates (rx, ry) in the frame v = (0, 0),
-    y = (c, 0), and |xy|.
+    second known corner" and the same with x and y swapped. Wedges are grouped by
+    their directed edge v -> x (one or two triangles share it), so a march visits each
+    neighbour x of a popped vertex once, does the edge update d_v + |vx| once, and then
+    the point-source update of each triangle on that edge whose third corner is final.
+    A wedge stores the unfolded triangle in the frame v = (0, 0), y = (c, 0):
+    c = |vy|, 1 / (2c), the target's plane coordinates (rx, ry >= 0), and |xy|.
 
     Returns
     -------
-    ptr : (n + 1,) int64, CSR offsets by vertex v
-    target, partner : (w,) int32
-    geometry : (w, 6) float32, mm (and 1/mm for 1/(2c))
+    v_ptr : (n + 1,) int32, CSR offsets of each vertex's edges
+    e_x : (e,) int32, edge target; e_len : (e,) float64 mm, |vx|
+    e_w : (e + 1,) int32, CSR offsets of each edge's wedges
+    w_y : (w,) int32, the wedge's second known corner
+    w_geo : (w, 5) float64: c, 1 / (2c), rx, ry, |xy| (mm, 1/mm)
     """
     n = len(vertices)
     lengths = _face_edge_lengths(vertices, faces)
@@ -154,22 +161,21 @@ def _wedges(vertices, faces):
     lxy = lengths[:, corner].ravel()
     rx = (lvx * lvx - lxy * lxy + lvy * lvy) / (2.0 * lvy)
     ry = np.sqrt(np.maximum(lvx * lvx - rx * rx, 0.0))
-    geometry = np.stack([lvx, lvy, 0.5 / lvy, rx, ry, lxy], axis=1)
-    order = np.argsort(v, kind="stable")
-    ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(v, minlength=n), out=ptr[1:])
-    # int32 / float32 halve the stencil memory (it is read once per popped vertex per march);
-    # distances stay float64.
-    return (ptr, x[order].astype(np.int32), y[order].astype(np.int32),
-            np.ascontiguousarray(geometry[order], dtype=np.float32))
+    order = np.lexsort((x, v))
+    v, x, y, lvx = v[order], x[order], y[order], lvx[order]
+    geometry = np.stack([lvy, 0.5 / lvy, rx, ry, lxy], axis=1)[order]
+    first = np.flatnonzero(np.concatenate([[True], (v[1:] != v[:-1]) | (x[1:] != x[:-1])]))
+    v_ptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.bincount(v[first], minlength=n), out=v_ptr[1:])
+    e_w = np.append(first, len(v)).astype(np.int32)
+    return (v_ptr, x[first].astype(np.int32), np.ascontiguousarray(lvx[first]), e_w, y.astype(np.int32),
+            np.ascontiguousarray(geometry))
 
 
 def _march_sources(vertices, faces, sources, out):
-    w_ptr, w_x, w_y, w_geo = _wedges(vertices, faces)
+    stencils = _stencils(vertices, faces)
     n_chunks = max(1, min(len(sources), 4 * nb.get_num_threads()))
-    # A push needs a strict improvement found while scanning one wedge, and each wedge is
-    # scanned once per march (when its vertex is popped): wedges + 1 entries always suffice.
-    _march_all(w_ptr, w_x, w_y, w_geo, sources, out, n_chunks, len(w_x) + 1)
+    _march_all(*stencils, sources, out, n_chunks)
 
 
 def _raise_if_disconnected(D, sources):
@@ -186,113 +192,146 @@ def _raise_if_disconnected(D, sources):
 
 @nb.njit(cache=True, parallel=True)
 def _symmetrise(D):
+    """D <- (D + D.T) / 2 in place, zero diagonal; in 64 x 64 tiles so the transposed reads stay in cache."""
     n = D.shape[0]
-    for i in nb.prange(n):
-        D[i, i] = 0.0
-        for j in range(i + 1, n):
-            m = 0.5 * (D[i, j] + D[j, i])
-            D[i, j] = m
-            D[j, i] = m
+    tile = 64
+    n_tiles = (n + tile - 1) // tile
+    for bi in nb.prange(n_tiles):
+        i0 = bi * tile
+        i1 = min(n, i0 + tile)
+        for bj in range(bi, n_tiles):
+            j0 = bj * tile
+            j1 = min(n, j0 + tile)
+            for i in range(i0, i1):
+                for j in range(max(j0, i + 1), j1):
+                    m = 0.5 * (D[i, j] + D[j, i])
+                    D[i, j] = m
+                    D[j, i] = m
+            if bi == bj:
+                for i in range(i0, i1):
+                    D[i, i] = 0.0
 
+
+# The priority queue is a 4-ary min-heap of trial vertices with decrease-key (pos[v] is v's slot):
+# it holds only the front (no stale entries), and 4 children per node halve the depth of a binary heap.
 
 @nb.njit(cache=True, inline="always")
-def _heap_push(keys, vals, size, key, val):
-    i = size
-    keys[i] = key
-    vals[i] = val
+def _sift_up(keys, vals, pos, i, key, val):
     while i > 0:
-        parent = (i - 1) >> 1
-        if keys[parent] <= key:
+        parent = (i - 1) >> 2
+        parent_key = keys[parent]
+        if parent_key <= key:
             break
-        keys[i] = keys[parent]
-        vals[i] = vals[parent]
+        parent_val = vals[parent]
+        keys[i] = parent_key
+        vals[i] = parent_val
+        pos[parent_val] = i
         i = parent
     keys[i] = key
     vals[i] = val
-    return size + 1
+    pos[val] = i
 
 
 @nb.njit(cache=True, inline="always")
-def _heap_pop(keys, vals, size):
+def _pop_root(keys, vals, pos, size):
     """Remove the root; return the new size (the caller read keys[0], vals[0] first)."""
     size -= 1
     key = keys[size]
     val = vals[size]
     i = 0
     while True:
-        child = 2 * i + 1
-        if child >= size:
+        first = 4 * i + 1
+        if first >= size:
             break
-        if child + 1 < size and keys[child + 1] < keys[child]:
-            child += 1
-        if keys[child] >= key:
+        child = first
+        child_key = keys[first]
+        for k in range(first + 1, min(first + 4, size)):
+            if keys[k] < child_key:
+                child_key = keys[k]
+                child = k
+        if child_key >= key:
             break
-        keys[i] = keys[child]
-        vals[i] = vals[child]
+        child_val = vals[child]
+        keys[i] = child_key
+        vals[i] = child_val
+        pos[child_val] = i
         i = child
     keys[i] = key
     vals[i] = val
+    pos[val] = i
     return size
 
 
 @nb.njit(cache=True)
-def _march(source, w_ptr, w_x, w_y, w_geo, dist, alive, keys, vals):
-    """One fast march from `source`; fills dist (n,) in mm."""
+def _march(source, v_ptr, e_x, e_len, e_w, w_y, w_geo, dist, state, keys, vals, pos):
+    """One fast march from `source`; fills dist (n,) in mm. state: 0 far, 1 trial (in the heap), 2 final."""
     n = dist.shape[0]
     for v in range(n):
         dist[v] = np.inf
-        alive[v] = False
+        state[v] = 0
     dist[source] = 0.0
-    size = _heap_push(keys, vals, 0, 0.0, source)
-    capacity = keys.shape[0]
+    keys[0] = 0.0
+    vals[0] = source
+    pos[source] = 0
+    state[source] = 1
+    size = 1
     while size > 0:
         d = keys[0]
         v = vals[0]
-        size = _heap_pop(keys, vals, size)
-        if alive[v] or d > dist[v]:
-            continue
-        alive[v] = True
-        for w in range(w_ptr[v], w_ptr[v + 1]):
-            x = w_x[w]
-            if alive[x]:
+        size = _pop_root(keys, vals, pos, size)
+        state[v] = 2
+        dd = d * d
+        for e in range(v_ptr[v], v_ptr[v + 1]):
+            x = e_x[e]
+            if state[x] == 2:
                 continue
-            lvx = w_geo[w, 0]
-            best = d + lvx
-            y = w_y[w]
-            if alive[y]:
+            best = d + e_len[e]
+            for w in range(e_w[e], e_w[e + 1]):
+                y = w_y[w]
+                if state[y] != 2:
+                    continue
                 dy = dist[y]
-                edge = dy + w_geo[w, 5]
+                edge = dy + w_geo[w, 4]
                 if edge < best:
                     best = edge
                 # Point-source update with p = v at the origin, q = y at (c, 0), x at (rx, ry), ry >= 0:
-                # the virtual source S is at distance d from v and dy from y, below the edge.
-                c = w_geo[w, 1]
-                sx = (d * d - dy * dy + c * c) * w_geo[w, 2]
-                h2 = d * d - sx * sx
+                # the virtual source S = (sx, -sy) is at distance d from v and dy from y, below the edge.
+                c = w_geo[w, 0]
+                sx = (dd - dy * dy + c * c) * w_geo[w, 1]
+                h2 = dd - sx * sx
                 if h2 >= 0.0:
-                    sy = -np.sqrt(h2)
-                    rx = w_geo[w, 3]
-                    ry = w_geo[w, 4]
-                    # The ray S -> x must cross the edge v-y (0 <= crossing <= c).
-                    cross = sx + (rx - sx) * (-sy) / (ry - sy)
-                    if cross >= 0.0 and cross <= c:
-                        t = np.sqrt((rx - sx) * (rx - sx) + (ry - sy) * (ry - sy))
-                        if t < best:
-                            best = t
+                    sy = np.sqrt(h2)
+                    rx = w_geo[w, 2]
+                    ry = w_geo[w, 3]
+                    # The ray S -> x must cross the edge v-y at 0 <= crossing <= c; the crossing
+                    # times (ry + sy) > 0 is sx ry + rx sy (no division).
+                    crossing = sx * ry + rx * sy
+                    if crossing >= 0.0 and crossing <= c * (ry + sy):
+                        ex = rx - sx
+                        ey = ry + sy
+                        t2 = ex * ex + ey * ey
+                        if t2 < best * best:
+                            best = np.sqrt(t2)
             if best < dist[x]:
                 dist[x] = best
-                if size < capacity:
-                    size = _heap_push(keys, vals, size, best, x)
+                if state[x] == 0:
+                    state[x] = 1
+                    _sift_up(keys, vals, pos, size, best, x)
+                    size += 1
+                else:
+                    _sift_up(keys, vals, pos, pos[x], best, x)
 
 
 @nb.njit(cache=True, parallel=True)
-def _march_all(w_ptr, w_x, w_y, w_geo, sources, out, n_chunks, capacity):
+def _march_all(v_ptr, e_x, e_len, e_w, w_y, w_geo, sources, out, n_chunks):
     n = out.shape[1]
     k = sources.shape[0]
     step = (k + n_chunks - 1) // n_chunks
     for chunk in nb.prange(n_chunks):
-        alive = np.zeros(n, dtype=np.bool_)
-        keys = np.empty(capacity, dtype=np.float64)
-        vals = np.empty(capacity, dtype=np.int64)
+        # Work buffers once per chunk, reused by every march in it.
+        state = np.zeros(n, dtype=np.int8)
+        keys = np.empty(n, dtype=np.float64)
+        vals = np.empty(n, dtype=np.int32)
+        pos = np.empty(n, dtype=np.int32)
         for i in range(chunk * step, min(k, (chunk + 1) * step)):
-            _march(sources[i], w_ptr, w_x, w_y, w_geo, out[i], alive, keys, vals)
+            _march(sources[i], v_ptr, e_x, e_len, e_w, w_y, w_geo, out[i], state, keys, vals, pos)
