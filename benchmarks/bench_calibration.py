@@ -9,14 +9,17 @@ Prints one JSON document:
 - ``simulated``: a calibration target rendered with the Mitsuba rig
   (`sim.calibration_target.render_target`, or an existing one with
   ``--target DIR``), calibrated, compared with the rig's exact calibration
-  (focal lengths %, principal points px, baseline mm, rotation deg), and a
+  (focal lengths %, principal points px, baseline mm, rotation deg), the
+  corners found against the true corners (the board's true pose through
+  the true calibration: camera and projector px, RMS and worst per-view
+  mean), and a
   face scanned with the same rig (`sim.mitsuba_rig.scan_subject`)
   reconstructed with the calibrated parameters and with the true ones
   (median / RMS / bias of the surface error, mm).
 
 Usage::
 
-    python benchmarks/bench_calibration.py [--poses 10] [--target DIR] [--face DIR] [--work DIR] [--skip-sim]
+    python benchmarks/bench_calibration.py [--poses 12] [--target DIR] [--face DIR] [--work DIR] [--skip-sim]
 """
 
 from __future__ import annotations
@@ -93,6 +96,7 @@ def simulated_figures(work: Path, *, poses: int, target: Path | None, face: Path
     out["calibrate_seconds"] = round(time.perf_counter() - t, 1)
     s = result.summary
     errors = compare_calibrations(result.calibration, truth)
+    out["corners_vs_truth"] = corner_errors(result.observations, target, truth)
     out.update(target=str(target), board=board.to_text(), views_used=s["views_used"],
                views_rejected=s["views_rejected"], camera_rms_px=s["camera_rms_px"],
                projector_rms_px=s["projector_rms_px"], stereo_rms_px=s["stereo_rms_px"],
@@ -118,9 +122,39 @@ def simulated_figures(work: Path, *, poses: int, target: Path | None, face: Path
     return out
 
 
+def corner_errors(observations, target: Path, truth) -> dict:
+    """Corners found (camera, and projector by homography) minus the true corners, px.
+
+    The truth is each board corner moved by the pose the target was rendered in
+    and projected through the rig's exact calibration (no distortion).
+    """
+    import numpy as np
+
+    poses = json.loads((Path(target) / "target.json").read_text())["poses"]
+    index = {f"pose_{k:02d}": k for k in range(len(poses))}
+    K, Kp = truth.camera_matrix, truth.projector_matrix
+    cam, proj, means = [], [], []
+    for obs in observations:
+        pose = poses[index[obs.name]]
+        X = obs.detection.object_points @ np.asarray(pose["R"]).T + np.asarray(pose["t_mm"])
+        Xp = X @ truth.R.T + truth.T
+        true_cam = X[:, :2] / X[:, 2:] @ np.diag(np.diag(K)[:2]) + K[:2, 2]
+        true_proj = Xp[:, :2] / Xp[:, 2:] @ np.diag(np.diag(Kp)[:2]) + Kp[:2, 2]
+        ok = obs.projector.ok
+        rc = obs.detection.image_points - true_cam
+        rp = (obs.projector.points - true_proj)[ok]
+        cam.append(rc)
+        proj.append(rp)
+        means.append(max(np.abs(rc.mean(axis=0)).max(), np.abs(rp.mean(axis=0)).max()))
+    rms = lambda r: round(float(np.sqrt(np.mean(np.sum(np.vstack(r) ** 2, axis=1)))), 4)
+    return {"camera_rms_px": rms(cam), "projector_rms_px": rms(proj),
+            "camera_max_px": round(float(max(np.linalg.norm(r, axis=1).max() for r in cam)), 4),
+            "worst_view_mean_px": round(float(max(means)), 4)}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--poses", type=int, default=10, help="board poses to render (default 10)")
+    parser.add_argument("--poses", type=int, default=12, help="board poses to render (default 12, the standard set)")
     parser.add_argument("--target", type=Path, default=None, help="reuse a target folder from `facescan sim calib-target`")
     parser.add_argument("--face", type=Path, default=None, help="reuse a face capture from `facescan sim scan`")
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench_calibration"), help="scratch folder")
