@@ -33,6 +33,14 @@ diagnose where the paths would part (scale, crop, landmarks, albedo).
         --expressions neutral,smile_mild,jaw_open_half --resolution 640x480 --out /work/out/h9/bench
 
 Prints JSON (also written to OUT/paths.json).
+
+Measured (5 subjects x neutral, smile_mild, jaw_open_half, 640x480, spp 4, N = 2500, loaded machine):
+neutral crops of one subject from the two paths are 0.14-0.21 mm ICP RMS apart (tangent-plane median
+0.05 mm), and the ICP recovers the true relative pose within 0.08 deg / 0.13 mm. rigid-icp gets 15/15
+forward and 15/15 reverse (own / nearest-other ratio <= 0.72). The default R^3 matcher gets 12/15 and
+13/15: all misses are one subject whose virtual-scanner closed-mouth lip cut is short (14-19 crop
+vertices against 34-56). The grazing-angle dropout in the lip groove cuts the traced slit short, and
+within the virtual path alone it misses the same way (notes/h9-findings.md).
 """
 
 from __future__ import annotations
