@@ -24,14 +24,25 @@ from textual.widgets import DataTable, Footer, Header, Input, Label, ProgressBar
 SHADES = " .:-=+*#%@"
 
 
-def ascii_preview(image: np.ndarray | None, width: int = 40, height: int = 14) -> Text:
-    """A grayscale image (H, W) as a block of shaded characters; NaN pixels stay blank."""
+def ascii_preview(image: np.ndarray | None, width: int = 40, height: int = 14, *, crop: np.ndarray | None = None) -> Text:
+    """A grayscale image (H, W) as a block of shaded characters; NaN pixels stay blank.
+
+    `crop` (H, W) bool limits the picture to the bounding box of its True
+    pixels (the face rather than the whole field of view). Terminal cells are
+    about twice as tall as wide, which the sampling accounts for.
+    """
     if image is None:
         return Text("(no capture yet)", style="dim")
     image = np.asarray(image, dtype=np.float64)
+    if crop is not None and crop.any():
+        rows, cols = np.flatnonzero(crop.any(1)), np.flatnonzero(crop.any(0))
+        image = image[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
     H, W = image.shape
-    rows = (np.arange(height) * H // height)[:, None]
-    cols = (np.arange(width) * W // width)[None, :]
+    # Fit the picture in width x height cells keeping its aspect (a cell is ~2x taller than wide).
+    scale = max(W / width, H / (2 * height))
+    w, h = max(1, min(width, round(W / scale))), max(1, min(height, round(H / (2 * scale))))
+    rows = (np.arange(h) * H // h)[:, None]
+    cols = (np.arange(w) * W // w)[None, :]
     small = image[rows, cols]
     finite = np.isfinite(small)
     if not finite.any():
@@ -127,10 +138,12 @@ class CaptureConsole(App):
 
     def show_result(self, result) -> None:
         self.last_result = result
+        face = None if result.depth is None else np.isfinite(result.depth)
         if result.frame is not None:
-            self.query_one("#frame", Static).update(ascii_preview(result.frame))
+            self.query_one("#frame", Static).update(ascii_preview(result.frame, crop=face))
         if result.depth is not None:
-            self.query_one("#depth", Static).update(ascii_preview(result.depth))
+            # Near is bright: the nose stands out as it would in a photograph.
+            self.query_one("#depth", Static).update(ascii_preview(-result.depth, crop=face))
         table = self.query_one("#timings", DataTable)
         table.clear()
         for stage, seconds in result.timings.items():
@@ -148,10 +161,16 @@ class CaptureConsole(App):
             return
         verdict = decision.get("verdict", "")
         style = "bold green" if verdict in ("ACCEPT", "ENROLLED", "IDENTIFIED") else "bold red"
-        widget.update(Text.assemble(
-            (f"{verdict}", style), f"  {decision.get('action', '')}: ", (str(decision.get("name") or "-"), "bold"),
-            f"  score {decision.get('score', float('nan')):.4f}"
-            + (f"  threshold {decision['threshold']:.4f}" if decision.get("threshold") is not None else "")))
+        parts = [(verdict, style), f"  {decision.get('action', '')} ", (str(decision.get("name") or "-"), "bold")]
+        if decision.get("action") != "enroll":
+            parts.append(f"   score {decision.get('score', float('nan')):.4f}")
+        if decision.get("threshold") is not None:
+            parts.append(f"   threshold {decision['threshold']:.4f}")
+        ranked = decision.get("ranked") or []
+        if len(ranked) > 1:
+            parts.append("\nnext: " + ", ".join(f"{name} {score:.4f}" for name, score in ranked[1:]))
+        parts.append(f"\nmatcher {decision.get('matcher', '?')}")
+        widget.update(Text.assemble(*parts))
 
     def show_error(self, message: str) -> None:
         self.query_one("#result", Static).update(Text(f"ERROR: {message}", style="bold red"))

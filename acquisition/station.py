@@ -37,6 +37,11 @@ from acquisition.pipeline import Stage, StreamingPipeline, TimingLog
 from acquisition.surface import RangeGrid, Surface
 from facescan.errors import FacescanError
 
+# The decision matcher: the best system measured on the simulated database (issue 2's benchmark),
+# rigid ICP of the cropped surfaces. The canonical form's own signature is computed and stored beside it.
+DECISION_MATCHER = "rigid-icp"
+FORM_MATCHER = "aligned"
+
 STAGES = ("capture", "decode", "surface", "mask", "geodesics", "embedding", "signature", "match")
 
 # Seconds per stage on this 2-core machine with N = 2500 (the paper's, for 2007 hardware:
@@ -127,7 +132,9 @@ class ScanStation:
     spec : PatternSpec, optional
         Default: `default_spec` at the rig's projector size.
     matcher : str, optional
-        Matcher name (default: the best one for R^3 canonical forms).
+        Matcher that decides (default `DECISION_MATCHER`, the best measured system).
+    form_matcher : str, optional
+        Canonical-form matcher whose signature is enrolled beside it (default `FORM_MATCHER`).
     threshold : float, optional
         Verification threshold (default: the gallery's stored one).
     budgets : dict, optional
@@ -135,18 +142,20 @@ class ScanStation:
     """
 
     def __init__(self, rig, gallery_path: str | Path, *, spec: PatternSpec | None = None, matcher: str | None = None,
-                 threshold: float | None = None, budgets: dict | None = None, space: str = "r3",
-                 radius: float = math.inf):
+                 form_matcher: str | None = None, threshold: float | None = None, budgets: dict | None = None,
+                 space: str = "r3", radius: float = math.inf):
         from recognition.gallery import Gallery
-        from recognition.matchers import default_matcher, get_matcher
+        from recognition.matchers import get_matcher
 
         self.rig = rig
         self.gallery_path = Path(gallery_path)
         Gallery.open(self.gallery_path, create=True).close()  # refuse a non-gallery file now, not mid-scan
         self.spec = spec or default_spec(*rig.calibration.projector_size)
         self.space, self.radius = space, radius
-        self.matcher_name = matcher or default_matcher(space)
+        self.matcher_name = matcher or DECISION_MATCHER
         self.matcher = get_matcher(self.matcher_name)
+        self.form_matcher_name = form_matcher or FORM_MATCHER
+        self.form_matcher = None if self.form_matcher_name == self.matcher_name else get_matcher(self.form_matcher_name)
         self.threshold = threshold
         self.budgets = dict(DEFAULT_BUDGETS, **(budgets or {}))
         unknown = set(self.budgets) - set(STAGES)
@@ -184,10 +193,12 @@ class ScanStation:
 
     def _signature(self, job):
         job.signature = self.matcher.signature(job.form)
+        job.form_signature = None if self.form_matcher is None else self.form_matcher.signature(job.form)
         return job
 
     def _match(self, job):
-        job.decision = self.decide(job.action, job.signature, name=job.name, form=job.form)
+        job.decision = self.decide(job.action, job.signature, name=job.name, form=job.form,
+                                   extra=[s for s in (getattr(job, "form_signature", None),) if s is not None])
         return job
 
     def stages(self) -> list[Stage]:
@@ -196,8 +207,11 @@ class ScanStation:
         return [Stage(name, func, self.budgets[name]) for name, func in zip(STAGES, funcs)]
 
     # ------------------------------------------------------------------ decisions
-    def decide(self, action: str, signature, *, name: str | None = None, form=None) -> dict | None:
-        """Enroll, identify or verify `signature` against the gallery; None for a plain capture."""
+    def decide(self, action: str, signature, *, name: str | None = None, form=None, extra=()) -> dict | None:
+        """Enroll, identify or verify `signature` against the gallery; None for a plain capture.
+
+        `extra` signatures (other matchers' of the same scan) are enrolled beside it.
+        """
         from recognition.gallery import Gallery
         from recognition.matchers import dissimilarity_matrix
 
@@ -207,21 +221,23 @@ class ScanStation:
             if action == "enroll":
                 if not name:
                     raise FacescanError("enroll needs a name")
-                gallery.enroll(name, [signature], form_meta={"n_points": int(form.n_points) if form is not None else None})
-                return {"action": "enroll", "verdict": "ENROLLED", "name": name, "score": 0.0}
+                gallery.enroll(name, [signature, *extra],
+                               form_meta={"n_points": int(form.n_points) if form is not None else None})
+                return {"action": "enroll", "verdict": "ENROLLED", "name": name, "score": 0.0,
+                        "matcher": self.matcher_name}
             if len(gallery) == 0:
                 raise FacescanError(f"the gallery {self.gallery_path} is empty: enroll someone first")
             if action == "identify":
                 ranked = gallery.identify(signature, matrix=lambda p, g: dissimilarity_matrix(self.matcher, p, g), top=3)
                 best = ranked[0]
                 return {"action": "identify", "verdict": "IDENTIFIED", "name": best.name, "score": best.score,
-                        "ranked": [(m.name, m.score) for m in ranked]}
+                        "ranked": [(m.name, m.score) for m in ranked], "matcher": self.matcher_name}
             if action == "verify":
                 if not name:
                     raise FacescanError("verify needs the name to verify against")
                 result = gallery.verify(name, signature, threshold=self.threshold)
                 return {"action": "verify", "verdict": "ACCEPT" if result.accepted else "REJECT", "name": name,
-                        "score": result.score, "threshold": result.threshold}
+                        "score": result.score, "threshold": result.threshold, "matcher": self.matcher_name}
         raise FacescanError(f"unknown action {action!r}: capture, enroll, identify or verify")
 
     # ------------------------------------------------------------------ the console's entry points
