@@ -52,12 +52,18 @@ DISTORTION_MODELS = {
     "k1k2k3p": 0,
 }
 DEFAULT_MODEL = "k1k2p"
-# "auto" (the camera's default): with few views a narrow lens's principal point and tangential terms are
-# not determined by the data (they trade off against the board poses and bend the triangulated board), so
-# below AUTO_FULL_VIEWS views the camera gets k1 k2 with its principal point at the image centre.
+# "auto" (the default of both devices): with few views a narrow lens's principal point and tangential terms
+# are not determined by the data (they trade off against the board poses and bend the triangulated board), so
+# below AUTO_FULL_VIEWS views the camera gets k1 k2 with its principal point at the image centre and the
+# projector k1 k2 p1 p2. From AUTO_FULL_VIEWS views each device gets k1 k2, plus p1 p2 only when they pay for
+# themselves by the Bayesian information criterion: free tangential terms that the corners do not ask for
+# (the simulated rig's corners fit k1k2 and k1k2p to the same 0.0001 px) still trade off against the
+# principal point by 0.2-0.3 px, enough to raise a face's median error from 0.05 to 0.19 mm.
 AUTO_MODEL = "auto"
 AUTO_FULL_VIEWS = 5
 AUTO_FEW_VIEWS_MODEL = "k1k2:centre"
+AUTO_FEW_VIEWS_PROJECTOR_MODEL = "k1k2p"
+AUTO_CANDIDATES = ("k1k2", "k1k2p")
 
 MIN_VIEWS = 3                 # fewer views leave focal length and principal point undetermined
 MIN_CORNER_FRACTION = 0.5     # a view needs this fraction of its corners decoded in the projector
@@ -241,11 +247,46 @@ def _model_flags(model: str) -> int:
     return DISTORTION_MODELS[name] | (cv2.CALIB_FIX_PRINCIPAL_POINT if option else 0)
 
 
-def resolve_model(model: str, n_views: int) -> str:
-    """The model 'auto' stands for with `n_views` views; other names unchanged."""
+def resolve_model(model: str, n_views: int, *, device: str = "camera") -> str | None:
+    """The model 'auto' stands for with `n_views` views (None: choose by the data, `choose_model`); others unchanged."""
     if model != AUTO_MODEL:
         return model
-    return AUTO_FEW_VIEWS_MODEL if n_views < AUTO_FULL_VIEWS else DEFAULT_MODEL
+    if n_views < AUTO_FULL_VIEWS:
+        return AUTO_FEW_VIEWS_MODEL if device == "camera" else AUTO_FEW_VIEWS_PROJECTOR_MODEL
+    return None
+
+
+def choose_model(object_points: list, image_points: list, image_size: tuple[int, int]) -> tuple[str, dict]:
+    """The distortion model among AUTO_CANDIDATES with the lowest Bayesian information criterion.
+
+    Parameters
+    ----------
+    object_points : list of (n_v, 3) float, mm, board frame
+    image_points : list of (n_v, 2) float, px, the device's corners
+    image_size : (int, int)
+
+    Returns
+    -------
+    name : str
+    scores : dict name -> {'rms_px', 'bic'}
+        BIC = N ln(RSS / N) + k ln(N) over the N = 2 x corners residuals, k the free parameters
+        (intrinsics and distortion terms plus 6 per view).
+    """
+    n = 2 * sum(len(p) for p in image_points)
+    scores = {}
+    for name in AUTO_CANDIDATES:
+        flags = _model_flags(name)
+        rms = cv2.calibrateCamera(_f32(object_points), _f32(image_points), image_size, None, None, flags=flags,
+                                  criteria=_TERM)[0]
+        k = 4 + _free_distortion_terms(flags) + 6 * len(image_points)
+        rss = max(float(rms) ** 2 * n, 1e-300)
+        scores[name] = {"rms_px": round(float(rms), 5), "bic": round(float(n * np.log(rss / n) + k * np.log(n)), 2)}
+    return min(scores, key=lambda m: scores[m]["bic"]), scores
+
+
+def _free_distortion_terms(flags: int) -> int:
+    fixed = sum(bool(flags & bit) for bit in (cv2.CALIB_FIX_K1, cv2.CALIB_FIX_K2, cv2.CALIB_FIX_K3))
+    return 3 - fixed + (0 if flags & cv2.CALIB_ZERO_TANGENT_DIST else 2)
 
 
 def _f32(arrays):
@@ -293,7 +334,7 @@ def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))) if len(r) else float("nan")
 
 
-def calibrate_rig(observations: list, *, camera_model: str = AUTO_MODEL, projector_model: str = DEFAULT_MODEL,
+def calibrate_rig(observations: list, *, camera_model: str = AUTO_MODEL, projector_model: str = AUTO_MODEL,
                   refine: bool = True, min_views: int = MIN_VIEWS, reject_outliers: bool = True,
                   rejected: list | None = None) -> CalibrationResult:
     """Calibrate camera, projector and their pose from board observations.
@@ -302,8 +343,10 @@ def calibrate_rig(observations: list, *, camera_model: str = AUTO_MODEL, project
     ----------
     observations : list[ViewObservation]
     camera_model, projector_model : str
-        Distortion model names (`DISTORTION_MODELS`, optionally ':centre'); the camera's default
-        'auto' is 'k1k2:centre' below 5 views and 'k1k2p' (k3 = 0) from 5; the projector's 'k1k2p'.
+        Distortion model names (`DISTORTION_MODELS`, optionally ':centre'), or 'auto' (both defaults):
+        below 5 views 'k1k2:centre' for the camera and 'k1k2p' for the projector; from 5 views 'k1k2'
+        or 'k1k2p' (k3 = 0), whichever has the lower BIC for that device (`choose_model`, reported in
+        summary['model_selection']).
     refine : bool
         After the stereo pose with fixed intrinsics, refine all parameters jointly.
     min_views : int
@@ -322,9 +365,6 @@ def calibrate_rig(observations: list, *, camera_model: str = AUTO_MODEL, project
     FacescanError
         Too few usable views, or views of different camera or projector sizes.
     """
-    camera_model = resolve_model(camera_model, len(observations))
-    projector_model = resolve_model(projector_model, len(observations))
-    cam_flags, proj_flags = _model_flags(camera_model), _model_flags(projector_model)
     reports = list(rejected or [])
     if min_views < 2:
         raise FacescanError(f"min_views must be at least 2, got {min_views}")
@@ -332,6 +372,19 @@ def calibrate_rig(observations: list, *, camera_model: str = AUTO_MODEL, project
     if len(observations) < min_views:
         raise _too_few(len(observations), min_views, reports)
     camera_size, projector_size = observations[0].camera_size, observations[0].projector_size
+    camera_model = resolve_model(camera_model, len(observations), device="camera")
+    projector_model = resolve_model(projector_model, len(observations), device="projector")
+    selection = {}
+    if camera_model is None or projector_model is None:
+        # Over every decoded corner (before outlier rejection, which needs a model).
+        obj = [o.detection.object_points[o.projector.ok] for o in observations]
+        if camera_model is None:
+            camera_model, selection["camera"] = choose_model(
+                obj, [o.detection.image_points[o.projector.ok] for o in observations], camera_size)
+        if projector_model is None:
+            projector_model, selection["projector"] = choose_model(
+                obj, [o.projector.points[o.projector.ok] for o in observations], projector_size)
+    cam_flags, proj_flags = _model_flags(camera_model), _model_flags(projector_model)
     active = list(range(len(observations)))
     keep = [obs.projector.ok.copy() for obs in observations]
     view_reason = {}
@@ -380,7 +433,8 @@ def calibrate_rig(observations: list, *, camera_model: str = AUTO_MODEL, project
         "corners_used": int(sum(r.n_kept for r in reports_used)),
         "corners_dropped": int(sum(int(np.isfinite(r.projector_residuals[:, 0]).sum()) - r.n_kept
                                    for r in reports_used)),
-        "camera_model": camera_model, "projector_model": projector_model, "refined": bool(refine),
+        "camera_model": camera_model, "projector_model": projector_model, "model_selection": selection,
+        "refined": bool(refine),
         "joint_fixed": _flag_names(cam_flags | proj_flags) if refine else [],
         "camera_size": list(camera_size), "projector_size": list(projector_size),
         "camera_fx_px": round(float(calib.camera_matrix[0, 0]), 3),
@@ -596,7 +650,7 @@ def plot_residuals(result: CalibrationResult, path: str | Path, *, scale: float 
 # ------------------------------------------------------------------ the whole job
 def run_calibration(capture_dirs: list, board: BoardSpec, *, projector_size: tuple[int, int] | None = None,
                     patterns=None, out: str | Path | None = None, plots: str | Path | None = None,
-                    camera_model: str = AUTO_MODEL, projector_model: str = DEFAULT_MODEL, refine: bool = True,
+                    camera_model: str = AUTO_MODEL, projector_model: str = AUTO_MODEL, refine: bool = True,
                     min_views: int = MIN_VIEWS, half_window: int = HALF_WINDOW_PX, progress: bool = False
                     ) -> CalibrationResult:
     """Observe every capture, calibrate, check the board geometry, then write the file and plots.

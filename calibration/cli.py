@@ -18,8 +18,8 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def register(tree):
     """Add `facescan calibrate`."""
-    from calibration.calibrate import (AUTO_FEW_VIEWS_MODEL, AUTO_FULL_VIEWS, AUTO_MODEL, DEFAULT_MODEL,
-                                       DISTORTION_MODELS, MIN_VIEWS)
+    from calibration.calibrate import (AUTO_CANDIDATES, AUTO_FEW_VIEWS_MODEL, AUTO_FEW_VIEWS_PROJECTOR_MODEL,
+                                       AUTO_FULL_VIEWS, AUTO_MODEL, DISTORTION_MODELS, MIN_VIEWS)
     from calibration.projector import HALF_WINDOW_PX
 
     p = tree.add("calibrate", help="calibrate camera, projector and their pose from board captures under "
@@ -39,9 +39,12 @@ def register(tree):
     p.add_argument("--camera-model", default=AUTO_MODEL,
                    help=f"camera distortion terms: {models}, optionally ':centre' to fix the principal point at "
                         f"the image centre; default {AUTO_MODEL}: {AUTO_FEW_VIEWS_MODEL} with fewer than "
-                        f"{AUTO_FULL_VIEWS} views, else {DEFAULT_MODEL} (k1 k2 p1 p2, k3 = 0)")
-    p.add_argument("--projector-model", default=DEFAULT_MODEL,
-                   help=f"projector distortion terms, as --camera-model (default {DEFAULT_MODEL})")
+                        f"{AUTO_FULL_VIEWS} views, else {' or '.join(AUTO_CANDIDATES)} (k3 = 0), whichever the "
+                        "corners support (Bayesian information criterion)")
+    p.add_argument("--projector-model", default=AUTO_MODEL,
+                   help=f"projector distortion terms, as --camera-model (default {AUTO_MODEL}: "
+                        f"{AUTO_FEW_VIEWS_PROJECTOR_MODEL} with fewer than {AUTO_FULL_VIEWS} views, else chosen "
+                        "as the camera's)")
     p.add_argument("--no-refine", action="store_true",
                    help="keep each device's own intrinsics (skip the joint refinement)")
     p.add_argument("--min-views", type=int, default=MIN_VIEWS, help=f"fewest usable views (default {MIN_VIEWS})")

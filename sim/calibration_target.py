@@ -162,7 +162,7 @@ def target_poses(board: BoardSpec, n: int, *, distance_mm: float, lateral_mm: fl
     return poses
 
 
-def render_target(out_dir: str | Path, *, n_poses: int = 8, board: BoardSpec | str = DEFAULT_BOARD,
+def render_target(out_dir: str | Path, *, n_poses: int = 12, board: BoardSpec | str = DEFAULT_BOARD,
                   resolution=(640, 480), projector=(1024, 768), spp: int = 16, seed: int = 0, patterns=None,
                   camera=None, ambient: float = 0.03, rig=None, overwrite: bool = False, progress=None) -> Path:
     """Render the board in `n_poses` poses with the simulated rig and write the target folder.
@@ -172,7 +172,8 @@ def render_target(out_dir: str | Path, *, n_poses: int = 8, board: BoardSpec | s
     out_dir : path
         Folder to create (refused if it exists and is not empty, unless `overwrite`).
     n_poses : int
-        Board poses (>= 6 for a calibration that pins every parameter down).
+        Board poses (>= 6 for a calibration that pins every parameter down; the 12 of the standard table
+        give a face median error of 0.10 mm with the calibrated parameters, `benchmarks/bench_calibration.py`).
     board : BoardSpec or str
         The printed board (default a ChArUco 7x9, 30 mm squares, 18 mm 4x4 markers).
     resolution, projector : (int, int)

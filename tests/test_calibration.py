@@ -162,3 +162,25 @@ def test_bad_command_line_values_are_explained(tmp_path):
         parse_size("1024by768")
     with pytest.raises(FacescanError, match="unknown distortion model"):
         run_calibration([tmp_path], parse_board(BOARD), camera_model="k9")
+
+
+@pytest.mark.parametrize("tangential", [0.0, 2e-3])
+def test_auto_model_keeps_tangential_terms_only_when_the_corners_ask_for_them(tangential):
+    from calibration.calibrate import choose_model
+
+    rng = np.random.default_rng(7)
+    K = np.array([[960.0, 0, 319.5], [0, 960.0, 239.5], [0, 0, 1]])
+    dist = np.array([-0.05, 0.1, tangential, -tangential, 0.0])
+    grid = np.mgrid[0:8, 0:6].T.reshape(-1, 2) * 30.0
+    obj = np.hstack([grid - grid.mean(axis=0), np.zeros((len(grid), 1))])
+    objects, images = [], []
+    for v in range(8):
+        rvec = rng.normal(0, 0.4, 3)
+        tvec = np.array([rng.normal(0, 40), rng.normal(0, 30), rng.uniform(550, 800)])
+        p, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        objects.append(obj)
+        images.append(p.reshape(-1, 2) + rng.normal(0, 0.02, (len(obj), 2)))
+    name, scores = choose_model(objects, images, (640, 480))
+    # 2e-3 decentering moves edge corners by ~0.5 px: worth two terms; without it they only fit the noise.
+    assert name == ("k1k2p" if tangential else "k1k2"), scores
+    assert set(scores) == {"k1k2", "k1k2p"}
