@@ -13,7 +13,7 @@ Objectives (delta = input distance / R, d_ij = arc length between unit vectors x
 Distances and gradient, derived here (the printed eqs. 11, 14, 15 have typos).
 For unit vectors with chord rho = |x_i - x_j| the arc is d_ij = 2 asin(rho / 2)
 (no cancellation for close points, unlike arccos<x_i, x_j>, where the cosine rounds
-to 1; evaluated by a branch-free series so the pair loop vectorizes). With
+to 1; evaluated by a branch-free polynomial so the pair loop vectorizes). With
 c = <x_i, x_j> = 1 - rho^2 / 2 and u = x_j - c x_i (x_j's component tangent at
 x_i), |u| = sin d_ij, and the derivative of d_ij along the sphere at x_i is the
 unit tangent vector -u / |u| (moving x_i away from x_j): bounded as d -> 0 and
@@ -48,7 +48,6 @@ import time
 
 import numba as nb
 import numpy as np
-from scipy.optimize import minimize
 
 from facescan.errors import FacescanError
 from recognition.smacof import Embedding, check_distance_matrix, embed_euclidean
@@ -62,6 +61,10 @@ CHORD_ITERATIONS = 40
 CHORD_TOL = 1e-4
 # Iterations of the R^3 / R^2 SMACOF that makes the initialization when none is given.
 INIT_SMACOF_ITERATIONS = 60
+# L-BFGS memory (pairs of steps and gradient changes kept).
+LBFGS_MEMORY = 12
+# Reassociation and contraction only (no 'nnan'/'ninf': the kernels rely on exact guards).
+_FAST = {"reassoc", "contract", "arcp", "nsz"}
 
 
 def embed_s3(D, *, radius: float, iterations: int = DEFAULT_ITERATIONS, tol: float | None = DEFAULT_TOL,
@@ -282,10 +285,10 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
     grad_b = np.empty((m, n))
     anchor_value = -1 if anchor is None else anchor
     evaluations = [0]
-    # L-BFGS-B's ftol test is (f_k - f_k+1) / max(|f_k|, |f_k+1|, 1): relative only for f >= 1,
-    # so the objective is scaled to 1 at the start point.
+    # The objective is scaled to 1 at the start point, so L-BFGS's absolute decrease test is
+    # relative to the start value.
     scale = [1.0]
-    last = {"y": None, "A": 0.0, "f": 0.0}
+    last = {"y": None, "A": 0.0, "B": 0.0, "f": 0.0}
 
     def objective(y):
         Y = y.reshape(m, n)
@@ -299,48 +302,40 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
         else:
             f = A
             g = grad_a.copy()
-        last.update(y=y.copy(), A=A, f=f)
+        last.update(y=y, A=A, B=B, f=f)
         # Chain rule through x = y / |y|: tangent projection, divided by |y|.
         g -= columns * np.einsum("kn,kn->n", g, columns)
         g /= norms
         if anchor_value >= 0:
             g[:, anchor_value] = 0.0
-        return f * scale[0], g.ravel() * scale[0]
+        return f, g.ravel()
 
     chord_iterations = 0
     if chord_budget > 0:
         X0, chord_iterations = _chordal_stage(Dn, X0, anchor_value, chord_budget, chord_tol)
     y0 = np.ascontiguousarray(X0.T).ravel()
-    f0, _ = objective(y0)
+    f0, grad0 = objective(y0)
     scale[0] = 1.0 / f0 if f0 > 0 else 1.0
     history = [_history_row(f0, columns, Dn, normalized, radius, denom)]
 
-    def record(intermediate_result):
-        # The accepted iterate is almost always the last point evaluated; recompute otherwise.
-        x = intermediate_result.x
-        if last["y"] is not None and np.array_equal(x, last["y"]):
-            A, f = last["A"], last["f"]
-        else:
-            Y = x.reshape(m, n)
-            U = Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))
-            A, B = _sphere_value(np.ascontiguousarray(U), Dn)
-            f = A / B if normalized else A
+    def record(A, f):
         history.append((A * radius ** 2, f, A / denom))
 
-    options = {"maxiter": int(iterations), "maxcor": 20, "gtol": 0.0,
-               "ftol": tol if tol is not None else 1e-15}
     if iterations > 0:
-        result = minimize(objective, y0, jac=True, method="L-BFGS-B", callback=record, options=options)
-        y_final, nit, status, message = result.x, int(result.nit), result.status, str(result.message)
+        y_final, nit, status, message = _lbfgs(objective, y0, f0 * scale[0], grad0 * scale[0], last, record,
+                                               iterations=int(iterations), tol=tol, scale=scale[0])
     else:
         y_final, nit, status, message = y0, 0, 1, "no iterations asked for"
     Y = y_final.reshape(m, n)
     U = (Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))).T.copy()
     if anchor is not None:
         U[anchor] = (0.0, 0.0, 1.0)
-    A, B = _sphere_value(np.ascontiguousarray(U.T), Dn)
+    if last["y"] is y_final:       # the final point was the last one evaluated: reuse its sums
+        A, B = last["A"], last["B"]
+    else:
+        A, B = _sphere_value(np.ascontiguousarray(U.T), Dn)
     iterations_done = nit
-    # With the scaled objective L-BFGS's ftol is (nearly) our relative rule; check it on the history too.
+    # The relative rule, checked on the history too.
     converged = False
     if tol is not None and len(history) >= 2:
         previous, last = history[-2][1 if normalized else 0], history[-1][1 if normalized else 0]
@@ -359,11 +354,83 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
                            "seconds": time.perf_counter() - started})
 
 
+def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memory=LBFGS_MEMORY):
+    """Minimize by L-BFGS (two-loop recursion) with a backtracking Armijo line search.
+
+    The objective is scaled by `scale` (1 at the start point), so the stopping rule
+    "an iteration lowers f by less than `tol`" is relative to the start value. Every
+    accepted step lowers f (the history is monotone). An in-house loop rather than
+    scipy's L-BFGS-B: at n = 2500 on this shared 2-core machine, L-BFGS-B spent about
+    as much CPU time outside the objective as in it. Returns (y, iterations, status, message); status 0 = tolerance
+    met, 1 = iteration budget used, 2 = no descent found.
+    """
+    # Dot products by a small compiled loop, not BLAS: OpenBLAS threads a 10^4-long ddot and,
+    # on a busy 2-core machine, its waiting threads cost more CPU than the objective.
+    y = y0.copy()
+    f, g = f0, g0.copy()
+    s_list, t_list, rho_list = [], [], []
+    step = 1.0 / max(float(np.sqrt(_dot(g, g))), 1e-300)     # first step: unit length along -g
+    for it in range(1, iterations + 1):
+        # Two-loop recursion: p = -H g.
+        q = g.copy()
+        alphas = []
+        for s_k, t_k, r_k in zip(reversed(s_list), reversed(t_list), reversed(rho_list)):
+            a_k = r_k * _dot(s_k, q)
+            alphas.append(a_k)
+            q -= a_k * t_k
+        if s_list:
+            q *= _dot(s_list[-1], t_list[-1]) / _dot(t_list[-1], t_list[-1])
+        for (s_k, t_k, r_k), a_k in zip(zip(s_list, t_list, rho_list), reversed(alphas)):
+            q += (a_k - r_k * _dot(t_k, q)) * s_k
+        p = -q
+        slope = _dot(g, p)
+        if not slope < 0:                                # lost descent: restart from steepest descent
+            s_list.clear(), t_list.clear(), rho_list.clear()
+            p = -g
+            slope = _dot(g, p)
+            step = 1.0 / max(float(np.sqrt(-slope)), 1e-300)
+        accepted = False
+        for _ in range(30):
+            y_new = y + step * p
+            f_new, g_new = objective(y_new)
+            f_new *= scale
+            if f_new <= f + 1e-4 * step * slope:
+                accepted = True
+                break
+            step *= 0.5 if f_new < 10 * f else 0.1
+        if not accepted:
+            return y, it - 1, 2, "line search found no descent"
+        g_new = g_new * scale
+        s_k = y_new - y
+        t_k = g_new - g
+        curvature = _dot(s_k, t_k)
+        if curvature > 1e-12 * float(np.sqrt(_dot(s_k, s_k) * _dot(t_k, t_k))):
+            s_list.append(s_k), t_list.append(t_k), rho_list.append(1.0 / curvature)
+            if len(s_list) > memory:
+                s_list.pop(0), t_list.pop(0), rho_list.pop(0)
+        decrease = f - f_new
+        y, f, g = y_new, f_new, g_new
+        record(last["A"], last["f"])
+        step = 1.0
+        if tol is not None and decrease < tol:
+            return y, it, 0, "relative decrease below tol"
+    return y, iterations, 1, "iteration budget used"
+
+
 def _history_row(f, columns, Dn, normalized, radius, denom, A=None):
     """(raw mm^2, objective, stress normalized by sum delta^2)."""
     if A is None:
         A, _ = _sphere_value(np.ascontiguousarray(columns), Dn)
     return A * radius ** 2, f, A / denom
+
+
+@nb.njit(cache=True, fastmath=_FAST)
+def _dot(a, b):
+    """Dot product of two 1-D float64 arrays (vectorized, single thread)."""
+    total = 0.0
+    for i in range(a.shape[0]):
+        total += a[i] * b[i]
+    return total
 
 
 @nb.njit(cache=True, parallel=True)
@@ -436,27 +503,30 @@ def _chordal_step(T, X0, X1, X2, X3, Y0, Y1, Y2, Y3, anchor):
     return 0.5 * partial.sum()
 
 
-_FAST = {"reassoc", "contract", "arcp", "nsz"}
+
+# asin(z) / z as a polynomial in u = z^2 on [0, 1/2] (Chebyshev fit, degree 14, converted to the power
+# basis): relative error of asin below 3e-14 there.
+@nb.njit(cache=True, inline="always")
+def _asin_poly(u):
+    return np.float64(1.0000000000000233) + u * (np.float64(0.1666666666465208) + u * (np.float64(0.0750000029434041) + u * (np.float64(0.04464268782823543) + u * (np.float64(0.0303870276507736) + u * (np.float64(0.022280657029678415) + u * (np.float64(0.018421788854870596) + u * (np.float64(0.00546320131315825) + u * (np.float64(0.058862843812146154) + u * (np.float64(-0.1767725753598769) + u * (np.float64(0.5285654674118954) + u * (np.float64(-0.9999693020873555) + u * (np.float64(1.3027578399250188) + u * (np.float64(-1.001989465864098) + u * (np.float64(0.3728192882447433)))))))))))))))
 
 
 @nb.njit(cache=True, inline="always")
-def _asin_series(w):
-    """asin(z) / z for w = z^2 <= 1/4: the Taylor series to w^19 (next term < 1e-13), Horner form."""
-    return 1.0 + w * (0.16666666666666666 + w * (0.075 + w * (0.044642857142857144 + w * (0.030381944444444444 + w * (0.022372159090909092 + w * (0.017352764423076924 + w * (0.01396484375 + w * (0.011551800896139705 + w * (0.009761609529194078 + w * (0.008390335809616815 + w * (0.0073125258735988454 + w * (0.006447210311889649 + w * (0.005740037670841924 + w * (0.005153309682319905 + w * (0.004660143486915096 + w * (0.004240907093679363 + w * (0.003880964558837669 + w * (0.0035692053938259347 + w * (0.003297059503473485)))))))))))))))))))
+def _arc_and_cos(r2):
+    """(arc d = 2 asin(rho / 2), rho, cos(d / 2)) from the squared chord r2 of unit vectors; branch-free.
 
-
-@nb.njit(cache=True, inline="always")
-def _arc_from_chord(rho):
-    """Arc length 2 asin(rho / 2) on the unit sphere, branch-free (vectorizes), relative error < 1e-13.
-
-    asin(x) = x S(x^2) for x <= 1/2 (series), and pi/2 - 2 asin(sqrt((1 - x) / 2)) above;
+    Two square roots: rho and s = cos(d/2) = sqrt(1 - rho^2 / 4), which serves both the
+    arc (asin z = pi/2 - asin s above z = 1/sqrt 2) and the gradient's sin d = rho s.
     libm's asin/atan2 do not vectorize and cost several times more here.
     """
-    x = min(0.5 * rho, 1.0)
-    low = x <= 0.5
-    z = x if low else math.sqrt(0.5 * (1.0 - x))
-    a = z * _asin_series(z * z)
-    return 2.0 * (a if low else 0.5 * math.pi - 2.0 * a)
+    rho = math.sqrt(r2)
+    u = 0.25 * r2
+    c2 = max(1.0 - u, 1e-30)
+    s = math.sqrt(c2)
+    low = u <= 0.5
+    z = 0.5 * rho if low else s
+    a = z * _asin_poly(u if low else c2)
+    return (2.0 * a if low else math.pi - 2.0 * a), rho, s
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST)
@@ -502,14 +572,13 @@ def _sphere_value_grad(X, Dn, grad_a, grad_b):
             d2 = a2 - X2[j]
             d3 = a3 - X3[j]
             r2 = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3
-            rho = math.sqrt(r2)
-            d = _arc_from_chord(rho)
+            d, rho, cos_half = _arc_and_cos(r2)
             e = d - row[j]
             if j == i:
                 e = 0.0
             sa += e * e
             sb += d * d
-            sine = rho * math.sqrt(max(1.0 - 0.25 * r2, 1e-30))
+            sine = rho * cos_half
             inv = 2.0 / sine if sine > 0.0 else 0.0
             ca = e * inv
             cb = d * inv
@@ -565,7 +634,7 @@ def _sphere_value(X, Dn):
             d1 = a1 - X1[j]
             d2 = a2 - X2[j]
             d3 = a3 - X3[j]
-            d = _arc_from_chord(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3))
+            d, _, _ = _arc_and_cos(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
             e = d - row[j]
             sa += e * e
             sb += d * d
