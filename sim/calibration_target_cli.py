@@ -12,7 +12,7 @@ def register(tree):
     p = tree.add("calib-target", group="sim",
                  help="render a calibration board in N poses with the Mitsuba rig, as capture directories plus the "
                       "rig's true calibration")
-    p.add_argument("--poses", type=int, default=8, help="number of board poses (default 8; 6 or more)")
+    p.add_argument("--poses", type=int, default=12, help="number of board poses (default 12, the measured set; 6 or more)")
     p.add_argument("--out", required=True, help="folder to create (pose_NN/ captures, true_calibration.yaml)")
     p.add_argument("--board", default=DEFAULT_BOARD, help=f"printed board (default {DEFAULT_BOARD})")
     p.add_argument("--resolution", default="640x480", help="camera WxH (default 640x480)")
