@@ -174,12 +174,16 @@ def check_distance_matrix(D) -> np.ndarray:
 def classical_mds(D, *, dim: int) -> np.ndarray:
     """Classical (Torgerson) MDS: the top `dim` eigenvectors of -J D^2 J / 2, (n, dim) float64 mm.
 
-    Uses a Lanczos solver on the double-centred matrix (only `dim` eigenpairs are needed).
+    Uses a Lanczos solver on the double-centred matrix (only `dim` eigenpairs are needed),
+    with a compiled matrix-vector product (OpenBLAS's threaded gemv spent more CPU waiting
+    than working on a busy 2-core machine).
     """
     n = len(D)
     B = _double_centre_squared(D)
     k = dim
-    values, vectors = sla.eigsh(B, k=k, which="LA", tol=1e-8, v0=np.ones(n) / math.sqrt(n) + 1e-3 *
+    operator = sla.LinearOperator((n, n), matvec=lambda v: _matvec(B, np.ascontiguousarray(v, dtype=np.float64).ravel()),
+                                  dtype=np.float64)
+    values, vectors = sla.eigsh(operator, k=k, which="LA", tol=1e-8, v0=np.ones(n) / math.sqrt(n) + 1e-3 *
                                 np.cos(np.arange(n)))
     order = np.argsort(values)[::-1]
     values = np.maximum(values[order], 0.0)
@@ -298,6 +302,20 @@ def _max_asymmetry(D):
                 m = a
         worst[i] = m
     return worst.max()
+
+
+@nb.njit(cache=True, parallel=True, fastmath=_FAST)
+def _matvec(B, v):
+    """B @ v for a square float64 matrix, rows in parallel."""
+    n = B.shape[0]
+    out = np.empty(n)
+    for i in nb.prange(n):
+        s = 0.0
+        row = B[i]
+        for j in range(n):
+            s += row[j] * v[j]
+        out[i] = s
+    return out
 
 
 @nb.njit(cache=True, parallel=True)

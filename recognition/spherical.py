@@ -23,17 +23,18 @@ d -> pi. Hence the Riemannian gradients at x_k
     grad B = 2 sum_j d_kj (-u_kj / |u_kj|)
     grad sigma = (grad A - sigma grad B) / B      (quotient rule on sigma = A / B).
 
-Optimization, in two stages:
+Optimization:
 
-1. A chordal majorization warm start (at most `CHORD_ITERATIONS` cheap steps): the
+1. Optional (off by default, `CHORD_ITERATIONS`): a chordal majorization warm start, the
    SMACOF majorizer of sum (|x_i - x_j| - 2 sin(delta_ij / 2))^2, minimized per point
    over the unit sphere by normalizing (sqrt only, no arc functions).
-2. L-BFGS (scipy) on the true objective, over unconstrained y in R^(n x m) with
-   x = y / |y|: the chain rule through the normalization is the tangent projection
-   divided by |y|, so the Euclidean gradient in y is (I - x x^T) grad / |y|. The
-   objective and gradient are one fused numba pass over all pairs. It stops when an
-   iteration lowers the objective by less than `tol` relative to its start value
-   (scipy's ftol on the objective scaled to 1 at the start).
+2. L-BFGS (in-house two-loop recursion, Armijo backtracking) on the true objective, over
+   unconstrained y in R^(n x m) with x = y / |y|: the chain rule through the normalization
+   is the tangent projection divided by |y|, so the Euclidean gradient in y is
+   (I - x x^T) grad / |y|. The objective and gradient are one fused numba pass over all
+   pairs (two square roots, one division and a degree-14 polynomial per pair). It stops
+   when an iteration lowers the objective by less than `tol` relative to its start value
+   (the objective is scaled to 1 at the start).
 
 Initialization: S^3 from the R^3 canonical form mapped by the exponential map at
 the pole, x = (sin(|p|/R) p/|p|, cos(|p|/R)) with p centred; S^2 by the
@@ -57,10 +58,14 @@ DEFAULT_TOL = 1e-5
 DEFAULT_ITERATIONS = 300
 # The chordal majorization that precedes L-BFGS: at most this many steps, stopping when a
 # step lowers the chordal stress by less than CHORD_TOL (relative).
-CHORD_ITERATIONS = 40
+# Measured on N = 2500 face crops (R = 75 and 150 mm, S^2 at 90 mm): from the exponential-map
+# start L-BFGS alone reached the same stress (within 0.02 %) with less work, so the stage is off
+# by default (kept for starts far from the optimum: pass chord_budget to _optimize).
+CHORD_ITERATIONS = 0
 CHORD_TOL = 1e-4
-# Iterations of the R^3 / R^2 SMACOF that makes the initialization when none is given.
-INIT_SMACOF_ITERATIONS = 60
+# Iterations of the R^3 / R^2 SMACOF that makes the initialization when none is given
+# (20 vs 60 changed the final S^3 stress by < 0.02 % on those crops).
+INIT_SMACOF_ITERATIONS = 20
 # L-BFGS memory (pairs of steps and gradient changes kept).
 LBFGS_MEMORY = 12
 # Reassociation and contraction only (no 'nnan'/'ninf': the kernels rely on exact guards).
