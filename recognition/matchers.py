@@ -230,6 +230,112 @@ class IcpMatcher(Matcher):
 
 
 # ----------------------------------------------------------------------------------------------
+# stable core: a fixed-radius geodesic disc around the nose tip
+# ----------------------------------------------------------------------------------------------
+def geodesic_disc(form: CanonicalForm, radius: float) -> np.ndarray:
+    """Indices (k,) int64 of the form's vertices within geodesic `radius` (mm) of the nose tip on the crop.
+
+    The distances are measured on the cropped surface (``form.surface_points``), so the disc is
+    the same patch of skin whatever the expression does to the mask border (near-isometry).
+    """
+    from acquisition.surface import Surface
+    from recognition.geodesics import distances_from
+    if "nose_tip" not in form.landmarks:
+        raise FacescanError("a geodesic core needs the form's nose tip landmark; the form has none")
+    if not radius > 0:
+        raise FacescanError(f"core radius must be > 0 mm, got {radius}")
+    d = distances_from(Surface(vertices=form.surface_points, faces=form.faces), [int(form.landmarks["nose_tip"])])[0]
+    keep = np.flatnonzero(d <= radius)
+    # the frame's landmarks stay in even when a misplaced sellion lies outside the disc
+    keep = np.union1d(keep, [int(form.landmarks[k]) for k in ("nose_tip", "sellion") if k in form.landmarks])
+    if len(keep) < 50:
+        raise FacescanError(f"only {len(keep)} crop vertices lie within {radius:g} mm of the nose tip; "
+                            "give a larger core radius")
+    return keep
+
+
+def restrict_form(form: CanonicalForm, keep: np.ndarray, points: np.ndarray | None = None) -> CanonicalForm:
+    """The sub-form on vertices `keep` (triangles with all three corners kept), landmarks re-indexed.
+
+    `points` (len(keep), dim) replaces the embedded coordinates (a re-embedding of the disc).
+    """
+    remap = -np.ones(len(form.points), dtype=np.int64)
+    remap[keep] = np.arange(len(keep))
+    faces = remap[form.faces]
+    faces = faces[(faces >= 0).all(1)]
+    landmarks = {k: int(remap[v]) for k, v in form.landmarks.items() if remap[v] >= 0}
+    return CanonicalForm(points=form.points[keep] if points is None else points, faces=faces, space=form.space,
+                         radius=form.radius, surface_points=form.surface_points[keep],
+                         albedo=None if form.albedo is None else form.albedo[keep], landmarks=landmarks,
+                         stress=form.stress, iterations=form.iterations, meta=dict(form.meta))
+
+
+def disc_form(form: CanonicalForm, radius: float, *, reembed: bool, tol: float = 1e-6,
+              iterations: int = 1000) -> CanonicalForm:
+    """The geodesic disc of `radius` mm around the nose tip as a form of its own.
+
+    reembed=False keeps the disc's points of the whole crop's embedding (ICP on a stable core);
+    reembed=True embeds the disc's own geodesic distances (measured on the whole crop, so paths
+    may leave the disc) by SMACOF run to convergence (`tol`), starting from the crop's embedding:
+    a canonical form that the mask border cannot move.
+    """
+    if form.space != "r3":
+        raise FacescanError(f"geodesic discs are made of R^3 forms, got a '{form.space}' form")
+    keep = geodesic_disc(form, radius)
+    if not reembed:
+        return restrict_form(form, keep)
+    from acquisition.surface import Surface
+    from recognition.geodesics import distances_from
+    from recognition.smacof import embed_euclidean
+    sub = restrict_form(form, keep)
+    D = distances_from(Surface(vertices=form.surface_points, faces=form.faces), keep)[:, keep]
+    D = 0.5 * (D + D.T)  # fast marching is not exactly symmetric
+    embedding = embed_euclidean(D, iterations=iterations, tol=tol, init=form.points[keep] - form.points[keep].mean(0))
+    return restrict_form(form, keep, points=np.asarray(embedding.points, dtype=np.float64)) if len(sub.faces) else sub
+
+
+class DiscMatcher(Matcher):
+    """A matcher applied to the geodesic disc around the nose tip (see `disc_form`) instead of the whole crop."""
+
+    def __init__(self, name: str, base: Matcher, *, core_radius: float = 55.0, reembed: bool = False):
+        self.name, self.space, self.base = name, base.space, base
+        self.core_radius, self.reembed = float(core_radius), bool(reembed)
+
+    def signature(self, form: CanonicalForm) -> Signature:
+        self._check_form(form)
+        s = self.base.signature(disc_form(form, self.core_radius, reembed=self.reembed))
+        meta = dict(s.meta, core_radius=self.core_radius, reembed=self.reembed, base=s.matcher)
+        return Signature(self.name, s.values, meta=meta)
+
+    def _base(self, s: Signature) -> Signature:
+        # one base signature per disc signature, so the base matcher's per-signature caches (ICP targets) hit
+        cache = self.__dict__.setdefault("_bases", {})
+        hit = cache.get(id(s))
+        if hit is None or hit[0] is not s:
+            if len(cache) > 4096:
+                cache.clear()
+            hit = cache[id(s)] = (s, Signature(s.meta["base"], s.values, meta=s.meta))
+        return hit[1]
+
+    def dissimilarity(self, a: Signature, b: Signature) -> float:
+        self._check_pair(a, b)
+        return self.base.dissimilarity(self._base(a), self._base(b))
+
+
+class DiscVectorMatcher(DiscMatcher):
+    """`DiscMatcher` over a base with a vectorized `matrix` (moments)."""
+
+    def matrix(self, probes, gallery) -> np.ndarray:
+        return self.base.matrix([self._base(s) for s in probes], [self._base(s) for s in gallery])
+
+
+def _disc(name: str, base: str, *, reembed: bool, core_radius: float = 55.0, **options) -> DiscMatcher:
+    inner = MATCHERS[base](**options)
+    kind = DiscVectorMatcher if hasattr(inner, "matrix") else DiscMatcher
+    return kind(name, inner, core_radius=core_radius, reembed=reembed)
+
+
+# ----------------------------------------------------------------------------------------------
 # spherical harmonics
 # ----------------------------------------------------------------------------------------------
 class ShMatcher(Matcher):
@@ -440,6 +546,11 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "rigid-icp": lambda **o: IcpMatcher("rigid-icp", "rigid", use_surface=True, reflections=False, **o),
     "sh-alm": lambda **o: ShMatcher("sh-alm", kind="alm", **o),
     "sh-band": lambda **o: ShMatcher("sh-band", kind="band", **o),
+    "aligned-core": lambda **o: _disc("aligned-core", "aligned", reembed=False, **o),
+    "disc": lambda **o: _disc("disc", "aligned", reembed=True, **o),
+    "disc-moments": lambda **o: _disc("disc-moments", "moments", reembed=True, **o),
+    "disc-moments-mesh": lambda **o: _disc("disc-moments-mesh", "moments-mesh", reembed=True, **o),
+    "rigid-core": lambda **o: _disc("rigid-core", "rigid-icp", reembed=False, **o),
 }
 
 DEFAULTS = {"r3": "aligned", "rigid": "rigid-icp", "s3": "s3-moments", "s2": "sh-alm"}
