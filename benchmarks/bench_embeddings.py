@@ -1,6 +1,7 @@
 """Benchmark: geodesic accuracy and speed, SMACOF, and S^3 / S^2 embeddings on ICT face crops; prints JSON.
 
 Usage: nice -n 10 python benchmarks/bench_embeddings.py [--cache /work/out/h3] [--radii 50,75,90,100,150,200,inf]
+       [--baseline-rev REV] [--dataset /work/out/datasets/db30 --real 3]
 
 Face crops: the ICT model (subjects drawn from fixed seeds, one neutral and two with
 expressions), its narrow face area within 90 mm (Euclidean) of the nose tip, the largest
@@ -8,15 +9,27 @@ connected piece, isotropically remeshed (gpytoolbox.remesh_botsch) to about 1000
 vertices. The exact reference (pygeodesic's MMP, one source at a time: minutes per crop)
 is computed once and cached in --cache. Errors are mean relative errors over all pairs
 i != j of the symmetrised matrices. Times are wall-clock seconds, best of --repeat runs,
-after a warm-up that compiles the numba kernels.
+after a warm-up that compiles the numba kernels; ``cpu_seconds`` (time.process_time, all
+threads) is the work done, the figure to compare on a shared machine (the load average is
+reported at the start and the end).
+
+--baseline-rev REV times the geodesics, SMACOF and S^3 modules as they were at git revision
+REV (extracted with ``git show`` into a temporary package) beside the current ones, on the
+same inputs: the before/after table. --real N adds N scans of --dataset, cropped by the
+project's pipeline (``recognition.canonize.crop_scan``, N = 2500), with geodesic errors
+against exact MMP distances from a sample of sources (all pairs would take minutes each).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -160,12 +173,109 @@ def bench_s3(D, radii, r3_converged, r3_40):
     return rows
 
 
+BASELINE_MODULES = ("geodesics", "smacof", "spherical")
+
+
+def load_baseline(rev: str):
+    """The embedding modules at git revision `rev`, importable side by side with the current ones."""
+    repo = Path(__file__).resolve().parents[1]
+    folder = Path(tempfile.mkdtemp(prefix="bench_baseline_"))
+    package = folder / "baseline_recognition"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    for name in BASELINE_MODULES:
+        text = subprocess.run(["git", "-C", str(repo), "show", f"{rev}:recognition/{name}.py"], check=True,
+                              capture_output=True, text=True).stdout
+        text = text.replace("from recognition.smacof", "from baseline_recognition.smacof")
+        (package / f"{name}.py").write_text(text)
+    sys.path.insert(0, str(folder))
+    return {name: importlib.import_module(f"baseline_recognition.{name}") for name in BASELINE_MODULES}
+
+
+def timed(function):
+    """(wall seconds, CPU seconds of all threads, value) of one call."""
+    t, c = time.perf_counter(), time.process_time()
+    value = function()
+    return time.perf_counter() - t, time.process_time() - c, value
+
+
+def compare_versions(surface, versions, *, exact_rows=None, sources=None, radius=90.0):
+    """Per version: all_pairs, 40 SMACOF iterations (default init) and one S^3 embedding (default init)."""
+    out = {}
+    for label, mods in versions.items():
+        geo, sm, sph = mods["geodesics"], mods["smacof"], mods["spherical"]
+        wall, cpu, D = timed(lambda: geo.all_pairs(surface))
+        row = dict(n=len(D), all_pairs=dict(seconds=round(wall, 3), cpu_seconds=round(cpu, 3)))
+        if exact_rows is not None:
+            E = exact_rows
+            mask = E > 0
+            rel = np.abs(D[sources] - E)[mask] / E[mask]
+            row["all_pairs"].update(mean_relative_error=float(rel.mean()),
+                                    p99_relative_error=float(np.percentile(rel, 99)), error_sources=len(sources))
+        wall, cpu, e = timed(lambda: sm.embed_euclidean(D, iterations=40))
+        row["smacof_40"] = dict(seconds=round(wall, 3), cpu_seconds=round(cpu, 3), stress=e.stress)
+        wall, cpu, e = timed(lambda: sph.embed_s3(D, radius=radius))
+        row[f"s3_radius_{radius:g}"] = dict(seconds=round(wall, 3), cpu_seconds=round(cpu, 3), stress=e.stress,
+                                           stress_d=e.stress_d, iterations=e.iterations, converged=e.converged,
+                                           evaluations=e.meta.get("evaluations"))
+        out[label] = row
+    return out
+
+
+def real_crops(dataset: Path, count: int):
+    """`count` db30 scans (different subjects, varied expressions) cropped by the project's pipeline at N = 2500."""
+    from acquisition.surface import read_ply
+    from recognition.canonize import crop_scan
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    scans = manifest["scans"]
+    picked = [scans[(k * 7 * 27 + 3 * k) % len(scans)] for k in range(count)]
+    crops = []
+    for scan in picked:
+        surface = read_ply(dataset / scan["file"])
+        crop, _ = crop_scan(surface, n_points=2500)
+        crops.append((scan["file"], scan.get("expression"), crop.surface))
+    return crops
+
+
+def exact_rows_from(surface, sources):
+    import pygeodesic.geodesic as pyg
+    algorithm = pyg.PyGeodesicAlgorithmExact(np.asarray(surface.vertices, dtype=np.float64),
+                                             np.asarray(surface.faces, dtype=np.int32))
+    return np.array([algorithm.geodesicDistances(np.array([int(i)]), None)[0] for i in sources])
+
+
+def bench_before_after(crops, versions, dataset, n_real, n_sources):
+    rows = {}
+    for name in ("a2500", "b2500"):
+        crop = crops[name]
+        surface = Surface(crop["vertices"], crop["faces"])
+        sources = np.arange(len(crop["exact"]))
+        rows[name] = compare_versions(surface, versions, exact_rows=crop["exact"], sources=sources)
+        print(f"[bench] before/after on {name} done", file=sys.stderr)
+    if n_real > 0:
+        for file, expression, surface in real_crops(dataset, n_real):
+            sources = np.random.default_rng(0).choice(len(surface.vertices), size=n_sources, replace=False)
+            E = exact_rows_from(surface, sources)
+            row = compare_versions(surface, versions, exact_rows=E, sources=sources)
+            rows[f"{file} ({expression})"] = row
+            print(f"[bench] before/after on {file} done", file=sys.stderr)
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", default="/work/out/h3", help="folder for crops and exact reference distances")
     parser.add_argument("--radii", default="50,75,90,100,150,200,inf")
     parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--baseline-rev", default=None,
+                        help="git revision whose geodesics/smacof/spherical modules are timed beside the current ones")
+    parser.add_argument("--dataset", default="/work/out/datasets/db30", help="dataset folder for --real")
+    parser.add_argument("--real", type=int, default=3, help="number of real pipeline crops in the before/after table")
+    parser.add_argument("--error-sources", type=int, default=16,
+                        help="sources of exact MMP rows used for the geodesic error on real crops")
+    parser.add_argument("--skip-sweep", action="store_true", help="only the before/after table")
     args = parser.parse_args()
+    load_start = os.getloadavg()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     radii = [math.inf if r.strip() == "inf" else float(r) for r in args.radii.split(",")]
@@ -183,7 +293,21 @@ def main() -> int:
     result = dict(machine_note="2-core machine shared with other jobs: wall times are upper bounds; "
                                "cpu_seconds sums all threads", numba_threads=numba.get_num_threads(),
                   crop=f"ICT narrow face within {CROP_RADIUS_MM:g} mm of the nose tip, isotropic remesh",
-                  geodesics=bench_geodesics(crops, args.repeat))
+                  load_average_start=[round(x, 2) for x in load_start])
+    versions = {"current": dict(geodesics=geodesics, smacof=smacof, spherical=spherical)}
+    if args.baseline_rev:
+        versions = {f"baseline {args.baseline_rev}": load_baseline(args.baseline_rev), **versions}
+        base = versions[f"baseline {args.baseline_rev}"]
+        base["geodesics"].distances_from(Surface(small["vertices"], small["faces"]), [0, 1])
+        base["smacof"].embed_euclidean(Dw, iterations=3)
+        base["spherical"].embed_s3(Dw, radius=90.0, iterations=3)
+    result["before_after"] = bench_before_after(crops, versions, Path(args.dataset), args.real, args.error_sources)
+    if args.skip_sweep:
+        result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+        json.dump(result, sys.stdout, indent=2)
+        print()
+        return 0
+    result["geodesics"] = bench_geodesics(crops, args.repeat)
     print("[bench] geodesics done", file=sys.stderr)
     embeddings = {}
     for name in ("a2500", "b2500"):
@@ -200,6 +324,7 @@ def main() -> int:
                               r2_converged_stress=r2.stress))
         print(f"[bench] embeddings of {name} done", file=sys.stderr)
     result["embeddings"] = embeddings
+    result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     result["stress_note"] = ("stress = sum (d - delta)^2 / sum delta^2 (same denominator for every space); "
                              "stress_d = sum (d - delta)^2 / sum d^2 (paper eq. 4/12, the S^3 objective)")
     json.dump(result, sys.stdout, indent=2)

@@ -32,10 +32,18 @@ all pairs (0.5 ms per source; 2.0 before these changes) on a heavily shared 2-co
 
 from __future__ import annotations
 
-import numba as nb
-import numpy as np
+import os
 
-from facescan.errors import FacescanError
+# numba's OpenMP worker threads spin between parallel regions by default; on a machine shared
+# with other jobs (as here: 2 cores, many processes) the spinning steals this process's own time
+# slices. Measured at N = 2500 under load: 40 SMACOF iterations 1.66 CPU-s spinning vs 0.91
+# passive. Set before the OpenMP runtime starts (first parallel kernel); a user's choice wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numba as nb  # noqa: E402  (after the OpenMP setting)
+import numpy as np  # noqa: E402
+
+from facescan.errors import FacescanError  # noqa: E402
 
 def all_pairs(surface) -> np.ndarray:
     """Geodesic distances between all vertex pairs of a triangle mesh.

@@ -26,6 +26,7 @@ Initialization is classical (Torgerson) MDS unless `init` is given.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numba as nb
@@ -39,6 +40,12 @@ from facescan.errors import FacescanError
 SYMMETRY_RTOL = 1e-6
 # Reassociation and contraction only (no 'nnan'/'ninf': the kernels rely on exact guards).
 _FAST = {"reassoc", "contract", "arcp", "nsz"}
+
+# numba's OpenMP worker threads spin between parallel regions by default; on a machine shared
+# with other jobs (as here: 2 cores, many processes) the spinning steals this process's own time
+# slices. Measured at N = 2500 under load: 40 SMACOF iterations 1.66 CPU-s spinning vs 0.91
+# passive. Set before the OpenMP runtime starts (first parallel kernel); a user's choice wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @dataclass
@@ -181,8 +188,8 @@ def classical_mds(D, *, dim: int) -> np.ndarray:
     n = len(D)
     B = _double_centre_squared(D)
     k = dim
-    operator = sla.LinearOperator((n, n), matvec=lambda v: _matvec(B, np.ascontiguousarray(v, dtype=np.float64).ravel()),
-                                  dtype=np.float64)
+    operator = sla.LinearOperator(
+        (n, n), matvec=lambda v: _matvec(B, np.ascontiguousarray(v, dtype=np.float64).ravel()), dtype=np.float64)
     values, vectors = sla.eigsh(operator, k=k, which="LA", tol=1e-8, v0=np.ones(n) / math.sqrt(n) + 1e-3 *
                                 np.cos(np.arange(n)))
     order = np.argsort(values)[::-1]
