@@ -459,6 +459,91 @@ def cross_validated_scores(matcher_name: str, signatures: dict, labels: list[Sca
     return scores
 
 
+def cross_validated_fusion(score_matrices: list[np.ndarray], probes: list[ScanLabel], gallery: list[ScanLabel], *,
+                           folds: int = 3, steps: int = 21) -> tuple[np.ndarray, list[dict]]:
+    """Score-level fusion of several (P, G) dissimilarity matrices, trained by subject-disjoint cross-validation.
+
+    Subjects are split into `folds` groups (round robin over sorted subject ids). For each group, the
+    other groups' probes scored against the other groups' gallery scans (no test subject anywhere)
+    give each matrix's impostor mean and std (z-normalization) and the weights: a grid over the
+    simplex (`steps` values per weight) minimizing training rank-1 errors, then training EER.
+    The held-out group's probe rows are then fused with those weights against the whole gallery.
+
+    Returns
+    -------
+    fused : (P, G) float64
+    per_fold : list of {fold, test_subjects, weights, scales, train_rank1_error, train_eer}
+    """
+    mats = [np.asarray(m, dtype=np.float64) for m in score_matrices]
+    if len(mats) < 2 or any(m.shape != (len(probes), len(gallery)) for m in mats):
+        raise FacescanError(f"fusion needs >= 2 score matrices of shape ({len(probes)}, {len(gallery)}), "
+                            f"got {[m.shape for m in mats]}")
+    p_subj = np.array([p.subject for p in probes])
+    g_subj = np.array([g.subject for g in gallery])
+    subjects = np.unique(g_subj)
+    if subjects.size < 2 * folds:
+        raise FacescanError(f"cross-validated fusion needs at least {2 * folds} subjects, got {subjects.size}")
+    fold_of = {int(s): k % folds for k, s in enumerate(subjects)}
+    grid = np.linspace(0.0, 1.0, steps)
+    if len(mats) == 2:
+        candidates = np.stack([grid, 1.0 - grid], 1)
+    else:  # coarse simplex grid for three or more matrices
+        import itertools
+        candidates = np.array([w for w in itertools.product(grid[::2], repeat=len(mats)) if abs(sum(w) - 1) < 1e-9])
+    fused = np.empty_like(mats[0])
+    per_fold = []
+    for fold in range(folds):
+        test_rows = np.array([fold_of[int(s)] == fold for s in p_subj])
+        if not test_rows.any():
+            continue
+        train_rows = ~test_rows & np.array([fold_of.get(int(s), -1) != fold for s in p_subj])
+        train_cols = np.array([fold_of[int(s)] != fold for s in g_subj])
+        scales = []
+        for m in mats:
+            block = m[np.ix_(train_rows, train_cols)]
+            imp = block[p_subj[train_rows][:, None] != g_subj[train_cols][None, :]]
+            scales.append((float(imp.mean()), float(imp.std()) or 1.0))
+        z = [(m - mu) / sd for m, (mu, sd) in zip(mats, scales)]
+        best, best_key = None, None
+        for w in candidates:
+            f = sum(wi * zi for wi, zi in zip(w, z))[np.ix_(train_rows, train_cols)]
+            ranks = match_ranks(f, p_subj[train_rows], g_subj[train_cols])
+            genuine, imp = genuine_impostor(f, p_subj[train_rows], g_subj[train_cols])
+            # ties (common on small training sets) go to the most even mixture
+            key = (int((ranks > 1).sum()), equal_error_rate(genuine, imp)[0], -float(np.min(w)))
+            if best_key is None or key < best_key:
+                best, best_key = w, key
+        f = sum(wi * zi for wi, zi in zip(best, z))
+        # put every fold's fused score on one scale (its training impostors: mean 0, std 1), so the
+        # pooled verification statistics (EER) compare like with like across folds
+        train_block = f[np.ix_(train_rows, train_cols)]
+        imp = train_block[p_subj[train_rows][:, None] != g_subj[train_cols][None, :]]
+        fused[test_rows] = ((f - imp.mean()) / (imp.std() or 1.0))[test_rows]
+        per_fold.append(dict(fold=fold, test_subjects=sorted(int(s) for s in subjects if fold_of[int(s)] == fold),
+                             weights=[float(w) for w in best], scales=scales,
+                             train_rank1_error=best_key[0] / max(int(train_rows.sum()), 1), train_eer=best_key[1]))
+    return fused, per_fold
+
+
+def _signature_chunk(matcher, forms: list) -> list:
+    return [matcher.signature(f) for f in forms]
+
+
+def parallel_signatures(matcher, forms: list, *, processes: int = 2) -> list:
+    """Signatures of `forms`, split over `processes` workers when the matcher says its signature is costly.
+
+    (A re-embedded geodesic disc costs ~1 s per form; moments and ICP subsamples cost milliseconds,
+    less than starting workers.) The matcher object itself is sent to the workers, options included.
+    """
+    if processes <= 1 or not getattr(matcher, "costly_signature", False) or len(forms) < 8:
+        return [matcher.signature(f) for f in forms]
+    from multiprocessing import get_context
+    chunks = [list(c) for c in np.array_split(np.arange(len(forms)), processes * 4) if len(c)]
+    with get_context("spawn").Pool(processes) as pool:
+        parts = pool.starmap(_signature_chunk, [(matcher, [forms[i] for i in c]) for c in chunks])
+    return [s for part in parts for s in part]
+
+
 def _matrix_chunk(matcher_name: str, probes: list, gallery: list) -> np.ndarray:
     from recognition.matchers import dissimilarity_matrix, get_matcher
     return dissimilarity_matrix(get_matcher(matcher_name), probes, gallery)
@@ -503,7 +588,7 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
     if not gallery_idx or not probe_idx:
         raise FacescanError("the dataset needs a neutral (gallery) scan and at least one expressive probe that canonize")
     start = time.perf_counter()
-    signatures = {i: matcher.signature(forms[i]) for i in ok}
+    signatures = dict(zip(ok, parallel_signatures(matcher, [forms[i] for i in ok], processes=processes)))
     t_signature = (time.perf_counter() - start) / len(ok)
     gallery_signatures = [signatures[i] for i in gallery_idx]
     probe_signatures = [signatures[i] for i in probe_idx]

@@ -19,6 +19,11 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 's3-moments'        s3     eq. 7 applied to the R^4 coordinates of an S^3 form in its reference frame
 'sh-alm'            s2     |a_lm| of the spherical canonical image (eq. 17-19)
 'sh-band'           s2     band energies ||a_l|| (eq. 23)
+'rigid-core'        rigid  'rigid-icp' restricted to the geodesic disc of 55 mm around the nose tip (on the crop)
+'aligned-core'      r3     'aligned' on the same disc's points of the whole crop's canonical form
+'disc'              r3     canonical form of the disc itself: its geodesic distances (measured on the crop)
+                           re-embedded by SMACOF to convergence, then compared as 'aligned' does
+'disc-moments'      r3     the paper's point moments (eq. 5-6) of that disc canonical form ('-mesh': eq. 7)
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
                            (Fisher LDA after PCA); 'pca:NAME' projects on the leading principal axes
                            (the paper's "weights found from a training set by PCA")
@@ -30,8 +35,13 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 Which R^3 matcher is best: on development forms (8 ICT subjects incl. one twin, neutral gallery,
 5 expressions each, 80 mm geodesic crop, ~1700 points, heat geodesics, 150 SMACOF iterations, no
 pose change or scan noise) rank-1 error / EER were: 'aligned' 15 % / 17.5 %, 'moments-mesh'
-30 % / 22 %, 'moments' 42 % / 28 %, against 'rigid-icp' 2.5 % / 3 %. So `default_matcher('r3')`
-is 'aligned'; the errors come from expressions the linear model does not bend isometrically
+30 % / 22 %, 'moments' 42 % / 28 %, against 'rigid-icp' 2.5 % / 3 %. On scans (db30, 30 subjects incl.
+3 twin pairs, neutral gallery, expressions 1-3, 1500 points, virtual scanner with pose and defects) the
+whole-crop forms did far worse ('aligned' 66.7 % / 26.7 %, 'moments' 78.9 % / 36.8 %) because the mask
+border moves with the expression and the resampling; the disc forms do not see the border: 'disc'
+10.0 % / 8.2 %, 'disc-moments' 61 % / 18 %, and 'rigid-core' 1.1 % / 0.3 % (H12's diagnosis,
+benchmarks/bench_recognition.py). So `default_matcher('r3')` is 'disc'; on dev forms 'aligned' was
+best; the errors come from expressions the linear model does not bend isometrically
 (smile, pucker), not from alignment (rigid motion and mirroring are matched exactly, see
 tests/test_matchers_faces.py).
 
@@ -300,6 +310,7 @@ class DiscMatcher(Matcher):
     def __init__(self, name: str, base: Matcher, *, core_radius: float = 55.0, reembed: bool = False):
         self.name, self.space, self.base = name, base.space, base
         self.core_radius, self.reembed = float(core_radius), bool(reembed)
+        self.costly_signature = self.reembed  # evaluation computes such signatures in worker processes
 
     def signature(self, form: CanonicalForm) -> Signature:
         self._check_form(form)
@@ -553,7 +564,7 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "rigid-core": lambda **o: _disc("rigid-core", "rigid-icp", reembed=False, **o),
 }
 
-DEFAULTS = {"r3": "aligned", "rigid": "rigid-icp", "s3": "s3-moments", "s2": "sh-alm"}
+DEFAULTS = {"r3": "disc", "rigid": "rigid-icp", "s3": "s3-moments", "s2": "sh-alm"}
 
 
 def get_matcher(name: str, **options) -> Matcher:
