@@ -44,11 +44,15 @@ FORM_MATCHER = "aligned"
 
 STAGES = ("capture", "decode", "surface", "mask", "geodesics", "embedding", "signature", "match")
 
-# Seconds per stage on this 2-core machine with N = 2500 (the paper's, for 2007 hardware:
-# reconstruction 0.9 s, smoothing+subsampling 0.41 s, mask+crop 0.18 s, FMM 1.6 s, SMACOF 2.08 s).
-# Capture is the rig's: 42 patterns at 60 Hz take 0.7 s on hardware; the Mitsuba rig renders them.
-DEFAULT_BUDGETS = {"capture": 12.0, "decode": 0.15, "surface": 0.35, "mask": 0.35, "geodesics": 0.5,
-                   "embedding": 0.4, "signature": 0.05, "match": 0.02}
+# Seconds per stage. Defaults are the paper's own stage times (its ~5 s end-to-end system, Sec. VI),
+# tightened where our issues name a figure (decode + triangulation 0.1 s, a simulated capture 10 s):
+#   surface    smoothing 0.33 s (meshing the range grid is ours, and cheap)
+#   mask       subsampling 0.08 + geodesic mask 0.10 + cropping 0.08 s, plus 0.15 s for the automatic
+#              landmarks (the paper segmented the lips by hand)
+#   geodesics  FMM 1.6 s;  embedding  40 SMACOF iterations 2.08 s
+#   match      the paper's < 5 ms was one moment comparison; ours is ICP against the whole gallery
+DEFAULT_BUDGETS = {"capture": 10.0, "decode": 0.15, "surface": 0.33, "mask": 0.41, "geodesics": 1.6,
+                   "embedding": 2.08, "signature": 0.05, "match": 0.25}
 
 
 # ------------------------------------------------------------------ the stages
