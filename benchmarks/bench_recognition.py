@@ -4,10 +4,13 @@ Systems (neutral gallery, every expressive scan a probe; one canonization per sc
 no texture is used by any of them, so there is no texture-free/texture split to report):
   rigid            ICP between the cropped surfaces (the paper's baseline)            matcher 'rigid-icp'
   rigid-core       the same ICP on the 55 mm geodesic disc around the nose tip       'rigid-core' (beyond the paper)
+  rigid-upper      the same ICP on the 45 mm geodesic disc around the sellion        'rigid-upper' (beyond the paper)
   r3-moments       R^3 canonical forms, the paper's point moments (eq. 5-6)           'moments'
   r3-moments-disc  the paper's moments of the re-embedded geodesic disc               'disc-moments'
   r3-aligned       ICP between whole-crop canonical forms in the embedding space     'aligned'
   r3-best          ICP between canonical forms of the re-embedded geodesic disc      'disc' (default_matcher('r3'))
+  r3-upper         the same for the sellion disc                                     'disc-upper'
+  fusion-upper, fusion-all  rigid-upper + r3-upper; rigid-upper + rigid-core + r3-best + r3-upper
   fusion, fusion-core  score fusion of rigid (resp. rigid-core) with r3-best, z-normalization and weights
                    learned by subject-disjoint 3-fold cross-validation (evaluation.cross_validated_fusion)
 Each with rank-1 error, EER, splits by strength and open/closed mouth, twin errors.
@@ -32,8 +35,10 @@ from recognition.matchers import default_matcher, get_matcher  # noqa: E402
 
 
 SYSTEM_MATCHERS = {"rigid": "rigid-icp", "rigid-core": "rigid-core", "r3-moments": "moments",
-                   "r3-moments-disc": "disc-moments", "r3-aligned": "aligned", "r3-best": default_matcher("r3")}
-FUSIONS = {"fusion": ("rigid", "r3-best"), "fusion-core": ("rigid-core", "r3-best")}
+                   "rigid-upper": "rigid-upper", "r3-moments-disc": "disc-moments", "r3-aligned": "aligned",
+                   "r3-best": default_matcher("r3"), "r3-upper": "disc-upper"}
+FUSIONS = {"fusion": ("rigid", "r3-best"), "fusion-core": ("rigid-core", "r3-best"),
+           "fusion-upper": ("rigid-upper", "r3-upper"), "fusion-all": ("rigid-upper", "rigid-core", "r3-best", "r3-upper")}
 
 
 def pick_scans(manifest: dict, args) -> list[dict]:
@@ -79,7 +84,9 @@ def main() -> int:
     parser.add_argument("--processes", type=int, default=2)
     parser.add_argument("--points", type=int, default=2500, help="points of the remeshed crop")
     parser.add_argument("--mds-max-scans", type=int, default=60, help="all-vs-all size for the MDS picture")
-    parser.add_argument("--systems", default="rigid,rigid-core,r3-moments,r3-moments-disc,r3-aligned,r3-best,fusion,fusion-core")
+    parser.add_argument("--systems", default="rigid,rigid-core,rigid-upper,r3-moments,r3-moments-disc,r3-aligned,r3-best,"
+                                              "r3-upper,fusion,fusion-core,fusion-upper,fusion-all")
+    parser.add_argument("--scores", help="also save every system's (P, G) score matrix to this .npz")
     parser.add_argument("--plot-systems", default="rigid,r3-moments,r3-best",
                         help="systems that also get their own ROC/CMC/MDS plots (MDS of ICP matchers is costly)")
     args = parser.parse_args()
@@ -108,6 +115,8 @@ def main() -> int:
     for system in wanted:
         if system in FUSIONS and all(p in extras for p in FUSIONS[system]):
             results[system], extras[system] = fused_system(FUSIONS[system], extras, results, scans, forms)
+    if args.scores:
+        np.savez_compressed(args.scores, **{s.replace("-", "_"): e["scores"] for s, e in extras.items()})
     plots = Path(args.plots)
     evaluation.plot_roc({s: (e["genuine"], e["impostor"]) for s, e in extras.items()}, plots / "roc_all.png",
                         title=f"ROC, {Path(args.dataset).name}")

@@ -24,6 +24,9 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 'disc'              r3     canonical form of the disc itself: its geodesic distances (measured on the crop)
                            re-embedded by SMACOF to convergence, then compared as 'aligned' does
 'disc-moments'      r3     the paper's point moments (eq. 5-6) of that disc canonical form ('-mesh': eq. 7)
+'rigid-upper'       rigid  'rigid-icp' on the geodesic disc of 45 mm around the sellion (nose bridge, eyes,
+                           brows: away from cheeks and mouth, which puffing and smiling stretch)
+'disc-upper'        r3     'disc' on that sellion disc
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
                            (Fisher LDA after PCA); 'pca:NAME' projects on the leading principal axes
                            (the paper's "weights found from a training set by PCA")
@@ -242,24 +245,24 @@ class IcpMatcher(Matcher):
 # ----------------------------------------------------------------------------------------------
 # stable core: a fixed-radius geodesic disc around the nose tip
 # ----------------------------------------------------------------------------------------------
-def geodesic_disc(form: CanonicalForm, radius: float) -> np.ndarray:
-    """Indices (k,) int64 of the form's vertices within geodesic `radius` (mm) of the nose tip on the crop.
+def geodesic_disc(form: CanonicalForm, radius: float, *, centre: str = "nose_tip") -> np.ndarray:
+    """Indices (k,) int64 of the form's vertices within geodesic `radius` (mm) of a landmark (`centre`) on the crop.
 
     The distances are measured on the cropped surface (``form.surface_points``), so the disc is
     the same patch of skin whatever the expression does to the mask border (near-isometry).
     """
     from acquisition.surface import Surface
     from recognition.geodesics import distances_from
-    if "nose_tip" not in form.landmarks:
-        raise FacescanError("a geodesic core needs the form's nose tip landmark; the form has none")
+    if centre not in form.landmarks:
+        raise FacescanError(f"a geodesic core needs the form's {centre.replace('_', ' ')} landmark; the form has none")
     if not radius > 0:
         raise FacescanError(f"core radius must be > 0 mm, got {radius}")
-    d = distances_from(Surface(vertices=form.surface_points, faces=form.faces), [int(form.landmarks["nose_tip"])])[0]
+    d = distances_from(Surface(vertices=form.surface_points, faces=form.faces), [int(form.landmarks[centre])])[0]
     keep = np.flatnonzero(d <= radius)
     # the frame's landmarks stay in even when a misplaced sellion lies outside the disc
     keep = np.union1d(keep, [int(form.landmarks[k]) for k in ("nose_tip", "sellion") if k in form.landmarks])
     if len(keep) < 50:
-        raise FacescanError(f"only {len(keep)} crop vertices lie within {radius:g} mm of the nose tip; "
+        raise FacescanError(f"only {len(keep)} crop vertices lie within {radius:g} mm of the {centre.replace('_', ' ')}; "
                             "give a larger core radius")
     return keep
 
@@ -281,7 +284,7 @@ def restrict_form(form: CanonicalForm, keep: np.ndarray, points: np.ndarray | No
 
 
 def disc_form(form: CanonicalForm, radius: float, *, reembed: bool, tol: float = 1e-6,
-              iterations: int = 1000) -> CanonicalForm:
+              iterations: int = 1000, centre: str = "nose_tip") -> CanonicalForm:
     """The geodesic disc of `radius` mm around the nose tip as a form of its own.
 
     reembed=False keeps the disc's points of the whole crop's embedding (ICP on a stable core);
@@ -291,7 +294,7 @@ def disc_form(form: CanonicalForm, radius: float, *, reembed: bool, tol: float =
     """
     if form.space != "r3":
         raise FacescanError(f"geodesic discs are made of R^3 forms, got a '{form.space}' form")
-    keep = geodesic_disc(form, radius)
+    keep = geodesic_disc(form, radius, centre=centre)
     if not reembed:
         return restrict_form(form, keep)
     from acquisition.surface import Surface
@@ -307,15 +310,16 @@ def disc_form(form: CanonicalForm, radius: float, *, reembed: bool, tol: float =
 class DiscMatcher(Matcher):
     """A matcher applied to the geodesic disc around the nose tip (see `disc_form`) instead of the whole crop."""
 
-    def __init__(self, name: str, base: Matcher, *, core_radius: float = 55.0, reembed: bool = False):
-        self.name, self.space, self.base = name, base.space, base
+    def __init__(self, name: str, base: Matcher, *, core_radius: float = 55.0, reembed: bool = False,
+                 centre: str = "nose_tip"):
+        self.name, self.space, self.base, self.centre = name, base.space, base, str(centre)
         self.core_radius, self.reembed = float(core_radius), bool(reembed)
         self.costly_signature = self.reembed  # evaluation computes such signatures in worker processes
 
     def signature(self, form: CanonicalForm) -> Signature:
         self._check_form(form)
-        s = self.base.signature(disc_form(form, self.core_radius, reembed=self.reembed))
-        meta = dict(s.meta, core_radius=self.core_radius, reembed=self.reembed, base=s.matcher)
+        s = self.base.signature(disc_form(form, self.core_radius, reembed=self.reembed, centre=self.centre))
+        meta = dict(s.meta, core_radius=self.core_radius, reembed=self.reembed, centre=self.centre, base=s.matcher)
         return Signature(self.name, s.values, meta=meta)
 
     def _base(self, s: Signature) -> Signature:
@@ -340,10 +344,11 @@ class DiscVectorMatcher(DiscMatcher):
         return self.base.matrix([self._base(s) for s in probes], [self._base(s) for s in gallery])
 
 
-def _disc(name: str, base: str, *, reembed: bool, core_radius: float = 55.0, **options) -> DiscMatcher:
+def _disc(name: str, base: str, *, reembed: bool, core_radius: float = 55.0, centre: str = "nose_tip",
+          **options) -> DiscMatcher:
     inner = MATCHERS[base](**options)
     kind = DiscVectorMatcher if hasattr(inner, "matrix") else DiscMatcher
-    return kind(name, inner, core_radius=core_radius, reembed=reembed)
+    return kind(name, inner, core_radius=core_radius, reembed=reembed, centre=centre)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -562,6 +567,8 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "disc-moments": lambda **o: _disc("disc-moments", "moments", reembed=True, **o),
     "disc-moments-mesh": lambda **o: _disc("disc-moments-mesh", "moments-mesh", reembed=True, **o),
     "rigid-core": lambda **o: _disc("rigid-core", "rigid-icp", reembed=False, **o),
+    "rigid-upper": lambda **o: _disc("rigid-upper", "rigid-icp", reembed=False, **{"centre": "sellion", "core_radius": 45.0, **o}),
+    "disc-upper": lambda **o: _disc("disc-upper", "aligned", reembed=True, **{"centre": "sellion", "core_radius": 45.0, **o}),
 }
 
 DEFAULTS = {"r3": "disc", "rigid": "rigid-icp", "s3": "s3-moments", "s2": "sh-alm"}

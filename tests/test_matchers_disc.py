@@ -96,3 +96,17 @@ def test_disc_errors(bumps):
         get_matcher("disc").signature(bare)
     with pytest.raises(FacescanError, match="made by matcher 'aligned-core'"):
         get_matcher("disc").dissimilarity(get_matcher("aligned-core").signature(form), get_matcher("disc").signature(form))
+
+
+def test_sellion_centred_disc(bumps):
+    form = bumps["small"]
+    keep = geodesic_disc(form, 30.0, centre="sellion")
+    sellion = form.surface_points[form.landmarks["sellion"]]
+    planar = np.linalg.norm(form.surface_points[:, :2] - sellion[:2], axis=1)
+    assert form.landmarks["sellion"] in keep and set(np.flatnonzero(planar <= 20.0)) <= set(keep)
+    m = get_matcher("rigid-upper")
+    assert m.centre == "sellion" and m.core_radius == 45.0 and m.space == "rigid"
+    a = m.signature(form)
+    assert m.dissimilarity(a, m.signature(moved(form, 3, reflect=False))) < 0.05
+    with pytest.raises(FacescanError, match="needs the form's upper lip landmark"):
+        geodesic_disc(form, 30.0, centre="upper_lip")
