@@ -148,7 +148,8 @@ class RangeGrid:
             if self.texture.shape != self.valid.shape:
                 raise FacescanError(f"range grid texture has shape {self.texture.shape}, mask {self.valid.shape}")
         # A pixel is valid only if its point is finite: NaNs never leak into a mesh.
-        self.valid = self.valid & np.isfinite(self.points).all(axis=2)
+        p = self.points
+        self.valid = self.valid & np.isfinite(p[..., 0] + p[..., 1] + p[..., 2])  # one pass; NaN/inf propagate
 
     @property
     def valid_fraction(self) -> float:

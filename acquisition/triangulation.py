@@ -26,6 +26,8 @@ points to 1e-6 mm even with distortion.
 
 from __future__ import annotations
 
+import functools
+
 import numba
 import numpy as np
 
@@ -227,14 +229,27 @@ def normalize_pixels(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.
 
 
 def camera_rays(calib: RigCalibration, pixels: np.ndarray | None = None) -> np.ndarray:
-    """Camera ray directions (x, y, 1) for `pixels` (n, 2) px, or for the whole image as (H, W, 3) float64."""
+    """Camera ray directions (x, y, 1) for `pixels` (n, 2) px, or for the whole image as (H, W, 3) float64.
+
+    The whole-image table depends only on the camera intrinsics, so it is computed
+    once per calibration and reused (read-only) by every later scan of the rig.
+    """
     if pixels is None:
         W, H = calib.camera_size
-        yy, xx = np.mgrid[0:H, 0:W]
-        n = normalize_pixels(np.stack([xx.ravel(), yy.ravel()], 1), calib.camera_matrix, calib.camera_dist)
-        return np.concatenate([n, np.ones((len(n), 1))], 1).reshape(H, W, 3)
+        return _image_rays(W, H, calib.camera_matrix.tobytes(), calib.camera_dist.tobytes())
     n = normalize_pixels(pixels, calib.camera_matrix, calib.camera_dist)
     return np.concatenate([n, np.ones((len(n), 1))], 1)
+
+
+@functools.lru_cache(maxsize=4)
+def _image_rays(W: int, H: int, K_bytes: bytes, dist_bytes: bytes) -> np.ndarray:
+    K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
+    dist = np.frombuffer(dist_bytes, np.float64)
+    yy, xx = np.mgrid[0:H, 0:W]
+    n = normalize_pixels(np.stack([xx.ravel(), yy.ravel()], 1), K, dist)
+    rays = np.concatenate([n, np.ones((len(n), 1))], 1).reshape(H, W, 3)
+    rays.setflags(write=False)
+    return rays
 
 
 def intersect_column(rays: np.ndarray, proj_x: np.ndarray, calib: RigCalibration,
@@ -394,6 +409,9 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
                          float(np.inf if max_depth_mm is None else max_depth_mm), out)
         return out
 
+    if rays is None:
+        rays = camera_rays(calib)  # memoized per calibration: free after the first scan
+        ray_table = rays
     points = run(decoded.proj_x, decoded.proj_y, mask)
     valid = ~np.isnan(points[..., 2])
     if max_slope is not None:
