@@ -189,7 +189,7 @@ class RangeGrid:
         return Surface(p[used], new_index[faces], albedo, meta, pixel=np.stack([rows, cols], 1))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _grid_triangles(points, valid, max_edge):
     """(m, 3) int64 triangles of a range grid: per 2x2 cell (a b / c d), up to two, split on the shorter diagonal.
 

@@ -198,7 +198,7 @@ def _raise_if_disconnected(D, sources):
 
 # ----------------------------------------------------------------------------- numba kernels
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _symmetrise(D):
     """D <- (D + D.T) / 2 in place, zero diagonal; in 64 x 64 tiles so the transposed reads stay in cache."""
     n = D.shape[0]
@@ -270,7 +270,7 @@ def _pop_root(keys, vals, pos, size):
     return size
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _march(source, v_ptr, e_x, e_len, e_w, w_y, w_geo, dist, state, keys, vals, pos):
     """One fast march from `source`; fills dist (n,) in mm. state: 0 far, 1 trial (in the heap), 2 final."""
     n = dist.shape[0]
@@ -330,7 +330,7 @@ def _march(source, v_ptr, e_x, e_len, e_w, w_y, w_geo, dist, state, keys, vals, 
                     _sift_up(keys, vals, pos, pos[x], best, x)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _march_all(v_ptr, e_x, e_len, e_w, w_y, w_geo, sources, out, n_chunks):
     n = out.shape[1]
     k = sources.shape[0]

@@ -167,7 +167,7 @@ def triangle_quality(surface: Surface) -> dict:
 
 # ----------------------------------------------------------------------------- height maps
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _rasterize_max(uv, h, faces, rows, cols):
     """Orthographic z-buffer keeping the largest height: (height, triangle id, barycentrics) per pixel."""
     height = np.full((rows, cols), -np.inf)
@@ -514,7 +514,7 @@ def clean(surface: Surface, *, min_points: int = MIN_POINTS, spike_min_mm: float
 
 # ----------------------------------------------------------------------------- isotropic resampling
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _poisson_disk(points, order, n_forced, radius, cell_lo, n_cells_u, n_cells_v):
     """Greedy Poisson-disk selection in 3-D over candidates in `order` (first `n_forced` always kept)."""
     cap = 16

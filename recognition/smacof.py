@@ -285,7 +285,7 @@ def _half_sum_sq(D):
     return 0.5 * float(_sum_sq(D))
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _sum_sq(D):
     n = D.shape[0]
     total = 0.0
@@ -297,7 +297,7 @@ def _sum_sq(D):
     return total
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _max_asymmetry(D):
     n = D.shape[0]
     worst = np.zeros(n)
@@ -311,7 +311,7 @@ def _max_asymmetry(D):
     return worst.max()
 
 
-@nb.njit(cache=True, parallel=True, fastmath=_FAST)
+@nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
 def _matvec(B, v):
     """B @ v for a square float64 matrix, rows in parallel."""
     n = B.shape[0]
@@ -325,7 +325,7 @@ def _matvec(B, v):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _double_centre_squared(D):
     n = D.shape[0]
     row = np.zeros(n)
@@ -342,7 +342,7 @@ def _double_centre_squared(D):
     return B
 
 
-@nb.njit(cache=True, parallel=True, fastmath=_FAST)
+@nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
 def _guttman3(D, X0, X1, X2, Y0, Y1, Y2):
     """Y = (1/n) B(X) X for points in (at most) 3 coordinates held as columns; returns the raw stress of X.
 
@@ -381,7 +381,7 @@ def _guttman3(D, X0, X1, X2, Y0, Y1, Y2):
     return 0.5 * partial.sum()
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _guttman_kernel(D, X, Y):
     """Y = (1/n) B(X) X for any dimension (the general, slower path); returns the raw stress of X."""
     n, m = X.shape
@@ -412,7 +412,7 @@ def _guttman_kernel(D, X, Y):
     return 0.5 * partial.sum()
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _weighted_guttman(D, X, W, Y):
     """Y = B(X) X with B_ij = -w_ij delta_ij / d_ij (the caller multiplies by V^+); returns raw stress."""
     n, m = X.shape
@@ -443,7 +443,7 @@ def _weighted_guttman(D, X, W, Y):
     return 0.5 * partial.sum()
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _weighted_stress(D, X, W):
     n, m = X.shape
     partial = np.zeros(n)
@@ -464,7 +464,7 @@ def _weighted_stress(D, X, W):
     return partial.sum(), pd2.sum()
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _stress_kernel(D, X):
     """(raw stress, sum d^2) over i < j for Euclidean points X."""
     n, m = X.shape

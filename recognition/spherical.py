@@ -429,7 +429,7 @@ def _history_row(f, columns, Dn, normalized, radius, denom, A=None):
     return A * radius ** 2, f, A / denom
 
 
-@nb.njit(cache=True, fastmath=_FAST)
+@nb.njit(cache=True, fastmath=_FAST, nogil=True)
 def _dot(a, b):
     """Dot product of two 1-D float64 arrays (vectorized, single thread)."""
     total = 0.0
@@ -438,7 +438,7 @@ def _dot(a, b):
     return total
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, nogil=True)
 def _chord_targets(Dn):
     """(n, n) chord lengths 2 sin(delta / 2) of unit-sphere arcs delta (capped at pi)."""
     n = Dn.shape[0]
@@ -449,7 +449,7 @@ def _chord_targets(Dn):
     return T
 
 
-@nb.njit(cache=True, parallel=True, fastmath={"reassoc", "contract", "arcp", "nsz"})
+@nb.njit(cache=True, parallel=True, fastmath={"reassoc", "contract", "arcp", "nsz"}, nogil=True)
 def _chordal_step(T, X0, X1, X2, X3, Y0, Y1, Y2, Y3, anchor):
     """One majorization step of the chordal stress sum (|x_i - x_j| - T_ij)^2 on the unit sphere.
 
@@ -555,7 +555,7 @@ def _arc_and_cos(r2):
     return (2.0 * a if low else math.pi - 2.0 * a), rho, s
 
 
-@nb.njit(cache=True, parallel=True, fastmath=_FAST)
+@nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
 def _sphere_value_grad(X, Dn, grad_a, grad_b):
     """A = sum_{i<j} (d - delta)^2, B = sum_{i<j} d^2 and their Riemannian gradients (see module doc).
 
@@ -635,7 +635,7 @@ def _sphere_value_grad(X, Dn, grad_a, grad_b):
     return 0.5 * pa.sum(), 0.5 * pb.sum()
 
 
-@nb.njit(cache=True, parallel=True, fastmath=_FAST)
+@nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
 def _sphere_value(X, Dn):
     """(A, B) over i < j for unit vectors X (m, n) as columns, m <= 4."""
     m, n = X.shape

@@ -178,7 +178,7 @@ def random_pose(rng: np.random.Generator, *, config: ScannerConfig = ScannerConf
     return make_pose(*angles, shift, config=config)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _rasterize(u, v, z, faces, width, height):
     """Z-buffer: the nearest triangle index per pixel (-1: none). u, v pixels, z mm (per vertex)."""
     depth = np.full((height, width), np.inf)
