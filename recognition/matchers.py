@@ -43,7 +43,10 @@ pose change or scan noise) rank-1 error / EER were: 'aligned' 15 % / 17.5 %, 'mo
 whole-crop forms did far worse ('aligned' 66.7 % / 26.7 %, 'moments' 78.9 % / 36.8 %) because the mask
 border moves with the expression and the resampling; the disc forms do not see the border: 'disc'
 10.0 % / 8.2 %, 'disc-moments' 61 % / 18 %, and 'rigid-core' 1.1 % / 0.3 % (H12's diagnosis,
-benchmarks/bench_recognition.py). So `default_matcher('r3')` is 'disc'; on dev forms 'aligned' was
+benchmarks/bench_recognition.py). On 30 subjects x 11 expressions (330 probes, mild..extreme, incl.
+puff_cheeks): 'disc' 23.9 % / 12.7 %, 'aligned' 67.0 % / 32.7 %, 'moments' 87.6 % / 43.3 %,
+'rigid-icp' 20.6 % / 16.2 %, 'rigid-core' 13.0 % / 9.7 %, 'rigid-upper' 5.8 % / 4.9 %.
+So `default_matcher('r3')` is 'disc'; on dev forms 'aligned' was
 best; the errors come from expressions the linear model does not bend isometrically
 (smile, pucker), not from alignment (rigid motion and mirroring are matched exactly, see
 tests/test_matchers_faces.py).
