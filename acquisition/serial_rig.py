@@ -137,7 +137,9 @@ class SerialRig:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
-                data = self._port.read(256)
+                # Whatever has arrived, at least one byte: read(256) would sit out the port timeout on every
+                # reply shorter than 256 bytes (two per frame), 1.5 s of pure waiting per capture.
+                data = self._port.read(max(1, self._port.in_waiting))
             except LINE_ERRORS as error:
                 raise RigError(f"rig on {self.port_name} disconnected: {error}") from None
             frames = self._decoder.feed(data) if data else self._decoder.idle()

@@ -37,10 +37,12 @@ from acquisition.pipeline import Stage, StreamingPipeline, TimingLog
 from acquisition.surface import RangeGrid, Surface
 from facescan.errors import FacescanError
 
-# The decision matcher: the best system measured on the simulated database (issue 2's benchmark),
-# rigid ICP of the cropped surfaces. The canonical form's own signature is computed and stored beside it.
-DECISION_MATCHER = "rigid-icp"
-FORM_MATCHER = "aligned"
+# The decision matcher: the best single system measured on the simulated database (db30, 330
+# expressive probes, benchmarks/bench_recognition.py): rigid ICP on the 45 mm geodesic disc around the
+# sellion, rank-1 error 5.8 %, EER 4.85 % (whole-crop rigid ICP: 20.6 % / 16.2 %). The best canonical-
+# form signature ('disc', the nose disc re-embedded in R^3) is computed and enrolled beside it.
+DECISION_MATCHER = "rigid-upper"
+FORM_MATCHER = "disc"
 
 STAGES = ("capture", "decode", "surface", "mask", "geodesics", "embedding", "signature", "match")
 
