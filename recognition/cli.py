@@ -333,4 +333,6 @@ def cmd_demo(args) -> int:
     else:
         with tempfile.TemporaryDirectory(prefix="facescan-demo-") as tmp:
             demo(tmp)
+        print("(those files were in a temporary folder, now removed: pass --out DIR to keep the gallery, "
+              "the run log and the timing report)")
     return 0
