@@ -351,17 +351,22 @@ def write_capture(directory: str | Path, frames: np.ndarray, spec: PatternSpec, 
                 if gt[key].shape != shp:
                     raise FacescanError(f"ground truth '{key}' has shape {gt[key].shape}, frames need {shp}")
             np.savez_compressed(tmp / GROUND_TRUTH_FILE, **gt)
-        if directory.exists():
-            old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
-            directory.rename(old)
-            tmp.rename(directory)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(directory)
+        replace_directory(tmp, directory)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return directory
+
+
+def replace_directory(tmp: Path, directory: Path) -> None:
+    """Put the finished folder `tmp` at `directory`, replacing what was there only once `tmp` is complete."""
+    if directory.exists():
+        old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
+        directory.rename(old)
+        tmp.rename(directory)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(directory)
 
 
 # ------------------------------------------------- synthetic captures (test double)

@@ -410,19 +410,7 @@ def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: flo
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(jobs), initial=len(done), desc=f"canonize ({method})", unit="scan")
-    outcomes = list(done)
-    if todo:
-        if processes > 1 and len(todo) > 1:
-            with get_context("spawn").Pool(processes) as pool:
-                for outcome in pool.imap_unordered(_canonize_job, todo):
-                    outcomes.append(outcome)
-                    if bar:
-                        bar.update()
-        else:
-            for job in todo:
-                outcomes.append(_canonize_job(job))
-                if bar:
-                    bar.update()
+    outcomes = list(done) + map_jobs(_canonize_job, todo, processes=processes, bar=bar)
     if bar:
         bar.close()
     failures = []
@@ -643,3 +631,22 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
                      title=f"{name}: {len(subjects_seen)} subjects, {len(chosen)} scans{name_note}")
         summary["plots"] = sorted(str(p) for p in plots_dir.glob(f"*_{name}.png"))
     return summary, extra
+
+
+def map_jobs(function, jobs: list, *, processes: int = 1, bar=None) -> list:
+    """`function` over `jobs` in a spawn pool of `processes` (in order of completion), ticking `bar`."""
+    from multiprocessing import get_context
+
+    outcomes = []
+    if processes > 1 and len(jobs) > 1:
+        with get_context("spawn").Pool(processes) as pool:
+            for outcome in pool.imap_unordered(function, jobs):
+                outcomes.append(outcome)
+                if bar:
+                    bar.update()
+    else:
+        for job in jobs:
+            outcomes.append(function(job))
+            if bar:
+                bar.update()
+    return outcomes

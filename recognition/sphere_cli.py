@@ -113,8 +113,6 @@ def run_sweep(dataset, *, method: str = "s3", radii=(75.0, math.inf), matcher: s
               iterations: int | None = None, tol: float | None = None, n_points: int = 2500, cache=None,
               limit_subjects=None, limit_expressions=None, processes: int = 2, plots=None, progress: bool = True) -> dict:
     """Embedding error and recognition for each radius; returns the JSON-ready result."""
-    from multiprocessing import get_context
-
     from recognition import evaluation
     from recognition.canonical import CanonicalForm
     from recognition.matchers import default_matcher, get_matcher
@@ -131,22 +129,11 @@ def run_sweep(dataset, *, method: str = "s3", radii=(75.0, math.inf), matcher: s
         r3_path = evaluation.form_cache_path(cache, scan["file"], method="r3", radius=math.inf, n_points=n_points)
         outs = [str(cache / f"{Path(scan['file']).stem}.sweep-{method}_R{_radius_tag(r)}_{budget}_n{n_points}.npz") for r in radii]
         jobs.append((i, str(r3_path), outs, method, list(radii), iterations, tol))
-    outcomes = []
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(jobs), desc=f"sweep {method} ({len(radii)} radii)", unit="scan")
-    if processes > 1 and len(jobs) > 1:
-        with get_context("spawn").Pool(processes) as pool:
-            for outcome in pool.imap_unordered(_sweep_job, jobs):
-                outcomes.append(outcome)
-                if bar:
-                    bar.update()
-    else:
-        for job in jobs:
-            outcomes.append(_sweep_job(job))
-            if bar:
-                bar.update()
+    outcomes = evaluation.map_jobs(_sweep_job, jobs, processes=processes, bar=bar)
     if bar:
         bar.close()
     paths = {}

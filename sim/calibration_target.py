@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -197,7 +196,7 @@ def render_target(out_dir: str | Path, *, n_poses: int = 12, board: BoardSpec | 
     -------
     Path of the target folder.
     """
-    from acquisition.capture import write_capture
+    from acquisition.capture import replace_directory, write_capture
     from acquisition.patterns import default_spec
     from sim.camera_model import CameraModel
     from sim.mitsuba_rig import RigGeometry, SimulatedRig
@@ -240,13 +239,7 @@ def render_target(out_dir: str | Path, *, n_poses: int = 12, board: BoardSpec | 
                "truth": TRUTH_FILE, "rig": rig.describe(), "seed": int(seed), "spp": int(rig.spp),
                "patterns": spec.to_dict()}
         (tmp / TARGET_JSON).write_text(json.dumps(doc, indent=1))
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            out_dir.rename(old)
-            tmp.rename(out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out_dir)
+        replace_directory(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
