@@ -151,8 +151,8 @@ def summarize(scores: np.ndarray, probes: list[ScanLabel], gallery: list[ScanLab
 
     Returns
     -------
-    dict with n_subjects, n_probes, rank1_error, eer, eer_threshold, rank1_error_open,
-    rank1_error_closed, twin_errors (count of probes identified as their twin),
+    dict with n_subjects, n_probes, rank1_error, eer, eer_threshold, eer_probe_normalized (the EER after
+    `normalize_rows`, None for a gallery of < 3), rank1_error_open, rank1_error_closed, twin_errors (count of probes identified as their twin),
     rank1_error_without_twins, cmc (list), by_strength {strength: {n_probes, rank1_error, eer, twin_errors}},
     errors (list of {file, subject, identified_as, twin}).
     """
@@ -169,17 +169,23 @@ def summarize(scores: np.ndarray, probes: list[ScanLabel], gallery: list[ScanLab
     impostor = nearest_impostor(scores, p_subj, g_subj)
     is_twin_error = wrong & np.array([twins.get(s) == i for s, i in zip(p_subj, impostor)])
 
+    normalized = normalize_rows(scores) if scores.shape[1] >= 3 else None
+
     def block(rows: np.ndarray) -> dict:
         n = int(rows.sum())
         if n == 0:
-            return dict(n_probes=0, rank1_error=None, eer=None, twin_errors=0)
+            return dict(n_probes=0, rank1_error=None, eer=None, eer_probe_normalized=None, twin_errors=0)
         genuine, imp = genuine_impostor(scores[rows], p_subj[rows], g_subj)
+        eer_pn = None
+        if normalized is not None and imp.size:
+            eer_pn = equal_error_rate(*genuine_impostor(normalized[rows], p_subj[rows], g_subj))[0]
         return dict(n_probes=n, rank1_error=float(wrong[rows].mean()),
-                    eer=equal_error_rate(genuine, imp)[0] if imp.size else None,
+                    eer=equal_error_rate(genuine, imp)[0] if imp.size else None, eer_probe_normalized=eer_pn,
                     twin_errors=int(is_twin_error[rows].sum()))
 
     genuine, imp = genuine_impostor(scores, p_subj, g_subj)
     eer, threshold = equal_error_rate(genuine, imp)
+    everything = np.ones(len(probes), dtype=bool)
     mouth = np.array([p.mouth_open for p in probes])
     strengths = np.array([p.strength for p in probes])
     not_twin = ~is_twin_error
@@ -189,6 +195,7 @@ def summarize(scores: np.ndarray, probes: list[ScanLabel], gallery: list[ScanLab
         rank1_error=float(wrong.mean()),
         eer=eer,
         eer_threshold=threshold,
+        eer_probe_normalized=block(everything)["eer_probe_normalized"],
         rank1_error_open=block(mouth)["rank1_error"],
         rank1_error_closed=block(~mouth)["rank1_error"],
         twin_errors=int(is_twin_error.sum()),
@@ -447,37 +454,89 @@ def cross_validated_scores(matcher_name: str, signatures: dict, labels: list[Sca
     return scores
 
 
+def normalize_rows(scores: np.ndarray, *, eps: float = 1e-12) -> np.ndarray:
+    """Per-probe score normalization: each row minus its median, divided by its scaled MAD.
+
+    Label-free and training-free (the gallery is the cohort), and robust: a few failed matches
+    (an ICP that diverged, a misplaced landmark) do not move a probe's median or MAD, whereas
+    they blow up a mean and a standard deviation. It removes what differs between probes, not
+    between subjects (a puffed-cheek probe is far from everybody), so one threshold serves every
+    probe: verification (EER) improves while each row's ranking, hence rank-1, is unchanged.
+
+    Parameters
+    ----------
+    scores : (P, G) float64 dissimilarities (G >= 3 to be meaningful)
+
+    Returns
+    -------
+    (P, G) float64, dimensionless; about 0 for a typical impostor, negative = closer than usual
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.ndim != 2 or scores.shape[1] < 3:
+        raise FacescanError(f"per-probe normalization needs a (P, G >= 3) score matrix, got {scores.shape}")
+    median = np.median(scores, axis=1, keepdims=True)
+    mad = 1.4826 * np.median(np.abs(scores - median), axis=1, keepdims=True)
+    # a row of near-constant scores falls back to its mean absolute deviation, then to 1
+    fallback = np.abs(scores - median).mean(axis=1, keepdims=True)
+    scale = np.where(mad > eps, mad, np.where(fallback > eps, fallback, 1.0))
+    return (scores - median) / scale
+
+
+def robust_impostor_scale(scores: np.ndarray, probe_subjects, gallery_subjects) -> tuple[float, float]:
+    """(median, scaled MAD) of a score block's impostor entries: a z-normalization learned on training subjects."""
+    _, impostor = genuine_impostor(scores, np.asarray(probe_subjects), np.asarray(gallery_subjects))
+    if impostor.size == 0:
+        raise FacescanError("no impostor pairs in the training block: fusion needs training scans of >= 2 subjects")
+    median = float(np.median(impostor))
+    mad = 1.4826 * float(np.median(np.abs(impostor - median)))
+    return median, (mad if mad > 0 else float(impostor.std()) or 1.0)
+
+
+FUSION_NORMALIZATIONS = ("probe", "training")
+
+
 def cross_validated_fusion(score_matrices: list[np.ndarray], probes: list[ScanLabel], gallery: list[ScanLabel], *,
-                           folds: int = 3, steps: int = 21) -> tuple[np.ndarray, list[dict]]:
+                           folds: int = 3, steps: int = 21, normalization: str = "probe") -> tuple[np.ndarray, list[dict]]:
     """Score-level fusion of several (P, G) dissimilarity matrices, trained by subject-disjoint cross-validation.
 
-    Subjects are split into `folds` groups (round robin over sorted subject ids). For each group, the
-    other groups' probes scored against the other groups' gallery scans (no test subject anywhere)
-    give each matrix's impostor mean and std (z-normalization) and the weights: a grid over the
-    simplex (`steps` values per weight) minimizing training rank-1 errors, then training EER.
-    The held-out group's probe rows are then fused with those weights against the whole gallery.
+    Subjects are split into `folds` groups (round robin over sorted subject ids). For each group the
+    weights are chosen on the other groups only: their probes scored against their gallery scans (no
+    test subject anywhere), a grid over the simplex (`steps` values per weight) minimizing training
+    rank-1 errors, then training EER. The held-out group's probe rows are then fused with those
+    weights against the whole gallery.
+
+    Every fold's fused scores must end on ONE scale, since the EER pools all folds under one
+    threshold (a per-fold scale, e.g. a z-norm whose std one diverged ICP inflates in one fold and not
+    in another, wrecks the pooled EER while leaving each fold's ranking intact). Two ways:
+
+    * ``normalization='probe'`` (default): every matrix and the fused sum are normalized per probe
+      row (`normalize_rows`: median and MAD over the gallery), which needs no training at all, so
+      the scale is the same in every fold by construction. Training rows are normalized over
+      training columns only.
+    * ``normalization='training'``: each matrix is z-normalized by the median and MAD of its impostor
+      scores on the training block (`robust_impostor_scale`), and the fused sum again by the
+      training block's fused impostors, so each fold maps its training impostors to median 0, MAD 1.
 
     Returns
     -------
     fused : (P, G) float64
-    per_fold : list of {fold, test_subjects, weights, scales, train_rank1_error, train_eer}
+    per_fold : list of {fold, test_subjects, weights, scales (None for 'probe'), train_rank1_error, train_eer}
     """
+    if normalization not in FUSION_NORMALIZATIONS:
+        raise FacescanError(f"unknown fusion normalization {normalization!r}; expected one of {FUSION_NORMALIZATIONS}")
     mats = [np.asarray(m, dtype=np.float64) for m in score_matrices]
     if len(mats) < 2 or any(m.shape != (len(probes), len(gallery)) for m in mats):
         raise FacescanError(f"fusion needs >= 2 score matrices of shape ({len(probes)}, {len(gallery)}), "
                             f"got {[m.shape for m in mats]}")
+    if any(not np.isfinite(m).all() for m in mats):
+        raise FacescanError("a score matrix given to fusion has non-finite entries: a matcher failed on some pair")
     p_subj = np.array([p.subject for p in probes])
     g_subj = np.array([g.subject for g in gallery])
     subjects = np.unique(g_subj)
     if subjects.size < 2 * folds:
         raise FacescanError(f"cross-validated fusion needs at least {2 * folds} subjects, got {subjects.size}")
     fold_of = {int(s): k % folds for k, s in enumerate(subjects)}
-    grid = np.linspace(0.0, 1.0, steps)
-    if len(mats) == 2:
-        candidates = np.stack([grid, 1.0 - grid], 1)
-    else:  # coarse simplex grid for three or more matrices
-        import itertools
-        candidates = np.array([w for w in itertools.product(grid[::2], repeat=len(mats)) if abs(sum(w) - 1) < 1e-9])
+    candidates = _simplex_grid(len(mats), steps)
     fused = np.empty_like(mats[0])
     per_fold = []
     for fold in range(folds):
@@ -486,31 +545,49 @@ def cross_validated_fusion(score_matrices: list[np.ndarray], probes: list[ScanLa
             continue
         train_rows = ~test_rows & np.array([fold_of.get(int(s), -1) != fold for s in p_subj])
         train_cols = np.array([fold_of[int(s)] != fold for s in g_subj])
-        scales = []
-        for m in mats:
-            block = m[np.ix_(train_rows, train_cols)]
-            imp = block[p_subj[train_rows][:, None] != g_subj[train_cols][None, :]]
-            scales.append((float(imp.mean()), float(imp.std()) or 1.0))
-        z = [(m - mu) / sd for m, (mu, sd) in zip(mats, scales)]
+        tp, tg = p_subj[train_rows], g_subj[train_cols]
+        blocks = [m[np.ix_(train_rows, train_cols)] for m in mats]
+        if normalization == "probe":
+            scales = None
+            train_z = [normalize_rows(b) for b in blocks]
+            test_z = [normalize_rows(m) for m in mats]
+        else:
+            scales = [robust_impostor_scale(b, tp, tg) for b in blocks]
+            train_z = [(b - mu) / sd for b, (mu, sd) in zip(blocks, scales)]
+            test_z = [(m - mu) / sd for m, (mu, sd) in zip(mats, scales)]
         best, best_key = None, None
         for w in candidates:
-            f = sum(wi * zi for wi, zi in zip(w, z))[np.ix_(train_rows, train_cols)]
-            ranks = match_ranks(f, p_subj[train_rows], g_subj[train_cols])
-            genuine, imp = genuine_impostor(f, p_subj[train_rows], g_subj[train_cols])
+            f = sum(wi * zi for wi, zi in zip(w, train_z))
+            if normalization == "probe":
+                f = normalize_rows(f)
+            ranks = match_ranks(f, tp, tg)
+            genuine, imp = genuine_impostor(f, tp, tg)
             # ties (common on small training sets) go to the most even mixture
             key = (int((ranks > 1).sum()), equal_error_rate(genuine, imp)[0], -float(np.min(w)))
             if best_key is None or key < best_key:
                 best, best_key = w, key
-        f = sum(wi * zi for wi, zi in zip(best, z))
-        # put every fold's fused score on one scale (its training impostors: mean 0, std 1), so the
-        # pooled verification statistics (EER) compare like with like across folds
-        train_block = f[np.ix_(train_rows, train_cols)]
-        imp = train_block[p_subj[train_rows][:, None] != g_subj[train_cols][None, :]]
-        fused[test_rows] = ((f - imp.mean()) / (imp.std() or 1.0))[test_rows]
+        f = sum(wi * zi for wi, zi in zip(best, test_z))
+        if normalization == "probe":
+            f = normalize_rows(f)
+        else:
+            mu, sd = robust_impostor_scale(sum(wi * zi for wi, zi in zip(best, train_z)), tp, tg)
+            f = (f - mu) / sd
+        fused[test_rows] = f[test_rows]
         per_fold.append(dict(fold=fold, test_subjects=sorted(int(s) for s in subjects if fold_of[int(s)] == fold),
-                             weights=[float(w) for w in best], scales=scales,
+                             weights=[float(w) for w in best], scales=scales, normalization=normalization,
                              train_rank1_error=best_key[0] / max(int(train_rows.sum()), 1), train_eer=best_key[1]))
     return fused, per_fold
+
+
+def _simplex_grid(k: int, steps: int) -> np.ndarray:
+    """(c, k) weight vectors >= 0 summing to 1 on a grid of `steps` values per weight (coarser for k >= 3)."""
+    import itertools
+    grid = np.linspace(0.0, 1.0, steps)
+    if k == 2:
+        return np.stack([grid, 1.0 - grid], 1)
+    # a grid of 1/10 keeps the search to a few hundred mixtures for up to 5 matrices
+    n = min(steps - 1, 10) if k <= 3 else min(steps - 1, 10 if k == 4 else 5)
+    return np.array([np.array(c) / n for c in itertools.product(range(n + 1), repeat=k) if sum(c) == n])
 
 
 def _signature_chunk(matcher, forms: list) -> list:

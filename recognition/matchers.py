@@ -30,9 +30,9 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
                            (Fisher LDA after PCA); 'pca:NAME' projects on the leading principal axes
                            (the paper's "weights found from a training set by PCA")
-'fusion:A+B[*w]...' any    weighted sum of the components' dissimilarities, each z-normalized by the
-                           mean and std of its impostor dissimilarities on the training split (`fit`);
-                           unfitted, `dissimilarity_matrix` z-normalizes each probe's row instead
+'fusion:A+B[*w]...' any    weighted sum of the components' dissimilarities, each normalized by the
+                           median and MAD of its impostor dissimilarities on the training split (`fit`);
+                           unfitted, `dissimilarity_matrix` normalizes each probe's row instead
 ==================  =====  ==============================================================================
 
 Which R^3 matcher is best: on development forms (8 ICT subjects incl. one twin, neutral gallery,
@@ -481,13 +481,16 @@ class LearnedMatcher(Matcher):
 # fusion
 # ----------------------------------------------------------------------------------------------
 class FusionMatcher(Matcher):
-    """Weighted sum of z-normalized component dissimilarities (score-level fusion).
+    """Weighted sum of normalized component dissimilarities (score-level fusion).
 
     The signature is the components' values concatenated (lengths and metas in ``meta``), so the
     components must share a space (all on one CanonicalForm; 'rigid' combines with any, since
     every form carries its cropped surface). `fit` fits trainable components,
-    then records the mean and std of each component's impostor (different-subject) dissimilarities
-    on the training split; the fused dissimilarity is ``sum_i w_i (d_i - mean_i) / std_i``.
+    then records the median and scaled MAD of each component's impostor (different-subject)
+    dissimilarities on the training split; the fused dissimilarity is ``sum_i w_i (d_i - med_i) / mad_i``.
+    Unfitted, `matrix` normalizes each probe's row of each component over the gallery instead
+    (median and MAD, `evaluation.normalize_rows`). Median and MAD, not mean and std: one diverged
+    ICP among the impostors would otherwise set the scale.
     """
 
     trainable = True
@@ -531,8 +534,9 @@ class FusionMatcher(Matcher):
         impostor = labels[:, None] != labels[None, :]
         if not impostor.any():
             raise FacescanError("fusion needs training signatures of at least 2 subjects")
+        from recognition.evaluation import robust_impostor_scale
         mats = self.component_matrices(signatures, signatures)
-        self.scales = [(float(m[impostor].mean()), float(m[impostor].std()) or 1.0) for m in mats]
+        self.scales = [robust_impostor_scale(m, labels, labels) for m in mats]
 
     def dissimilarity(self, a: Signature, b: Signature) -> float:
         if self.scales is None:
@@ -541,16 +545,18 @@ class FusionMatcher(Matcher):
         return float(self.matrix([a], [b])[0, 0])
 
     def matrix(self, probes, gallery) -> np.ndarray:
+        from recognition.evaluation import normalize_rows
         mats = self.component_matrices(probes, gallery)
+        if self.scales is None and len(gallery) < 3:
+            raise FacescanError(f"an unfitted '{self.name}' normalizes each probe over the gallery, which needs "
+                                f">= 3 gallery signatures (got {len(gallery)}); fit it on a training split instead")
         total = np.zeros((len(probes), len(gallery)))
         for i, (m, w) in enumerate(zip(mats, self.weights)):
             if self.scales is not None:
                 mu, sd = self.scales[i]
-            else:  # per-probe z-norm over the gallery: label-free, but needs a gallery of several
-                mu = m.mean(1, keepdims=True)
-                sd = m.std(1, keepdims=True)
-                sd[sd == 0] = 1.0
-            total += w * (m - mu) / sd
+                total += w * (m - mu) / sd
+            else:  # per-probe robust normalization over the gallery: label-free (see evaluation.normalize_rows)
+                total += w * normalize_rows(m)
         return total
 
 

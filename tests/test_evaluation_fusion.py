@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition.evaluation import ScanLabel, cross_validated_fusion, summarize
+from recognition.evaluation import ScanLabel, cross_validated_fusion, normalize_rows, summarize
 
 
 def synthetic(n_subjects=12, per_subject=4, seed=0):
@@ -45,6 +45,9 @@ def test_fusion_never_looks_at_test_subjects():
     spoiled[0][rows] = 1e3 * np.random.default_rng(1).random(spoiled[0][rows].shape)
     spoiled[0][:, cols] += 50.0
     _, again = cross_validated_fusion(spoiled, probes, gallery, folds=3)
+    assert again[0]["weights"] == folds[0]["weights"]
+    _, folds = cross_validated_fusion(mats, probes, gallery, folds=3, normalization="training")
+    _, again = cross_validated_fusion(spoiled, probes, gallery, folds=3, normalization="training")
     assert again[0]["weights"] == folds[0]["weights"] and again[0]["scales"] == folds[0]["scales"]
 
 
@@ -57,3 +60,60 @@ def test_fusion_errors():
     small, p, g = synthetic(n_subjects=4)
     with pytest.raises(FacescanError, match="at least 6 subjects"):
         cross_validated_fusion(small, p, g, folds=3)
+    with pytest.raises(FacescanError, match="normalization"):
+        cross_validated_fusion(mats, probes, gallery, normalization="global")
+    spoiled = [m.copy() for m in mats]
+    spoiled[1][0, 0] = np.nan
+    with pytest.raises(FacescanError, match="non-finite"):
+        cross_validated_fusion(spoiled, probes, gallery)
+
+
+def scaled_rows(n_subjects=12, per_subject=4, seed=3):
+    """Two matchers that rank every probe right, on scales that differ from probe to probe (x1 .. x10).
+
+    That is what real matchers do (a puffed-cheek probe is far from everybody); pooled under one
+    threshold the raw scores overlap, so only a per-probe normalization gives an EER of 0.
+    """
+    mats, probes, gallery = synthetic(n_subjects, per_subject, seed)
+    truth = np.array([[p.subject == g.subject for g in gallery] for p in probes])
+    factor = np.geomspace(1.0, 10.0, len(probes))[np.random.default_rng(seed).permutation(len(probes))]
+    rng = np.random.default_rng(seed + 1)
+    clean = [factor[:, None] * (2.0 + 0.1 * rng.random(truth.shape) - 1.0 * truth) for _ in range(2)]
+    return clean, probes, gallery
+
+
+def test_probe_normalized_fusion_puts_every_fold_on_one_scale():
+    mats, probes, gallery = scaled_rows()
+    assert all(summarize(m, probes, gallery)["eer"] > 0.1 for m in mats)  # raw: the scales overlap
+    fused, _ = cross_validated_fusion(mats, probes, gallery, folds=3)
+    result = summarize(fused, probes, gallery)
+    assert result["rank1_error"] == 0 and result["eer"] == 0
+
+
+def test_training_normalized_fusion_is_not_thrown_by_outliers_in_one_fold():
+    """A z-norm by mean and std learned per fold gives each fold its own scale when a few diverged
+    matches (huge impostor scores) sit in some folds' training subjects only; median and MAD do not."""
+    mats, probes, gallery = synthetic()
+    truth = np.array([[p.subject == g.subject for g in gallery] for p in probes])
+    rng = np.random.default_rng(4)
+    clean = [2.0 + 0.1 * rng.random(truth.shape) - 1.0 * truth for _ in range(2)]
+    _, folds = cross_validated_fusion(clean, probes, gallery, folds=3)
+    fold0 = set(folds[0]["test_subjects"])
+    rows = np.flatnonzero([p.subject in fold0 for p in probes])
+    for m in clean:  # diverged matches of fold 0's probes: the other folds train on them, fold 0 does not
+        for r in rows[:3]:
+            m[r, (probes[r].subject + 1) % len(gallery)] = 1e4
+    fused, folds = cross_validated_fusion(clean, probes, gallery, folds=3, normalization="training")
+    result = summarize(fused, probes, gallery)
+    assert result["rank1_error"] == 0 and result["eer"] == 0, [f["scales"] for f in folds]
+
+
+def test_normalize_rows():
+    scores = np.array([[1.0, 2.0, 3.0, 4.0, 100.0], [10.0, 20.0, 30.0, 40.0, 1000.0], [5.0, 5.0, 5.0, 5.0, 5.0]])
+    z = normalize_rows(scores)
+    np.testing.assert_allclose(z[0], z[1])               # scale-free per probe
+    assert z[0, 2] == 0 and z[0, 4] > 30                 # the median maps to 0; an outlier stays an outlier
+    np.testing.assert_allclose(z[0, :4], (scores[0, :4] - 3.0) / 1.4826)  # MAD of row 0 is 1 (robust)
+    np.testing.assert_array_equal(z[2], 0.0)             # a constant row does not divide by zero
+    with pytest.raises(FacescanError, match="G >= 3"):
+        normalize_rows(scores[:, :2])

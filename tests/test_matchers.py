@@ -149,12 +149,17 @@ def test_fusion_z_normalizes_components():
         fused.dissimilarity(sigs[0], sigs[1])
     unfitted = dissimilarity_matrix(fused, sigs, sigs)
     parts = fused.component_matrices(sigs, sigs)
-    expected = sum((p - p.mean(1, keepdims=True)) / p.std(1, keepdims=True) for p in parts)
+    def robust(x, axis=None):
+        med = np.median(x, axis=axis, keepdims=axis is not None)
+        return med, 1.4826 * np.median(np.abs(x - med), axis=axis, keepdims=axis is not None)
+    expected = sum((p - robust(p, 1)[0]) / robust(p, 1)[1] for p in parts)
     np.testing.assert_allclose(unfitted, expected)
+    with pytest.raises(FacescanError, match=">= 3 gallery"):
+        dissimilarity_matrix(fused, sigs, sigs[:2])
     fused.fit(sigs, labels)
     impostor = labels[:, None] != labels[None, :]
     fitted = dissimilarity_matrix(fused, sigs, sigs)
-    expected = sum((p - p[impostor].mean()) / p[impostor].std() for p in parts)
+    expected = sum((p - robust(p[impostor])[0]) / robust(p[impostor])[1] for p in parts)
     np.testing.assert_allclose(fitted, expected)
     assert fused.dissimilarity(sigs[0], sigs[4]) == pytest.approx(fitted[0, 4])
 
