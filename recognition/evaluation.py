@@ -609,13 +609,16 @@ def parallel_signatures(matcher, forms: list, *, processes: int = 2) -> list:
     return [s for part in parts for s in part]
 
 
-def _matrix_chunk(matcher_name: str, probes: list, gallery: list) -> np.ndarray:
-    from recognition.matchers import dissimilarity_matrix, get_matcher
-    return dissimilarity_matrix(get_matcher(matcher_name), probes, gallery)
+def _matrix_chunk(matcher, probes: list, gallery: list) -> np.ndarray:
+    from recognition.matchers import dissimilarity_matrix
+    return dissimilarity_matrix(matcher, probes, gallery)
 
 
 def parallel_dissimilarity_matrix(matcher, probes: list, gallery: list, *, processes: int = 2) -> np.ndarray:
     """(P, G) dissimilarities, probe rows split over `processes` workers for pairwise (ICP-style) matchers.
+
+    The workers get `matcher` itself, so a matcher made with options (``get_matcher(name, trim=0.6)``)
+    scores with those options there too.
 
     Vectorized matchers (those with a ``matrix`` method) and small matrices run in this process.
     """
@@ -625,7 +628,8 @@ def parallel_dissimilarity_matrix(matcher, probes: list, gallery: list, *, proce
     from multiprocessing import get_context
     chunks = [list(c) for c in np.array_split(np.arange(len(probes)), processes * 4) if len(c)]
     with get_context("spawn").Pool(processes) as pool:
-        parts = pool.starmap(_matrix_chunk, [(matcher.name, [probes[i] for i in c], gallery) for c in chunks])
+        # the matcher itself travels (options included; its per-signature caches do not, see Matcher.__getstate__)
+        parts = pool.starmap(_matrix_chunk, [(matcher, [probes[i] for i in c], gallery) for c in chunks])
     return np.vstack(parts)
 
 

@@ -89,6 +89,10 @@ class Matcher:
     def fit(self, signatures: Sequence[Signature], labels: Sequence) -> None:
         """Learn from a training split (never from test subjects). Default: nothing to learn."""
 
+    def __getstate__(self) -> dict:
+        # sent to worker processes with its options; per-signature caches (KD-trees keyed by id()) stay home
+        return {k: v for k, v in self.__dict__.items() if k not in ("_cache", "_bases")}
+
     # --- helpers shared by subclasses -------------------------------------------------------
     def _check_form(self, form: CanonicalForm) -> None:
         if not isinstance(form, CanonicalForm):
@@ -186,7 +190,6 @@ class IcpMatcher(Matcher):
                             reflections=bool(reflections), symmetric=bool(symmetric))
         base = rotations_about_axes(tuple(start_angles), tuple(start_axes))
         self._starts = np.concatenate([base, base @ REFLECTION_3]) if reflections else base
-        self._cache: dict = {}
 
     def signature(self, form: CanonicalForm) -> Signature:
         self._check_form(form)
@@ -202,7 +205,8 @@ class IcpMatcher(Matcher):
 
     def _unpack(self, s: Signature):
         key = id(s)
-        hit = self._cache.get(key)
+        cache = self.__dict__.setdefault("_cache", {})
+        hit = cache.get(key)
         if hit is not None and hit[0] is s:
             return hit[1]
         n = s.meta["n"]
@@ -210,9 +214,9 @@ class IcpMatcher(Matcher):
         nrm = s.values[3 * n:].reshape(n, 3)
         coarse = subsample_indices(n, self.options["coarse_points"], seed=1)
         packed = (pts, IcpTarget.build(pts, nrm), pts[coarse])
-        if len(self._cache) > 4096:
-            self._cache.clear()
-        self._cache[key] = (s, packed)
+        if len(cache) > 4096:
+            cache.clear()
+        cache[key] = (s, packed)
         return packed
 
     def _one_way(self, src, src_coarse, target: IcpTarget, starts) -> tuple[float, np.ndarray, np.ndarray]:

@@ -172,3 +172,23 @@ def test_generic_dissimilarity_matrix_matches_pairwise_calls():
     D = dissimilarity_matrix(m, sigs[:2], sigs)
     assert D.shape == (2, 3) and D[0, 0] == 0 and D[1, 1] == 0
     assert D[0, 2] == pytest.approx(m.dissimilarity(sigs[0], sigs[2]))
+
+
+def test_worker_processes_score_with_the_matchers_options():
+    """parallel_dissimilarity_matrix sends the matcher itself (not its name) to the workers: options survive."""
+    import pickle
+
+    from recognition.evaluation import parallel_dissimilarity_matrix
+    rng = np.random.default_rng(8)
+    forms = [blob_form(rng, n=120) for _ in range(20)]
+    m = get_matcher("aligned", points=80, trim=0.5, iterations=4, coarse_iterations=2)
+    sigs = [m.signature(f) for f in forms]
+    serial = dissimilarity_matrix(m, sigs, sigs[:10])
+    copy = pickle.loads(pickle.dumps(m))
+    assert copy.options == m.options and "_cache" not in copy.__dict__  # caches stay behind
+    assert dissimilarity_matrix(copy, sigs[:2], sigs[:3]) == pytest.approx(serial[:2, :3])
+    parallel = parallel_dissimilarity_matrix(m, sigs, sigs[:10], processes=2)
+    np.testing.assert_allclose(parallel, serial)
+    default = dissimilarity_matrix(get_matcher("aligned", points=80, iterations=4, coarse_iterations=2), sigs[:5],
+                                   [s for s in sigs[:10]])
+    assert not np.allclose(default, serial[:5])  # the trim option matters, so the test can tell
