@@ -1,12 +1,26 @@
 """The radius sweep (paper Sec. IV-C, V-B, Figs. 7 and 10): embedding error and recognition against R.
 
     facescan sweep --dataset DIR --method s3|s2 --radii 50,60,...,200,inf [--json] [--plots DIR]
+                   [--expressions 1,2,3] [--iterations 40] [--scores FILE.npz] [--texture-from DIR]
 
-For every scan the crop and its geodesic distances are computed once (from the cached R^3
-form, which carries the crop), then embedded at every radius; R = inf is the Euclidean
-embedding (R^3 for s3, R^2 for s2). Per radius: the mean embedding error per subject with a
-95 % confidence interval (Student t over that subject's scans), iterations and convergence,
-and the EER and rank-1 error of the method's default matcher.
+For every scan the crop comes from its cached R^3 form (which carries the crop); its geodesic
+distances and the R^3 (or R^2) SMACOF start point are computed once, then it is embedded at
+every radius from that start point (the same start the embedders make by default, computed
+once instead of once per radius). R = inf is the Euclidean embedding (R^3 for s3, R^2 for s2),
+run to convergence unless `--iterations` is given (then every radius gets that budget: the
+paper's 40).
+
+Per radius: the embedding error per subject (mean and Student-t 95 % interval over that
+subject's scans) in both normalizations, ``stress`` = sum (d - delta)^2 / sum delta^2 and the
+paper's eq. 12 ``stress_d`` = sum (d - delta)^2 / sum d^2; iterations, the scans that did not
+converge (listed, not hidden); and the EER and rank-1 error of the method's matcher (S^3:
+'s3-moments'; S^2: 'sh-alm'; R = inf: `euclidean_matcher`, by default 'moments-mesh', the R^3
+counterpart of 's3-moments'; the R^2 end of an S^2 sweep has no canonical image, so no
+recognition there).
+
+`--texture-from DIR` warps another dataset's albedo (same geometry, e.g. db30-shared, whose
+scans share one albedo) onto the crops: the S^2 canonical images then show how much of the
+texture result is geometry.
 """
 
 from __future__ import annotations
@@ -22,6 +36,8 @@ from facescan.errors import FacescanError
 
 EUCLIDEAN_MAX_ITERATIONS = 2000  # SMACOF budget at R = inf when the sweep runs to convergence
 EUCLIDEAN_TOL = 1e-6             # relative stress decrease per iteration that counts as converged
+EUCLIDEAN_MATCHER = {"s3": "moments-mesh", "s2": None}  # recognition at R = inf (None: none)
+TEXTURE_NEIGHBOURS = 4           # scan vertices averaged (inverse distance) per crop vertex by --texture-from
 
 
 def register(tree) -> None:
@@ -30,13 +46,17 @@ def register(tree) -> None:
     p.add_argument("--dataset", required=True)
     p.add_argument("--method", choices=("s3", "s2"), default="s3")
     p.add_argument("--radii", default="50,60,70,75,80,90,100,120,150,200,inf", help="radii in mm, comma separated; inf = Euclidean")
-    p.add_argument("--matcher", help="matcher (default: the method's best; R = inf uses the Euclidean space's)")
+    p.add_argument("--matcher", help="matcher at finite radii (default: 's3-moments' / 'sh-alm')")
+    p.add_argument("--euclidean-matcher", help="matcher at R = inf (default: 'moments-mesh' for s3, none for s2)")
     p.add_argument("--iterations", type=int, help="optimizer budget per embedding (default: to convergence)")
     p.add_argument("--tol", type=float, help="convergence tolerance")
     p.add_argument("--points", type=int, default=2500)
     p.add_argument("--cache", help="canonical-form cache (default DATASET/.forms)")
     p.add_argument("--limit-subjects", type=int)
     p.add_argument("--limit-expressions", type=int)
+    p.add_argument("--expressions", help="comma-separated expression ids to probe with (e.g. 1,5,9); neutral always")
+    p.add_argument("--texture-from", help="dataset with the same scans whose albedo to warp (e.g. a shared-albedo copy)")
+    p.add_argument("--scores", help="save each radius's (P, G) score matrix to this .npz")
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--plots", help="folder for the sweep plots")
     p.add_argument("--json", action="store_true")
@@ -46,8 +66,10 @@ def register(tree) -> None:
 def parse_radii(text: str) -> list[float]:
     """'50,60,inf' -> [50.0, 60.0, inf]; every radius must be > 0."""
     radii = []
-    for part in text.split(","):
+    for part in str(text).split(","):
         part = part.strip().lower()
+        if not part:
+            continue
         try:
             value = math.inf if part in ("inf", "infinity") else float(part)
         except ValueError:
@@ -56,20 +78,35 @@ def parse_radii(text: str) -> list[float]:
             raise FacescanError(f"--radii: a sphere radius must be > 0 mm, got {part}")
         radii.append(value)
     if not radii:
-        raise FacescanError("--radii is empty")
+        raise FacescanError("--radii is empty: give mm values like 50,75,inf")
     return radii
 
 
-def _radius_tag(radius: float) -> str:
+def radius_tag(radius: float) -> str:
+    """'inf' or the radius in mm as written ('75', '90.5')."""
     return "inf" if math.isinf(radius) else f"{radius:g}"
 
 
+def sweep_form_path(cache, scan_file: str, *, method: str, radius: float, iterations: int | None,
+                    n_points: int) -> Path:
+    """Where the sweep caches one scan's form at one radius (one file per scan, method, R, budget, N)."""
+    budget = "conv" if iterations is None else f"it{iterations}"
+    return Path(cache) / f"{Path(scan_file).stem}.sweep-{method}_R{radius_tag(radius)}_{budget}_n{n_points}.npz"
+
+
+def euclidean_space(method: str) -> str:
+    """The R -> inf limit of a sphere method: 'r3' for 's3', 'r2' for 's2'."""
+    return "r3" if method == "s3" else "r2"
+
+
 def _sweep_job(job: tuple) -> tuple:
-    """Worker: geodesics of one scan's crop once, then one embedding per radius (cached forms)."""
+    """Worker: geodesics and start point of one scan's crop once, then one embedding per radius."""
     index, r3_path, out_paths, method, radii, iterations, tol = job
     from acquisition.surface import Surface
     from recognition.canonical import CanonicalForm
     from recognition.canonize import StageTimer, embed_stage, geodesics_stage
+    from recognition.smacof import embed_euclidean
+    from recognition.spherical import INIT_SMACOF_ITERATIONS
     try:
         if all(Path(p).is_file() for p in out_paths):
             return index, out_paths, None
@@ -77,20 +114,27 @@ def _sweep_job(job: tuple) -> tuple:
         crop = Surface(base.surface_points, base.faces, base.albedo)
         timer = StageTimer()
         distances = timer.run("geodesics", geodesics_stage, crop)
+        dim = 3 if method == "s3" else 2
+        # the embedders' default start, made once for all radii
+        start = timer.run("init", embed_euclidean, distances, dim=dim, iterations=INIT_SMACOF_ITERATIONS, tol=1e-5)
         for radius, out in zip(radii, out_paths):
             if Path(out).is_file():
                 continue
             t = StageTimer()
-            its, stop = iterations, tol
-            if math.isinf(radius) and iterations is None:
-                # "to convergence" must hold at R = inf too: an unconverged R^3 baseline inflates the spheres' gain
-                its, stop = EUCLIDEAN_MAX_ITERATIONS, (tol if tol is not None else EUCLIDEAN_TOL)
+            its, stop, init = iterations, tol, start.points
+            if math.isinf(radius):
+                init = None  # classical MDS, SMACOF's own default
+                if iterations is None:
+                    # "to convergence" must hold at R = inf too: an unconverged R^3 baseline inflates the spheres' gain
+                    its, stop = EUCLIDEAN_MAX_ITERATIONS, (tol if tol is not None else EUCLIDEAN_TOL)
             embedding = t.run("embed", embed_stage, distances, space=method, radius=radius, iterations=its,
-                              tol=stop, anchor=base.landmarks.get("nose_tip"))
-            space = method if math.isfinite(radius) else ("r3" if method == "s3" else "r2")
+                              tol=stop, anchor=base.landmarks.get("nose_tip"), init=init)
+            space = method if math.isfinite(radius) else euclidean_space(method)
             meta = dict(base.meta, method=space, converged=bool(embedding.converged),
                         stress_raw=float(embedding.raw_stress), stress_d=float(embedding.stress_d),
-                        timings=dict(geodesics=timer.timings["geodesics"], embed=t.timings["embed"]))
+                        evaluations=int(embedding.meta.get("evaluations", embedding.iterations)),
+                        timings=dict(geodesics=timer.timings["geodesics"], init=timer.timings["init"],
+                                     embed=t.timings["embed"]))
             CanonicalForm(points=embedding.points, faces=base.faces, space=space, radius=radius,
                           surface_points=base.surface_points, albedo=base.albedo, landmarks=base.landmarks,
                           stress=float(embedding.stress), iterations=int(embedding.iterations), meta=meta).save(out)
@@ -99,36 +143,126 @@ def _sweep_job(job: tuple) -> tuple:
         return index, None, str(error)
 
 
-def confidence_interval_95(values: np.ndarray) -> tuple[float, float]:
+def confidence_interval_95(values) -> tuple[float, float]:
     """(mean, half-width) of a Student-t 95 % interval; half-width nan for a single value."""
     from scipy import stats
     values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        raise FacescanError("a confidence interval needs at least one value")
     mean = float(values.mean())
     if values.size < 2:
         return mean, math.nan
     return mean, float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1) / math.sqrt(values.size))
 
 
+def select_sweep_scans(manifest: dict, *, limit_subjects=None, limit_expressions=None, expressions=None) -> list[dict]:
+    """The scans of a sweep: first subjects / first expressions, or named expression ids (neutral always).
+
+    The order is the manifest's, as in benchmarks/bench_recognition.py, so score matrices line up.
+    """
+    from recognition import evaluation
+    scans = evaluation.select_scans(manifest, max_subjects=limit_subjects,
+                                    max_expressions=None if expressions else limit_expressions)
+    if expressions:
+        try:
+            wanted = {int(str(e).strip().lstrip("e")) for e in (expressions.split(",") if isinstance(expressions, str)
+                                                                else expressions)}
+        except ValueError:
+            raise FacescanError(f"--expressions must be expression ids like 1,5,9 (or e01,e05), got {expressions!r}") from None
+        scans = [s for s in scans if s.get("expression") == "neutral" or _expression_index(s) in wanted]
+    return scans
+
+
+def _expression_index(scan: dict) -> int:
+    if "expression_index" in scan:
+        return int(scan["expression_index"])
+    return int(Path(scan["file"]).stem.split("_e")[-1])
+
+
+def transfer_albedo(scan_surface, crop_points: np.ndarray, *, neighbours: int = TEXTURE_NEIGHBOURS) -> np.ndarray:
+    """Albedo of a scan at crop vertices: inverse-distance mean of the nearest scan vertices.
+
+    Parameters
+    ----------
+    scan_surface : Surface with albedo (the raw scan, same geometry as the crop's source)
+    crop_points : (n, 3) float64, mm, the crop's surface points
+
+    Returns
+    -------
+    (n,) float64
+    """
+    from scipy.spatial import cKDTree
+    if scan_surface.albedo is None:
+        raise FacescanError("--texture-from: the scan has no albedo to warp")
+    k = min(int(neighbours), scan_surface.n_vertices)
+    dist, idx = cKDTree(scan_surface.vertices).query(np.asarray(crop_points, dtype=np.float64), k=k)
+    dist, idx = dist.reshape(len(crop_points), k), idx.reshape(len(crop_points), k)
+    if float(np.median(dist[:, 0])) > 2.0:
+        raise FacescanError(f"--texture-from: the scan does not match the crop (median nearest vertex "
+                            f"{np.median(dist[:, 0]):.1f} mm away); give a dataset with the same scans")
+    w = 1.0 / np.maximum(dist, 1e-6)
+    albedo = np.asarray(scan_surface.albedo, dtype=np.float64)
+    return (w * albedo[idx]).sum(1) / w.sum(1)
+
+
+def _retextured(forms: list, scans: list[dict], texture_from) -> list:
+    """The forms with albedo warped from `texture_from`'s copy of each scan (one transfer per scan)."""
+    from acquisition.surface import read_ply
+    out = []
+    for scan, form in zip(scans, forms):
+        if form is None:
+            out.append(None)
+            continue
+        path = Path(texture_from) / scan["file"]
+        if not path.is_file():
+            raise FacescanError(f"--texture-from: {path} is missing; the dataset must hold the same scans")
+        out.append(_with_albedo(form, transfer_albedo(read_ply(path), form.surface_points)))
+    return out
+
+
+def _per_subject(scans, forms, key) -> dict:
+    by_subject: dict[int, list[float]] = {}
+    for scan, form in zip(scans, forms):
+        if form is not None:
+            by_subject.setdefault(int(scan["subject"]), []).append(key(form))
+    return {str(s): dict(zip(("mean", "ci95"), confidence_interval_95(v))) for s, v in sorted(by_subject.items())}
+
+
 def run_sweep(dataset, *, method: str = "s3", radii=(75.0, math.inf), matcher: str | None = None,
-              iterations: int | None = None, tol: float | None = None, n_points: int = 2500, cache=None,
-              limit_subjects=None, limit_expressions=None, processes: int = 2, plots=None, progress: bool = True) -> dict:
-    """Embedding error and recognition for each radius; returns the JSON-ready result."""
+              euclidean_matcher: str | None = "default", iterations: int | None = None, tol: float | None = None,
+              n_points: int = 2500, cache=None, limit_subjects=None, limit_expressions=None, expressions=None,
+              texture_from=None, scores=None, processes: int = 2, plots=None, progress: bool = True) -> dict:
+    """Embedding error and recognition for each radius; returns the JSON-ready result (see the module doc)."""
     from recognition import evaluation
     from recognition.canonical import CanonicalForm
-    from recognition.matchers import default_matcher, get_matcher
+    from recognition.matchers import get_matcher
+    if method not in ("s3", "s2"):
+        raise FacescanError(f"the sweep embeds into 's3' or 's2', got {method!r}")
+    radii = [float(r) for r in radii]
+    if not radii or any(not r > 0 for r in radii):
+        raise FacescanError(f"sphere radii must be > 0 mm (inf for the Euclidean end), got {radii}")
+    if iterations is not None and (isinstance(iterations, bool) or int(iterations) != iterations or iterations < 1):
+        raise FacescanError(f"--iterations must be a positive integer, got {iterations!r}")
+    if texture_from is not None and not (Path(texture_from) / "manifest.json").is_file():
+        raise FacescanError(f"--texture-from {texture_from}: not a dataset folder (no manifest.json)")
+    if euclidean_matcher == "default":
+        euclidean_matcher = EUCLIDEAN_MATCHER[method]
+    finite_matcher = matcher or {"s3": "s3-moments", "s2": "sh-alm"}[method]
     manifest = evaluation.load_dataset_manifest(dataset)
-    scans = evaluation.select_scans(manifest, max_subjects=limit_subjects, max_expressions=limit_expressions)
+    scans = select_sweep_scans(manifest, limit_subjects=limit_subjects, limit_expressions=limit_expressions,
+                               expressions=expressions)
     cache = Path(cache) if cache else Path(dataset) / ".forms"
     base_forms, failures = evaluation.canonize_dataset(dataset, scans, method="r3", radius=math.inf, n_points=n_points,
                                                        cache_dir=cache, processes=processes, progress=progress)
-    budget = "conv" if iterations is None else f"it{iterations}"
     jobs = []
     for i, scan in enumerate(scans):
         if base_forms[i] is None:
             continue
         r3_path = evaluation.form_cache_path(cache, scan["file"], method="r3", radius=math.inf, n_points=n_points)
-        outs = [str(cache / f"{Path(scan['file']).stem}.sweep-{method}_R{_radius_tag(r)}_{budget}_n{n_points}.npz") for r in radii]
-        jobs.append((i, str(r3_path), outs, method, list(radii), iterations, tol))
+        outs = [str(sweep_form_path(cache, scan["file"], method=method, radius=r, iterations=iterations,
+                                    n_points=n_points)) for r in radii]
+        jobs.append((i, str(r3_path), outs, method, radii, iterations, tol))
+    del base_forms
     bar = None
     if progress:
         from tqdm import tqdm
@@ -142,79 +276,124 @@ def run_sweep(dataset, *, method: str = "s3", radii=(75.0, math.inf), matcher: s
             failures.append(dict(file=scans[index]["file"], error=error))
         else:
             paths[index] = out_paths
-    rows = []
+    if not paths:
+        raise FacescanError(f"no scan of {dataset} could be embedded: {failures[:3]}")
+    labels = [evaluation.ScanLabel.from_manifest(s) for s in scans]
+    rows, matrices, texture_cache = [], {}, None
     for k, radius in enumerate(radii):
         forms = [CanonicalForm.load(paths[i][k]) if i in paths else None for i in range(len(scans))]
-        space = method if math.isfinite(radius) else ("r3" if method == "s3" else "r2")
-        name = matcher if (matcher and math.isfinite(radius)) else default_matcher(space)
-        by_subject: dict[int, list[float]] = {}
-        for scan, form in zip(scans, forms):
-            if form is not None:
-                by_subject.setdefault(int(scan["subject"]), []).append(form.stress)
-        errors = {s: confidence_interval_95(v) for s, v in by_subject.items()}
-        ok = [f for f in forms if f is not None]
-        summary, _ = evaluation.evaluate_forms(forms, scans, get_matcher(name), plots_dir=None)
-        rows.append(dict(radius=None if math.isinf(radius) else radius, space=space, matcher=name,
-                         embedding_error_mean=float(np.mean([f.stress for f in ok])),
-                         embedding_error_by_subject={str(s): dict(mean=m, ci95=h) for s, (m, h) in errors.items()},
-                         iterations_median=float(np.median([f.iterations for f in ok])),
-                         iterations_max=int(max(f.iterations for f in ok)),
-                         not_converged=int(sum(not f.meta.get("converged", False) for f in ok)),
-                         embed_seconds_median=float(np.median([f.meta["timings"]["embed"] for f in ok])),
-                         rank1_error=summary["rank1_error"], eer=summary["eer"], twin_errors=summary["twin_errors"],
-                         rank1_error_open=summary["rank1_error_open"], rank1_error_closed=summary["rank1_error_closed"]))
+        space = method if math.isfinite(radius) else euclidean_space(method)
+        name = finite_matcher if math.isfinite(radius) else euclidean_matcher
+        ok = [(scan, f) for scan, f in zip(scans, forms) if f is not None]
+        row = dict(radius=None if math.isinf(radius) else radius, space=space, matcher=name, n_forms=len(ok),
+                   embedding_error_mean=float(np.mean([f.stress for _, f in ok])),
+                   embedding_error_d_mean=float(np.mean([f.meta["stress_d"] for _, f in ok])),
+                   embedding_error_by_subject=_per_subject(scans, forms, lambda f: f.stress),
+                   embedding_error_d_by_subject=_per_subject(scans, forms, lambda f: f.meta["stress_d"]),
+                   iterations_median=float(np.median([f.iterations for _, f in ok])),
+                   iterations_max=int(max(f.iterations for _, f in ok)),
+                   not_converged=[s["file"] for s, f in ok if not f.meta.get("converged", False)],
+                   embed_seconds_median=float(np.median([f.meta["timings"]["embed"] for _, f in ok])))
+        if name is not None:
+            if texture_from is not None and space == "s2":
+                if texture_cache is None:  # the crops are the same at every radius: transfer once
+                    texture_cache = [None if f is None else f.albedo for f in _retextured(forms, scans, texture_from)]
+                forms = [None if f is None else _with_albedo(f, a) for f, a in zip(forms, texture_cache)]
+            summary, extra = evaluation.evaluate_forms(forms, scans, get_matcher(name), plots_dir=None,
+                                                       processes=processes)
+            matrices[radius_tag(radius)] = extra["scores"]
+            row.update(rank1_error=summary["rank1_error"], eer=summary["eer"], twin_errors=summary["twin_errors"],
+                       rank1_error_open=summary["rank1_error_open"], rank1_error_closed=summary["rank1_error_closed"],
+                       by_strength={s: dict(rank1_error=b["rank1_error"], eer=b["eer"])
+                                    for s, b in summary["by_strength"].items()})
+        else:
+            row.update(rank1_error=None, eer=None, note=f"no matcher for the {space} end")
+        rows.append(row)
+    ok_idx = [i for i in range(len(scans)) if i in paths]
+    gallery = [scans[i]["file"] for i in ok_idx if labels[i].expression == "neutral" or labels[i].strength == "neutral"]
+    probes = [scans[i]["file"] for i in ok_idx if scans[i]["file"] not in set(gallery)]
+    if scores and matrices:
+        Path(scores).parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(scores, probe_files=np.array(probes), gallery_files=np.array(gallery),
+                            **{f"R{tag}": m for tag, m in matrices.items()})
     result = dict(method=method, dataset=str(dataset), expression_model=manifest.get("expression_model"),
-                  n_scans=len(scans), iterations=iterations, tol=tol, stress="normalized (sum (d-delta)^2 / sum delta^2)",
-                  radii=rows, failures=failures)
+                  albedo=manifest.get("albedo"), texture_from=None if texture_from is None else str(texture_from),
+                  n_scans=len(scans), n_probes=len(probes), n_gallery=len(gallery),
+                  expressions=sorted({s.get("expression") for s in scans}), n_points=n_points,
+                  iterations=iterations, tol=tol,
+                  stress="normalized by the input: sum (d-delta)^2 / sum delta^2",
+                  stress_d="paper eq. 12, normalized by the embedding: sum (d-delta)^2 / sum d^2",
+                  radii=rows, failures=failures, scores=None if not scores else str(scores))
     if plots:
         plot_sweep(result, Path(plots))
     return result
 
 
-def plot_sweep(result: dict, folder: Path) -> None:
-    """The paper's two rows: embedding error vs R per subject; EER and rank-1 error vs R."""
+def _with_albedo(form, albedo):
+    from dataclasses import replace
+    return replace(form, albedo=albedo)
+
+
+def plot_sweep(result: dict, folder: Path) -> Path:
+    """The paper's two rows: embedding error vs R per subject (both normalizations); EER and rank-1 error vs R."""
     from recognition.evaluation import _pyplot, _save
     plt = _pyplot()
     rows = result["radii"]
     finite = [r for r in rows if r["radius"] is not None]
     euclid = [r for r in rows if r["radius"] is None]
     x = [r["radius"] for r in finite]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    subjects = sorted({s for r in finite for s in r["embedding_error_by_subject"]}, key=int)
-    for s in subjects:
-        means = [r["embedding_error_by_subject"].get(s, {}).get("mean", np.nan) for r in finite]
-        half = [r["embedding_error_by_subject"].get(s, {}).get("ci95", np.nan) for r in finite]
-        axes[0].errorbar(x, means, yerr=np.nan_to_num(half), lw=0.8, capsize=2, alpha=0.7)
-    for r in euclid:
-        axes[0].axhline(r["embedding_error_mean"], color="k", ls="--", lw=1, label=f"R = inf ({r['space']})")
-    axes[0].set_xlabel("sphere radius R (mm)")
-    axes[0].set_ylabel("normalized stress (per subject, 95 % CI)")
-    axes[0].set_title(f"embedding error, {result['method']}")
-    if euclid:
-        axes[0].legend(fontsize=8)
-    for key, label in (("eer", "EER"), ("rank1_error", "rank-1 error")):
-        line, = axes[1].plot(x, [r[key] * 100 for r in finite], "o-", label=label)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for ax, key, label in ((axes[0], "embedding_error", "sum (d-delta)^2 / sum delta^2"),
+                           (axes[1], "embedding_error_d", "eq. 12: sum (d-delta)^2 / sum d^2")):
+        per = f"{key}_by_subject"
+        subjects = sorted({s for r in finite for s in r[per]}, key=int)
+        for s in subjects:
+            means = [r[per].get(s, {}).get("mean", np.nan) for r in finite]
+            half = [r[per].get(s, {}).get("ci95", np.nan) for r in finite]
+            ax.errorbar(x, means, yerr=np.nan_to_num(half), lw=0.7, capsize=2, alpha=0.6)
+        ax.plot(x, [r[f"{key}_mean"] for r in finite], "k-o", lw=2, ms=3, label="mean over scans")
         for r in euclid:
-            axes[1].axhline(r[key] * 100, color=line.get_color(), ls="--", lw=1)
-    axes[1].set_xlabel("sphere radius R (mm)")
-    axes[1].set_ylabel("%")
-    axes[1].set_title("recognition (dashed: R = inf)")
-    axes[1].legend(fontsize=8)
-    _save(fig, folder / f"sweep_{result['method']}.png")
+            ax.axhline(r[f"{key}_mean"], color="k", ls="--", lw=1, label=f"R = inf ({r['space']})")
+        ax.set_xlabel("sphere radius R (mm)")
+        ax.set_ylabel(label)
+        ax.set_title(f"embedding error, {result['method']} ({len(subjects)} subjects, 95 % CI)")
+        ax.legend(fontsize=8)
+    ax = axes[2]
+    for key, label in (("eer", "EER"), ("rank1_error", "rank-1 error")):
+        ys = [np.nan if r[key] is None else r[key] * 100 for r in finite]
+        line, = ax.plot(x, ys, "o-", label=label)
+        for r in euclid:
+            if r[key] is not None:
+                ax.axhline(r[key] * 100, color=line.get_color(), ls="--", lw=1)
+    ax.set_xlabel("sphere radius R (mm)")
+    ax.set_ylabel("%")
+    ax.set_title(f"recognition, {finite[0]['matcher'] if finite else ''} (dashed: R = inf)")
+    ax.legend(fontsize=8)
+    suffix = "" if result.get("iterations") is None else f"_it{result['iterations']}"
+    texture = "" if not result.get("texture_from") else "_" + Path(result["texture_from"]).name
+    return _save(fig, folder / f"sweep_{result['method']}{suffix}{texture}.png")
 
 
 def cmd_sweep(args) -> int:
+    euclid = "default" if args.euclidean_matcher is None else (None if args.euclidean_matcher == "none"
+                                                              else args.euclidean_matcher)
     result = run_sweep(args.dataset, method=args.method, radii=parse_radii(args.radii), matcher=args.matcher,
-                       iterations=args.iterations, tol=args.tol, n_points=args.points, cache=args.cache,
-                       limit_subjects=args.limit_subjects, limit_expressions=args.limit_expressions,
+                       euclidean_matcher=euclid, iterations=args.iterations, tol=args.tol, n_points=args.points,
+                       cache=args.cache, limit_subjects=args.limit_subjects, limit_expressions=args.limit_expressions,
+                       expressions=args.expressions, texture_from=args.texture_from, scores=args.scores,
                        processes=args.processes, plots=args.plots)
     if args.json:
         json.dump(result, sys.stdout, indent=2)
         print()
     else:
-        print(f"{'R (mm)':>7} {'stress':>8} {'iters':>6} {'unconv':>6} {'rank-1':>7} {'EER':>7}  matcher")
+        f = lambda v: "    n/a" if v is None else f"{v * 100:6.2f}%"  # noqa: E731
+        print(f"{'R (mm)':>7} {'stress':>8} {'eq.12':>8} {'iters':>6} {'unconv':>6} {'rank-1':>7} {'EER':>7}  matcher")
         for r in result["radii"]:
             radius = "inf" if r["radius"] is None else f"{r['radius']:g}"
-            print(f"{radius:>7} {r['embedding_error_mean']:>8.4f} {r['iterations_median']:>6.0f} {r['not_converged']:>6} "
-                  f"{r['rank1_error'] * 100:>6.2f}% {r['eer'] * 100:>6.2f}%  {r['matcher']}")
+            print(f"{radius:>7} {r['embedding_error_mean']:>8.5f} {r['embedding_error_d_mean']:>8.5f} "
+                  f"{r['iterations_median']:>6.0f} {len(r['not_converged']):>6} {f(r['rank1_error'])} {f(r['eer'])}  "
+                  f"{r['matcher']}")
+        if result["failures"]:
+            print(f"{len(result['failures'])} scans failed: " + "; ".join(f"{x['file']}: {x['error']}"
+                                                                         for x in result["failures"][:5]))
     return 0

@@ -1,0 +1,104 @@
+"""`facescan sweep` end to end on a tiny simulated dataset (real scans, crops, geodesics, S^3/S^2 embeddings)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from facescan.cli import main
+from facescan.errors import FacescanError
+from recognition import sphere_cli
+
+POINTS = 500  # a coarse crop keeps the test fast; the pipeline is the one the db30 sweep runs
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory, data_dir):
+    """3 subjects x (neutral + 1 expression), plus the same scans with one shared albedo."""
+    from sim.dataset import generate_dataset
+    root = tmp_path_factory.mktemp("sweep")
+    generate_dataset(root / "own", subjects=3, twins=0, expressions=1, seed=5, progress=False)
+    generate_dataset(root / "shared", subjects=3, twins=0, expressions=1, seed=5, albedo="shared", progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def s3_result(tiny):
+    return sphere_cli.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
+                                cache=tiny / "forms", processes=1, plots=tiny / "plots", scores=tiny / "s3.npz",
+                                progress=False)
+
+
+def test_s3_sweep_rows_errors_and_recognition(s3_result, tiny):
+    r = s3_result
+    assert r["n_scans"] == 6 and r["n_probes"] == 3 and r["n_gallery"] == 3 and not r["failures"]
+    assert [row["radius"] for row in r["radii"]] == [60.0, 150.0, None]
+    assert [row["space"] for row in r["radii"]] == ["s3", "s3", "r3"]
+    assert r["radii"][-1]["matcher"] == "moments-mesh" and r["radii"][0]["matcher"] == "s3-moments"
+    for row in r["radii"]:
+        assert set(row["embedding_error_by_subject"]) == {"0", "1", "2"}
+        for s in row["embedding_error_by_subject"].values():
+            assert 0 < s["mean"] < 0.2 and s["ci95"] >= 0        # two scans per subject: a finite interval
+        assert 0 < row["embedding_error_d_mean"] < 0.2
+        assert 0 <= row["rank1_error"] <= 1 and 0 <= row["eer"] <= 1
+        assert row["not_converged"] == []                      # run to convergence from the default start
+    # a sphere too small for the face distorts it more than a larger one
+    assert r["radii"][0]["embedding_error_mean"] > r["radii"][1]["embedding_error_mean"]
+    assert (tiny / "plots" / "sweep_s3.png").stat().st_size > 10_000
+    z = np.load(tiny / "s3.npz", allow_pickle=False)
+    assert z["R60"].shape == (3, 3) and z["Rinf"].shape == (3, 3) and len(z["probe_files"]) == 3
+    assert list(z["gallery_files"]) == sorted(z["gallery_files"])     # manifest order: s000, s001, s002
+
+
+def test_sweep_cache_is_reused(s3_result, tiny):
+    again = sphere_cli.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
+                                 cache=tiny / "forms", processes=1, progress=False)
+    assert [row["embedding_error_mean"] for row in again["radii"]] == \
+        [row["embedding_error_mean"] for row in s3_result["radii"]]
+
+
+def test_s2_sweep_with_shared_texture(tiny):
+    own = sphere_cli.run_sweep(tiny / "own", method="s2", radii=[90.0, math.inf], n_points=POINTS,
+                               cache=tiny / "forms", processes=1, progress=False)
+    shared = sphere_cli.run_sweep(tiny / "own", method="s2", radii=[90.0, math.inf], n_points=POINTS,
+                                  cache=tiny / "forms", processes=1, progress=False, texture_from=tiny / "shared")
+    for r in (own, shared):
+        assert r["radii"][0]["space"] == "s2" and r["radii"][1]["space"] == "r2"
+        assert r["radii"][1]["rank1_error"] is None and 0 <= r["radii"][0]["eer"] <= 1
+    # same embeddings, different texture
+    assert own["radii"][0]["embedding_error_mean"] == shared["radii"][0]["embedding_error_mean"]
+    assert shared["texture_from"].endswith("shared")
+
+
+def test_sweep_cli_json(tiny, capsys):
+    code = main(["sweep", "--dataset", str(tiny / "own"), "--method", "s3", "--radii", "60,inf", "--points",
+                 str(POINTS), "--cache", str(tiny / "forms"), "--processes", "1", "--json"])
+    out = capsys.readouterr().out
+    assert code == 0
+    data = json.loads(out[out.index("{"):])
+    assert data["method"] == "s3" and len(data["radii"]) == 2
+
+
+def test_sweep_bad_input(tiny):
+    with pytest.raises(FacescanError, match="> 0 mm"):
+        sphere_cli.parse_radii("50,-3,inf")
+    with pytest.raises(FacescanError, match="not a number"):
+        sphere_cli.parse_radii("50,abc")
+    with pytest.raises(FacescanError, match="empty"):
+        sphere_cli.parse_radii(" , ")
+    with pytest.raises(FacescanError, match="> 0 mm"):
+        sphere_cli.run_sweep(tiny / "own", radii=[0.0], cache=tiny / "forms", progress=False)
+    with pytest.raises(FacescanError, match="iterations"):
+        sphere_cli.run_sweep(tiny / "own", radii=[60.0], iterations=0, cache=tiny / "forms", progress=False)
+    with pytest.raises(FacescanError, match="texture-from"):
+        sphere_cli.run_sweep(tiny / "own", radii=[60.0], texture_from=tiny / "nowhere", cache=tiny / "forms",
+                             progress=False)
+    with pytest.raises(FacescanError, match="expressions"):
+        sphere_cli.select_sweep_scans({"scans": []}, expressions="x,y")
+
+
+def test_confidence_interval():
+    mean, half = sphere_cli.confidence_interval_95([1.0, 2.0, 3.0])
+    assert mean == 2.0 and half == pytest.approx(4.302653 * 1.0 / math.sqrt(3), rel=1e-5)
+    assert math.isnan(sphere_cli.confidence_interval_95([4.0])[1])
