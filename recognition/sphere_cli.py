@@ -105,8 +105,7 @@ def _sweep_job(job: tuple) -> tuple:
     from acquisition.surface import Surface
     from recognition.canonical import CanonicalForm
     from recognition.canonize import StageTimer, embed_stage, geodesics_stage
-    from recognition.smacof import embed_euclidean
-    from recognition.spherical import INIT_SMACOF_ITERATIONS
+    from recognition.spherical import default_init
     try:
         if all(Path(p).is_file() for p in out_paths):
             return index, out_paths, None
@@ -116,12 +115,12 @@ def _sweep_job(job: tuple) -> tuple:
         distances = timer.run("geodesics", geodesics_stage, crop)
         dim = 3 if method == "s3" else 2
         # the embedders' default start, made once for all radii
-        start = timer.run("init", embed_euclidean, distances, dim=dim, iterations=INIT_SMACOF_ITERATIONS, tol=1e-5)
+        start = timer.run("init", default_init, distances, dim=dim)
         for radius, out in zip(radii, out_paths):
             if Path(out).is_file():
                 continue
             t = StageTimer()
-            its, stop, init = iterations, tol, start.points
+            its, stop, init = iterations, tol, start
             if math.isinf(radius):
                 init = None  # classical MDS, SMACOF's own default
                 if iterations is None:

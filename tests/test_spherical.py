@@ -59,6 +59,34 @@ def test_gradient_matches_finite_differences(normalized, m):
             assert analytic == pytest.approx(fd, rel=1e-4, abs=1e-7 * abs(f) + 1e-12)
 
 
+@pytest.mark.parametrize("m", [4, 3])
+def test_float32_kernel_matches_float64(m):
+    """The optimizer's float32 kernel: objective and gradient agree with the float64 one (and so the definitions)."""
+    rng = np.random.default_rng(12)
+    n = 300
+    U = _unit(rng, n, m) * 0.4 + np.eye(m)[m - 1]
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    Dn = _arcs(_unit(rng, n, m) * 0.3 + np.eye(m)[m - 1])
+    X = np.ascontiguousarray(U.T)
+    ga, gb, ga32, gb32 = (np.empty_like(X) for _ in range(4))
+    A, B = spherical._sphere_value_grad(X, Dn, ga, gb)
+    A32, B32 = spherical._sphere_value_grad32(X.astype(np.float32), Dn.astype(np.float32), ga32, gb32)
+    assert A32 == pytest.approx(A, rel=1e-6) and B32 == pytest.approx(B, rel=1e-6)
+    assert A == pytest.approx(_objective_slow(U, Dn, False), rel=1e-9)
+    assert np.abs(ga32 - ga).max() < 1e-4 * np.abs(ga).max()
+    assert np.abs(gb32 - gb).max() < 1e-4 * np.abs(gb).max()
+
+
+def test_float32_arc_polynomial():
+    """asin(z)/z polynomial of the float32 kernel: relative error below float32 rounding on [0, 1/2]."""
+    u = np.linspace(0.0, 0.5, 2001)
+    z = np.sqrt(u)
+    exact = np.where(z > 0, np.arcsin(z) / np.where(z > 0, z, 1.0), 1.0)
+    c = np.array(spherical._ASIN32_COEFFICIENTS, dtype=np.float64)
+    approx = np.polynomial.polynomial.polyval(u, c)
+    assert np.abs(approx / exact - 1).max() < 6e-8
+
+
 def _cap_on_sphere(rng, n, m, radius, spread):
     U = _unit(rng, n, m) * spread + np.eye(m)[m - 1]
     U /= np.linalg.norm(U, axis=1, keepdims=True)
@@ -134,3 +162,19 @@ def test_bad_inputs():
             spherical.embed_s2(D, radius=80.0, anchor=anchor)
     with pytest.raises(FacescanError, match="init"):
         spherical.embed_s3(D, radius=80.0, init=np.ones((12, 5)))
+    with pytest.raises(FacescanError, match="init"):
+        spherical.embed_s2(D, radius=80.0, anchor=0, init=np.full((12, 2), np.nan))
+    with pytest.raises(FacescanError, match="not symmetric"):
+        spherical.embed_s2(asym, radius=80.0, anchor=0)
+    nan = D.copy()
+    nan[2, 3] = nan[3, 2] = np.nan
+    with pytest.raises(FacescanError, match="NaN"):
+        spherical.embed_s3(nan, radius=80.0)
+    with pytest.raises(FacescanError, match="square"):
+        spherical.embed_s3(D[:, :5], radius=80.0)
+    with pytest.raises(FacescanError, match="iterations"):
+        spherical.embed_s3(D, radius=80.0, iterations=-1)
+    with pytest.raises(FacescanError, match="tol"):
+        spherical.embed_s2(D, radius=80.0, anchor=0, tol=-1e-3)
+    with pytest.raises(FacescanError, match="radius"):
+        spherical.sphere_stress(D, np.ones((12, 4)), radius=0.0)
