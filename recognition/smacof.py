@@ -8,8 +8,9 @@ by the Guttman transform (de Leeuw's majorization; Borg & Groenen, "Modern
 Multidimensional Scaling", ch. 8), which never increases the stress. Unweighted,
 one iteration is X <- (1/n) B(X) X with B_ij = -delta_ij / d_ij, computed in one
 fused numba pass per iteration that also returns the stress of the current X
-(no (n, n) temporaries). Weighted, X <- V^+ B(X) X with V^+ computed once
-(an O(n^3) pseudo-inverse: a few seconds at n = 2500).
+(no (n, n) temporaries) and visits each pair once (B is symmetric). Weighted,
+X <- V^+ B(X) X with V^+ computed once (an O(n^3) pseudo-inverse: a few seconds
+at n = 2500).
 
 Initialization is classical (Torgerson) MDS unless `init` is given.
 
@@ -155,21 +156,21 @@ def check_distance_matrix(D) -> np.ndarray:
     n = len(D)
     if n < 3:
         raise FacescanError(f"an embedding needs at least 3 points, got {n}")
-    finite = np.isfinite(D)
-    if not finite.all():
-        bad = int((~finite).sum())
-        if np.isnan(D).any():
-            raise FacescanError(f"the distance matrix has {bad} NaN or infinite entries; recompute the geodesics")
-        raise FacescanError(f"the distance matrix has {bad} infinite entries: the surface (mask) is disconnected; "
+    # One tiled pass over D gathers every statistic the checks need (the numpy way took
+    # five passes and two (n, n) boolean temporaries).
+    n_nan, n_inf, n_negative, diagonal, scale, asym = _matrix_checks(D)
+    if n_nan or n_inf:
+        if n_nan:
+            raise FacescanError(f"the distance matrix has {n_nan + n_inf} NaN or infinite entries; "
+                                "recompute the geodesics")
+        raise FacescanError(f"the distance matrix has {n_inf} infinite entries: the surface (mask) is disconnected; "
                             "keep only its connected component before embedding")
-    if (D < 0).any():
-        raise FacescanError(f"the distance matrix has {int((D < 0).sum())} negative entries; distances are >= 0")
-    diagonal = np.abs(np.diagonal(D)).max()
+    if n_negative:
+        raise FacescanError(f"the distance matrix has {n_negative} negative entries; distances are >= 0")
     if diagonal > 0:
         raise FacescanError(f"the distance matrix has a non-zero diagonal (max {diagonal:.3g}); "
                             "a point's distance to itself must be 0")
-    scale = max(float(D.max()), 1e-300)
-    asym = float(_max_asymmetry(D))
+    scale = max(float(scale), 1e-300)
     if asym > SYMMETRY_RTOL * scale:
         raise FacescanError(f"the distance matrix is not symmetric (max |D - D.T| = {asym:.3g}, "
                             f"largest distance {scale:.3g}); symmetrise it, e.g. (D + D.T) / 2")
@@ -181,16 +182,23 @@ def check_distance_matrix(D) -> np.ndarray:
 def classical_mds(D, *, dim: int) -> np.ndarray:
     """Classical (Torgerson) MDS: the top `dim` eigenvectors of -J D^2 J / 2, (n, dim) float64 mm.
 
-    Uses a Lanczos solver on the double-centred matrix (only `dim` eigenpairs are needed),
-    with a compiled matrix-vector product (OpenBLAS's threaded gemv spent more CPU waiting
+    Uses a Lanczos solver on the double-centred matrix (only `dim` eigenpairs are needed).
+    Its matrix-vector product is compiled and never forms the (n, n) matrix:
+    -J (D * D) J v / 2 is one pass over the lower triangle of D (D is symmetric), half the
+    memory traffic of a dense product (OpenBLAS's threaded gemv also spent more CPU waiting
     than working on a busy 2-core machine).
     """
     n = len(D)
-    B = _double_centre_squared(D)
-    k = dim
-    operator = sla.LinearOperator(
-        (n, n), matvec=lambda v: _matvec(B, np.ascontiguousarray(v, dtype=np.float64).ravel()), dtype=np.float64)
-    values, vectors = sla.eigsh(operator, k=k, which="LA", tol=1e-8, v0=np.ones(n) / math.sqrt(n) + 1e-3 *
+    bounds = _pair_balanced_bounds(n, 4 * nb.get_num_threads())
+    sums = np.empty((len(bounds) - 1, n))
+
+    def matvec(v):
+        v = np.ascontiguousarray(v, dtype=np.float64).ravel()
+        w = _squared_matvec(D, v - v.mean(), bounds, sums)
+        return -0.5 * (w - w.mean())
+
+    operator = sla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
+    values, vectors = sla.eigsh(operator, k=dim, which="LA", tol=1e-8, v0=np.ones(n) / math.sqrt(n) + 1e-3 *
                                 np.cos(np.arange(n)))
     order = np.argsort(values)[::-1]
     values = np.maximum(values[order], 0.0)
@@ -238,18 +246,25 @@ def _smacof(D, X, iterations, tol, W):
         Xc = np.zeros((3, n))
         Xc[:dim] = X.T
         Yc = np.zeros((3, n))
+        bounds = _pair_balanced_bounds(n, 4 * nb.get_num_threads())
+        sums = np.empty((len(bounds) - 1, 4, n))
+        partial = np.empty(len(bounds) - 1)
     Y = np.empty_like(X)
     converged = False
     it = 0
     raw = math.nan
+    d2 = None  # sum of squared embedded distances of the final points, when a stress pass gave it
     for it in range(iterations + 1):
         if columnar:
             if it == iterations:
-                raw, _ = _stress_kernel(D, np.ascontiguousarray(Xc[:dim].T))
+                raw, d2 = _stress_kernel(D, np.ascontiguousarray(Xc[:dim].T))
             else:
-                raw = _guttman3(D, Xc[0], Xc[1], Xc[2], Yc[0], Yc[1], Yc[2])
+                raw = _guttman3(D, Xc[0], Xc[1], Xc[2], Yc[0], Yc[1], Yc[2], bounds, sums, partial)
         elif it == iterations:
-            raw, _ = _stress_kernel(D, X) if W is None else _weighted_stress(D, X, Wc)
+            if W is None:
+                raw, d2 = _stress_kernel(D, X)
+            else:
+                raw, _ = _weighted_stress(D, X, Wc)
         elif W is None:
             raw = _guttman_kernel(D, X, Y)
         else:
@@ -274,7 +289,8 @@ def _smacof(D, X, iterations, tol, W):
     # any swap at the last step).
     points = X - X.mean(axis=0)
     raw = float(history[-1, 0])
-    _, d2 = _stress_kernel(D, points)
+    if d2 is None:
+        _, d2 = _stress_kernel(D, points)  # (translation-invariant: same as for X)
     return Embedding(points=points, stress=raw / denom, raw_stress=raw, stress_d=raw / d2 if d2 > 0 else math.inf,
                      iterations=done, converged=converged, history=history, space=f"r{dim}", radius=math.inf,
                      meta={"objective": "raw stress (eq. 3)", "method": "SMACOF (Guttman transform)",
@@ -298,87 +314,175 @@ def _sum_sq(D):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _max_asymmetry(D):
+def _matrix_checks(D):
+    """(NaN count, inf count, negative count, max |diagonal|, max finite entry, max |D - D.T|) in one pass.
+
+    Row blocks of 64 in parallel; each reads its tiles D[I, J] and D[J, I] (J >= I)
+    together, so the transposed reads stay in cache and every entry is visited once.
+    """
     n = D.shape[0]
-    worst = np.zeros(n)
-    for i in nb.prange(n):
-        m = 0.0
-        for j in range(i + 1, n):
-            a = abs(D[i, j] - D[j, i])
-            if a > m:
-                m = a
-        worst[i] = m
-    return worst.max()
+    tile = 64
+    n_tiles = (n + tile - 1) // tile
+    stats = np.zeros((n_tiles, 6))
+    for bi in nb.prange(n_tiles):
+        _block_checks(D, bi, tile, stats[bi])
+    return (int(stats[:, 0].sum()), int(stats[:, 1].sum()), int(stats[:, 2].sum()), stats[:, 3].max(),
+            stats[:, 4].max(), stats[:, 5].max())
+
+
+@nb.njit(cache=True, nogil=True)
+def _block_checks(D, bi, tile, out):
+    """`_matrix_checks` for the rows of block `bi` against blocks >= bi; writes the six statistics to `out`."""
+    n = D.shape[0]
+    n_tiles = (n + tile - 1) // tile
+    i0 = bi * tile
+    i1 = min(n, i0 + tile)
+    c_nan = 0
+    c_inf = 0
+    c_neg = 0
+    m_diag = 0.0
+    m_big = 0.0
+    m_asym = 0.0
+    for i in range(i0, i1):
+        a = abs(D[i, i])
+        if not a <= m_diag:  # also NaN
+            m_diag = a if a == a else np.inf
+    for bj in range(bi, n_tiles):
+        j0 = bj * tile
+        j1 = min(n, j0 + tile)
+        for i in range(i0, i1):
+            for j in range(max(j0, i), j1):
+                a = D[i, j]
+                b = D[j, i]
+                if not (0.0 <= a < np.inf and 0.0 <= b < np.inf):  # rare: classify the bad entries
+                    for k in range(1 if i == j else 2):
+                        v = a if k == 0 else b
+                        if v != v:
+                            c_nan += 1
+                        elif v == np.inf or v == -np.inf:
+                            c_inf += 1
+                        elif v < 0.0:
+                            c_neg += 1
+                        if v < np.inf:  # finite negatives still count for the scale
+                            m_big = max(m_big, v)
+                    continue
+                m_big = max(m_big, max(a, b))
+                m_asym = max(m_asym, abs(a - b))
+    out[0] = c_nan
+    out[1] = c_inf
+    out[2] = c_neg
+    out[3] = m_diag
+    out[4] = m_big
+    out[5] = m_asym
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
-def _matvec(B, v):
-    """B @ v for a square float64 matrix, rows in parallel."""
-    n = B.shape[0]
+def _squared_matvec(D, u, bounds, sums):
+    """(D * D) @ u for a symmetric D, reading only its lower triangle (see `_guttman3` for the chunking)."""
+    n = D.shape[0]
+    n_chunks = bounds.shape[0] - 1
+    for c in nb.prange(n_chunks):
+        col = sums[c]
+        for j in range(n):
+            col[j] = 0.0
+        for i in range(bounds[c], bounds[c + 1]):
+            ui = u[i]
+            acc = 0.0
+            row = D[i]
+            for j in range(i):
+                sq = row[j] * row[j]
+                acc += sq * u[j]
+                col[j] += sq * ui
+            col[i] += acc
     out = np.empty(n)
     for i in nb.prange(n):
-        s = 0.0
-        row = B[i]
-        for j in range(n):
-            s += row[j] * v[j]
-        out[i] = s
+        t = 0.0
+        for c in range(n_chunks):
+            t += sums[c, i]
+        out[i] = t
     return out
 
 
-@nb.njit(cache=True, parallel=True, nogil=True)
-def _double_centre_squared(D):
-    n = D.shape[0]
-    row = np.zeros(n)
-    for i in nb.prange(n):
-        s = 0.0
-        for j in range(n):
-            s += D[i, j] * D[i, j]
-        row[i] = s / n
-    total = row.mean()
-    B = np.empty((n, n))
-    for i in nb.prange(n):
-        for j in range(n):
-            B[i, j] = -0.5 * (D[i, j] * D[i, j] - row[i] - row[j] + total)
-    return B
+def _pair_balanced_bounds(n: int, chunks: int) -> np.ndarray:
+    """(k + 1,) int64 row bounds splitting the lower-triangle pairs (row i has i of them) into k equal shares."""
+    chunks = max(1, min(int(chunks), n))
+    pairs = np.cumsum(np.arange(n, dtype=np.float64))
+    cuts = np.searchsorted(pairs, pairs[-1] * np.arange(1, chunks) / chunks)
+    return np.unique(np.r_[0, cuts, n]).astype(np.int64)
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
-def _guttman3(D, X0, X1, X2, Y0, Y1, Y2):
+def _guttman3(D, X0, X1, X2, Y0, Y1, Y2, bounds, sums, partial):
     """Y = (1/n) B(X) X for points in (at most) 3 coordinates held as columns; returns the raw stress of X.
 
-    Columns as separate contiguous arrays and a branch-free inner loop let the j-loop vectorize.
+    B is symmetric, so each pair i > j is visited once (the lower triangle: half the
+    square roots and divisions, half the reads of D) and its ratio delta / d goes to
+    both rows: row i's sums in registers, row j's into the chunk's own column sums
+    ``sums[chunk]`` (4, n), added up over chunks at the end (no write is shared
+    between threads). `bounds` (k + 1,) splits the rows into k chunks of equal pair
+    counts (`_pair_balanced_bounds`); `partial` (k,) is scratch. The inner loop starts
+    at j = 0 (aligned) and is branch-free, so it vectorizes.
     """
     n = X0.shape[0]
-    partial = np.zeros(n)
+    n_chunks = bounds.shape[0] - 1
+    for c in nb.prange(n_chunks):
+        col_r = sums[c, 0]
+        col_x = sums[c, 1]
+        col_y = sums[c, 2]
+        col_z = sums[c, 3]
+        for j in range(n):
+            col_r[j] = 0.0
+            col_x[j] = 0.0
+            col_y[j] = 0.0
+            col_z[j] = 0.0
+        s = 0.0
+        for i in range(bounds[c], bounds[c + 1]):
+            xi = X0[i]
+            yi = X1[i]
+            zi = X2[i]
+            rsum = 0.0
+            ax = 0.0
+            ay = 0.0
+            az = 0.0
+            row = D[i]
+            for j in range(i):
+                dx = xi - X0[j]
+                dy = yi - X1[j]
+                dz = zi - X2[j]
+                d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                delta = row[j]
+                e = d - delta
+                s += e * e
+                # delta / d, and 0 for coincident points.
+                r = delta / d if d > 0.0 else 0.0
+                rsum += r
+                ax += r * X0[j]
+                ay += r * X1[j]
+                az += r * X2[j]
+                col_r[j] += r
+                col_x[j] += r * xi
+                col_y[j] += r * yi
+                col_z[j] += r * zi
+            col_r[i] += rsum
+            col_x[i] += ax
+            col_y[i] += ay
+            col_z[i] += az
+        partial[c] = s
+    inv_n = 1.0 / n
     for i in nb.prange(n):
-        xi = X0[i]
-        yi = X1[i]
-        zi = X2[i]
         rsum = 0.0
         ax = 0.0
         ay = 0.0
         az = 0.0
-        s = 0.0
-        row = D[i]
-        for j in range(n):
-            dx = xi - X0[j]
-            dy = yi - X1[j]
-            dz = zi - X2[j]
-            d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            delta = row[j]
-            e = d - delta
-            s += e * e
-            # delta / d, and 0 for coincident points (i == j among them: delta = 0 there).
-            r = delta / d if d > 0.0 else 0.0
-            rsum += r
-            ax += r * X0[j]
-            ay += r * X1[j]
-            az += r * X2[j]
-        Y0[i] = (rsum * xi - ax) / n
-        Y1[i] = (rsum * yi - ay) / n
-        Y2[i] = (rsum * zi - az) / n
-        partial[i] = s
-    return 0.5 * partial.sum()
+        for c in range(n_chunks):
+            rsum += sums[c, 0, i]
+            ax += sums[c, 1, i]
+            ay += sums[c, 2, i]
+            az += sums[c, 3, i]
+        Y0[i] = (rsum * X0[i] - ax) * inv_n
+        Y1[i] = (rsum * X1[i] - ay) * inv_n
+        Y2[i] = (rsum * X2[i] - az) * inv_n
+    return partial.sum()
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
@@ -466,14 +570,14 @@ def _weighted_stress(D, X, W):
 
 @nb.njit(cache=True, parallel=True, nogil=True)
 def _stress_kernel(D, X):
-    """(raw stress, sum d^2) over i < j for Euclidean points X."""
+    """(raw stress, sum d^2) over the pairs j < i (the lower triangle) for Euclidean points X."""
     n, m = X.shape
     partial = np.zeros(n)
     pd2 = np.zeros(n)
     for i in nb.prange(n):
         s = 0.0
         q = 0.0
-        for j in range(i + 1, n):
+        for j in range(i):
             d2 = 0.0
             for k in range(m):
                 t = X[i, k] - X[j, k]
