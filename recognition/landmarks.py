@@ -40,7 +40,7 @@ PIXEL_MM = 0.5                  # height-map resolution for landmarks
 NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
 MOUTH_WINDOW_MM = ((-42.0, 42.0), (-82.0, -20.0))  # lateral, vertical (below the nose tip) extent searched
 CAVITY_DEPTH_MM = 8.0           # a pixel this far behind the closed-over lip surface is inside the mouth
-OPEN_GAP_MM = 6.0               # lips this far apart on the midline: mouth open
+OPEN_GAP_MM = 9.0               # lips this far apart: mouth open (db30: closed-groove dropouts 2.5-7.5, open >= 10.5)
 OPEN_AREA_MM2 = 25.0
 MIN_OPENING_WIDTH_MM = 10.0     # a mouth opening is at least this wide (dropout holes are rounder, smaller)
 OPEN_SLIT_EXTENSION_MM = 5.0    # an open mouth's slit goes at most this far beyond the opening
@@ -233,11 +233,20 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
         gap = float(np.max(top - bottom + px))
     # Closed lips often leave a thin gap with no return along the slit: it is still the contour, but not "open".
     is_open = bool(opening.sum() * px * px >= OPEN_AREA_MM2 and gap >= OPEN_GAP_MM)
+    seen = valid
+    if not is_open:
+        # A closed mouth's groove loses its steep pixels at grazing angles (a dropout hole along the slit): such a
+        # hole is no opening and must neither seed nor stop the slit. Fill the window's enclosed holes and trace
+        # the slit through them from the centre, as on a hole-free closed mouth.
+        h, seen = _fill_enclosed(h, valid)
+        cols_open = np.zeros(len(s), bool)
+        upper[:] = lower[:] = np.nan
+        gap = 0.0
     # The slit where the lips touch: concavity along t of the smoothed height.
-    hs = ndimage.gaussian_filter(np.where(valid, h, np.nanmean(h) if valid.any() else 0.0), 1.0 / px)
+    hs = ndimage.gaussian_filter(np.where(seen, h, np.nanmean(h) if seen.any() else 0.0), 1.0 / px)
     concavity = np.zeros_like(hs)
     concavity[1:-1] = (hs[2:] - 2 * hs[1:-1] + hs[:-2]) / (px * px)
-    concavity[~valid] = 0.0
+    concavity[~seen] = 0.0
     texture = None
     if hm.albedo is not None:
         texture = hm.sample(np.nan_to_num(hm.albedo, nan=0.0), grid.reshape(-1, 2)).reshape(valid.shape)
@@ -276,6 +285,22 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
         raise FacescanError("no mouth found below the nose: the lip line found lies to one side of the face's "
                             "midline; is the face turned too far, or the lower face hidden?")
     return _Mouth(s[keep], upper[keep], lower[keep], gap, is_open)
+
+
+def _fill_enclosed(h: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(h, seen): heights with the holes enclosed by valid pixels filled (smooth inpainting), and where h is set.
+
+    Holes touching the window border (face edge, neck) stay holes.
+    """
+    import cv2
+
+    holes = ndimage.binary_fill_holes(valid) & ~valid
+    if not holes.any():
+        return h, valid
+    base = float(np.nanmin(h[valid]))
+    filled = cv2.inpaint(np.where(valid, h - base, 0.0).astype(np.float32), holes.astype(np.uint8), 3,
+                         cv2.INPAINT_TELEA).astype(np.float64) + base
+    return np.where(holes, filled, h), valid | holes
 
 
 def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, texture=None):

@@ -53,7 +53,7 @@ RADIUS_MM = 85.0        # geodesic radius around nose tip and sellion (inside ch
 LIP_RADIUS_MM = 30.0    # the paper's lip mask radius
 CUT_WIDTH_MM = 2.5      # width of the band removed along a closed mouth's slit
 PIXEL_MM = 0.5
-COARSE_FACTOR = 2.2     # spacing of the coarse pass relative to the final one
+MASK_SPACING_MM = 2.5   # spacing of the mesh the geodesic mask is measured on (fixed: the border must not follow n_points)
 MAX_FILL_AREA_MM2 = 900.0   # enclosed holes up to this size (an eye's dropout) are filled in the crop
 SMALL_LOOP_MM = 150.0       # border loops of the crop shorter than this, other than the mouth, are closed
 SLIVER_DEG = 12.0            # border triangles with a smaller angle are trimmed from the crop
@@ -224,11 +224,10 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     filled = fill_interior_holes(hm, keep_open=mouth)
     region = hm.valid & ~mouth
 
-    # Pass 1: coarse mesh, to measure the mask's area.
-    area_guess = 0.55 * float(region.sum()) * pixel_mm ** 2
-    spacing = spacing_for(area_guess, n_points) * POISSON_DENSITY
-    coarse = resample(hm, region, COARSE_FACTOR * spacing, seeds=anchors, barrier=mouth, relax_iterations=1)
-    lips_c = _lip_border(coarse, hm, mouth, COARSE_FACTOR * spacing / pixel_mm)
+    # Pass 1: the mask, measured once on a mesh of fixed spacing (MASK_SPACING_MM, whatever n_points is), so the
+    # border does not move with the final resampling.
+    coarse = resample(hm, region, MASK_SPACING_MM, seeds=anchors, barrier=mouth, relax_iterations=1)
+    lips_c = _lip_border(coarse, hm, mouth, MASK_SPACING_MM / pixel_mm)
     margin_c, _ = _geodesic_margin(coarse, 2, lips_c, radius_mm, lip_radius_mm)
     inside = margin_c >= 0
     tri_in = inside[coarse.faces].mean(1)
@@ -239,18 +238,17 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     if area <= 0:
         raise FacescanError("the geodesic mask is empty: nose tip and sellion do not lie on the scanned surface")
 
-    # Pass 2: final spacing over the mask plus a margin, exact crop on it.
+    # Pass 2: the final resampling inside that fixed boundary (the zero level of the interpolated margin); the
+    # mesh is the crop, no per-vertex threshold on a re-triangulated mesh.
     spacing = spacing_for(area, n_points) * POISSON_DENSITY
     grow = _margin_image(hm, coarse, margin_c)
     from scipy import ndimage
 
-    # Holes of the coarse mesh (a dropped triangle) must not become holes of the crop: fill them.
-    region2 = region & ndimage.binary_fill_holes(np.nan_to_num(grow, nan=-np.inf) >= -2.0 * COARSE_FACTOR * spacing)
+    # Holes of the mask mesh (a dropped triangle) must not become holes of the crop: fill them.
+    region2 = region & ndimage.binary_fill_holes(np.nan_to_num(grow, nan=-np.inf) >= 0.0)
     mesh = resample(hm, region2, spacing, seeds=anchors, barrier=mouth, relax_iterations=3)
-    lips = _lip_border(mesh, hm, mouth, 1.5 * spacing / pixel_mm)
-    margin, dist = _geodesic_margin(mesh, 2, lips, radius_mm, lip_radius_mm)
-    crop = _crop(mesh, margin >= 0)
-    crop.surface = check_connected(remove_pinches(trim_border_slivers(crop.surface)))
+    crop = _crop(mesh, np.ones(mesh.n_vertices, bool))
+    crop.surface = check_connected(remove_pinches(trim_border_slivers(drop_nonmanifold(crop.surface))))
     lip_cut = _lip_border(crop.surface, hm, mouth, 1.5 * spacing / pixel_mm)
     # Small loops left by the resampling (a missing triangle or two) would change the topology: close them.
     crop.surface, closed = fill_holes(crop.surface, max_perimeter_mm=SMALL_LOOP_MM, keep_open=lip_cut)
@@ -313,6 +311,22 @@ def trim_border_slivers(surface: Surface, *, min_angle_deg: float = SLIVER_DEG, 
             break
         surface = Surface(surface.vertices, surface.faces[~thin], surface.albedo, surface.meta, surface.pixel)
     return surface
+
+
+def drop_nonmanifold(surface: Surface) -> Surface:
+    """Drop the triangles on edges shared by more than two triangles (a fold-over left by the resampling).
+
+    The gap left behind is a small loop that the crop's hole filling closes,
+    so the crop stays a manifold annulus (Euler characteristic 0).
+    """
+    F = surface.faces
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    key = E[:, 0].astype(np.int64) * (surface.n_vertices + 1) + E[:, 1]
+    _, inverse, count = np.unique(key, return_inverse=True, return_counts=True)
+    bad = (count[inverse] > 2).reshape(3, -1).any(0)
+    if not bad.any():
+        return surface
+    return Surface(surface.vertices, F[~bad], surface.albedo, surface.meta, surface.pixel)
 
 
 def remove_pinches(surface: Surface, *, rounds: int = 5) -> Surface:
