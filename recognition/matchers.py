@@ -632,3 +632,4 @@ def dissimilarity_matrix(matcher: Matcher, probes: Sequence[Signature], gallery:
         for j, g in enumerate(gallery):
             out[i, j] = matcher.dissimilarity(p, g)
     return out
+from recognition.sphere_matchers import register_sphere_matchers; register_sphere_matchers(MATCHERS)  # noqa: E402  (helper D: S^3 tangent-space matchers)

@@ -102,3 +102,45 @@ def test_confidence_interval():
     mean, half = sphere_cli.confidence_interval_95([1.0, 2.0, 3.0])
     assert mean == 2.0 and half == pytest.approx(4.302653 * 1.0 / math.sqrt(3), rel=1e-5)
     assert math.isnan(sphere_cli.confidence_interval_95([4.0])[1])
+
+
+def _sweep_forms(tiny, radius):
+    from recognition.canonical import CanonicalForm
+    files = sorted((tiny / "forms").glob(f"*.sweep-s3_R{radius}_conv_n{POINTS}.npz"))
+    return [CanonicalForm.load(f) for f in files]
+
+
+@pytest.mark.parametrize("name", ["s3-aligned", "s3-disc"])
+def test_s3_tangent_matchers_see_through_sphere_isometries(s3_result, tiny, name):
+    """An O(4) rotation-reflection of an S^3 form is the same face; another subject's form is not."""
+    from dataclasses import replace
+
+    from recognition.matchers import get_matcher
+    forms = _sweep_forms(tiny, 60)
+    assert len(forms) == 6
+    a, other = forms[0], forms[2]                      # s000_e00, s001_e00
+    q, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(4, 4)))
+    moved = replace(a, points=a.points @ q.T)
+    m = get_matcher(name)
+    sa, sm, so = m.signature(a), m.signature(moved), m.signature(other)
+    same, different = m.dissimilarity(sa, sm), m.dissimilarity(sa, so)
+    assert same < 0.05 * different, (same, different)
+    with pytest.raises(FacescanError, match="s3"):
+        m.signature(_r3_form(tiny))
+
+
+def _r3_form(tiny):
+    from recognition.canonical import CanonicalForm
+    return CanonicalForm.load(sorted((tiny / "forms").glob(f"*.r3_n{POINTS}.npz"))[0])
+
+
+def test_log_map_keeps_arcs_from_the_anchor():
+    from recognition.sphere_matchers import log_map
+    rng = np.random.default_rng(4)
+    U = rng.normal(size=(50, 4)) * 0.3 + np.array([0, 0, 0, 1.0])
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    V = log_map(U * 80.0, 0, radius=80.0)
+    arcs = 80.0 * np.arccos(np.clip(U @ U[0], -1, 1))
+    assert V.shape == (50, 3) and np.allclose(np.linalg.norm(V, axis=1), arcs, atol=1e-9)
+    with pytest.raises(FacescanError, match="radius"):
+        log_map(U, 0, radius=math.inf)
