@@ -49,6 +49,7 @@ def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRES
 
     log = TimingLog(log_path, on_record=report)
     rows = []
+    station = None
     try:
         station = ScanStation(rig, gallery)
         echo(f"\nenrolling {len(subjects)} subjects from neutral scans")
@@ -66,20 +67,29 @@ def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRES
                          "score": decision.get("score"), "correct": decision.get("name") == truth,
                          "runner_up": (decision.get("ranked") or [None, None])[1]})
     finally:
+        if station is not None:
+            station.close()
         log.close()
         rig.close()
-    summary = write_report(log_path, out_dir / "timing-report")
+    # The report is about the identification stream; enrollment also makes the canonical-form signature
+    # enrolled beside the decision one, which the signature budget does not cover (see station.DEFAULT_BUDGETS).
+    summary = write_report(log_path, out_dir / "timing-report", runs=["identify"])
     echo(f"\n{'probe':>5}  {'subject':<11} {'expression':<15} {'identified as':<14} {'score':>8}")
     for row in rows:
         score = "-" if row["score"] is None else f"{row['score']:.4f}"
         echo(f"{row['probe']:>5}  {row['subject']:<11} {row['expression']:<15} {row['identified']:<14} {score:>8}"
              f"  {'ok' if row['correct'] else 'WRONG'}")
     correct = sum(r["correct"] for r in rows)
+    median_processing = summary["processing_per_scan_median_s"]
     echo(f"\n{correct}/{len(rows)} identified correctly; processing median "
-         f"{summary['processing_median_s']:.2f} s per scan (all stages but capture; the paper: ~5 s end to end)")
+         f"{median_processing if median_processing is not None else float('nan'):.2f} s per scan "
+         f"(all stages but capture; the paper: ~5 s end to end); {summary['budget_overruns']} stage budget overruns")
     echo(f"gallery: {gallery}\ntiming report: {out_dir / 'timing-report' / 'timing.html'}")
     echo(f"demo took {time.monotonic() - start:.0f} s")
-    result = {"rows": rows, "correct": correct, "probes": len(rows), "gallery": str(gallery),
-              "timing_report": str(out_dir / "timing-report" / "timing.html"), "log": str(log_path)}
+    report_path = str(out_dir / "timing-report" / "timing.html")
+    result = {"scans": len(rows), "correct": correct, "budget_overruns": summary["budget_overruns"],
+              "budget_overruns_by_stage": {k: v["overruns"] for k, v in summary["stages"].items() if v["overruns"]},
+              "median_processing_s": median_processing, "report": report_path, "rows": rows, "probes": len(rows),
+              "gallery": str(gallery), "timing_report": report_path, "log": str(log_path)}
     (out_dir / "demo.json").write_text(json.dumps(result, indent=2, default=str))
     return result

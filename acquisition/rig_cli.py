@@ -156,6 +156,7 @@ def _stream(args) -> int:
     expressions = [e.strip() for e in args.expressions.split(",") if e.strip()]
     rig, world = _open_rig(args)
     log = TimingLog(args.log, on_record=on_record)
+    station = None
     try:
         station = ScanStation(rig, args.gallery)
         action = "identify" if args.identify else "enroll"
@@ -163,6 +164,8 @@ def _stream(args) -> int:
                            expressions=expressions)
         done = station.stream(jobs, log=log, streaming=not args.sequential)
     finally:
+        if station is not None:
+            station.close()
         log.close()
         rig.close()
     correct = 0

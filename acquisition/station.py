@@ -18,7 +18,15 @@ match       `ScanStation.decide`                            decision dict (enrol
 
 `ScanStation.scan()` runs them one after another for the console;
 `ScanStation.stream()` runs them as a `acquisition.pipeline.StreamingPipeline`,
-capture of scan k+1 overlapping the processing of scan k.
+capture of scan k+1 overlapping the processing of scan k. There the capture
+(it holds the rig), the decoder (numba, GIL-free, and it reads the 56 MB of
+frames where they already are) and the match (a few ms against the gallery)
+run in threads of this process; surface, mask, geodesics, embedding and
+signature each run in a worker process of their own (`Stage.isolate`), so their
+Python and numpy work neither waits for the capture's GIL nor makes it wait.
+For that, those stage functions are module-level (`surface_stage`, ...) and a
+scan drops what later stages do not need (the frames after decoding, the range
+grid after meshing, the full surface after cropping), keeping small previews.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Callable
 
@@ -33,7 +42,7 @@ import numpy as np
 
 from acquisition.capture import Capture
 from acquisition.patterns import PatternSpec, default_spec
-from acquisition.pipeline import Stage, StreamingPipeline, TimingLog
+from acquisition.pipeline import Stage, StageWorkers, StreamingPipeline, TimingLog
 from acquisition.surface import RangeGrid, Surface
 from facescan.errors import FacescanError
 
@@ -46,15 +55,29 @@ FORM_MATCHER = "disc"
 
 STAGES = ("capture", "decode", "surface", "mask", "geodesics", "embedding", "signature", "match")
 
-# Seconds per stage. Defaults are the paper's own stage times (its ~5 s end-to-end system, Sec. VI),
-# tightened where our issues name a figure (decode + triangulation 0.1 s, a simulated capture 10 s):
-#   surface    smoothing 0.33 s (meshing the range grid is ours, and cheap)
-#   mask       subsampling 0.08 + geodesic mask 0.10 + cropping 0.08 s, plus 0.15 s for the automatic
-#              landmarks (the paper segmented the lips by hand)
-#   geodesics  FMM 1.6 s;  embedding  40 SMACOF iterations 2.08 s
-#   match      the paper's < 5 ms was one moment comparison; ours is ICP against the whole gallery
-DEFAULT_BUDGETS = {"capture": 10.0, "decode": 0.15, "surface": 0.33, "mask": 0.41, "geodesics": 1.6,
-                   "embedding": 2.08, "signature": 0.05, "match": 0.25}
+# Seconds per stage, from one stated per-scan target: the paper's system, "overall processing time
+# about 5 sec" (Sec. VI), stage by stage. A stage doing work the paper times gets the paper's time for
+# it; work the paper does not time gets the paper's time for the operation it repeats; the match gets
+# what remains of the 5 s. Nothing here is fitted to what this code measures.
+#   decode     0.10 s: issue 3's figure for decode + triangulation of a 640x480 capture (the paper's
+#              0.90 s includes its acquisition)
+#   surface    0.33 s: the paper's smoothing (meshing the range grid is ours, and cheap)
+#   mask       0.36 s: subsampling 0.08 + geodesic mask 0.10 + cropping 0.08 s, plus 0.10 s for the
+#              automatic landmarks (the paper cut the lips by hand; finding them is distance fields and
+#              a few searches on the surface, which the paper's geodesic-mask time stands for)
+#   geodesics  1.60 s: FMM;   embedding  2.08 s: 40 SMACOF iterations
+#   signature  0.10 s: the decision signature is a geodesic disc around the sellion, i.e. the paper's
+#              geodesic-mask computation again. Enrollment also computes the re-embedded canonical form
+#              enrolled beside it (`FORM_MATCHER`): enroll scans are expected over this budget, probes not.
+#   match      0.43 s: the rest of 5 s (the paper's < 5 ms was one moment comparison; ours is ICP
+#              against the whole gallery)
+#   capture    10 s: issue 3's figure for a full simulated scan (rendering every pattern); not processing
+DEFAULT_BUDGETS = {"capture": 10.0, "decode": 0.10, "surface": 0.33, "mask": 0.36, "geodesics": 1.6,
+                   "embedding": 2.08, "signature": 0.10, "match": 0.43}
+PER_SCAN_TARGET_S = 5.0  # the paper's end-to-end processing; the processing budgets above sum to it
+
+# Stages that run in worker processes when streaming (see the module docstring).
+ISOLATED_STAGES = ("surface", "mask", "geodesics", "embedding", "signature")
 
 
 # ------------------------------------------------------------------ the stages
@@ -94,6 +117,71 @@ def embed_crop(crop, landmarks, distances: np.ndarray, *, space: str = "r3", rad
     return assemble_form(crop, landmarks, embedding, space=space, radius=radius)
 
 
+# ------------------------------------------------------------------ the stages on a scan job
+# Each takes the job, fills in its stage's output and drops what no later stage needs, so a scan that
+# moves between worker processes carries megabytes, not the 56 MB of frames or a 50 MB distance matrix.
+
+def decode_stage(job: "ScanJob") -> "ScanJob":
+    """capture -> range grid; keeps the white frame as the preview and drops the frames."""
+    capture = job.capture
+    job.grid = decode_and_triangulate(capture)
+    job.frame = np.array(capture.frames[capture.spec.white_index], dtype=np.float32)
+    job.capture_meta = dict(capture.meta)
+    job.capture = None
+    return job
+
+
+def surface_stage(job: "ScanJob") -> "ScanJob":
+    """range grid -> cleaned surface; keeps the depth map as the preview and drops the grid."""
+    grid = job.grid
+    job.depth = np.where(grid.valid, grid.points[..., 2], np.nan).astype(np.float32)
+    job.surface = surface_from_grid(grid)
+    job.grid = None
+    return job
+
+
+def mask_stage(job: "ScanJob") -> "ScanJob":
+    """cleaned surface -> (crop, landmarks); drops the full surface."""
+    job.crop, job.landmarks = landmarks_and_mask(job.surface)
+    job.surface = None
+    return job
+
+
+def geodesics_stage(job: "ScanJob") -> "ScanJob":
+    """crop -> all-pairs geodesic distances, (n, n) float64 mm."""
+    from recognition.geodesics import all_pairs
+
+    job.distances = all_pairs(job.crop.surface)
+    return job
+
+
+def embedding_stage(job: "ScanJob", *, space: str = "r3", radius: float = math.inf) -> "ScanJob":
+    """distances -> canonical form; drops the distances (50 MB at N = 2500)."""
+    job.form = embed_crop(job.crop, job.landmarks, job.distances, space=space, radius=radius)
+    job.distances = None
+    return job
+
+
+def signature_stage(job: "ScanJob", *, matcher: str, form_matcher: str | None = None) -> "ScanJob":
+    """canonical form -> the decision signature; enrollment adds the canonical-form signature enrolled beside it.
+
+    A probe only needs the decision matcher's signature (identify and verify compare that one), so the
+    form matcher's, a re-embedding run to convergence, is computed for enrollment only.
+    """
+    job.signature = _matcher(matcher).signature(job.form)
+    if job.action == "enroll" and form_matcher and form_matcher != matcher:
+        job.form_signature = _matcher(form_matcher).signature(job.form)
+    return job
+
+
+@lru_cache(maxsize=None)
+def _matcher(name: str):
+    """One matcher object per name and process (they keep per-signature caches)."""
+    from recognition.matchers import get_matcher
+
+    return get_matcher(name)
+
+
 # ------------------------------------------------------------------ one scan in flight
 
 @dataclass
@@ -112,8 +200,12 @@ class ScanJob:
     distances: np.ndarray | None = None
     form: object = None
     signature: object = None
+    form_signature: object = None        # the canonical-form signature enrolled beside the decision one
     decision: dict | None = None
     timings: dict = field(default_factory=dict)
+    frame: np.ndarray | None = None      # preview: the white frame, (H, W) float32, kept when frames are dropped
+    depth: np.ndarray | None = None      # preview: depth along camera z, (H, W) float32 mm, NaN where invalid
+    capture_meta: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -161,9 +253,10 @@ class ScanStation:
         self.matcher_name = matcher or DECISION_MATCHER
         self.matcher = get_matcher(self.matcher_name)
         self.form_matcher_name = form_matcher or FORM_MATCHER
-        self.form_matcher = None if self.form_matcher_name == self.matcher_name else get_matcher(self.form_matcher_name)
+        get_matcher(self.form_matcher_name)  # an unknown name fails here, not in a worker mid-stream
         self.threshold = threshold
         self.budgets = dict(DEFAULT_BUDGETS, **(budgets or {}))
+        self._workers: StageWorkers | None = None
         unknown = set(self.budgets) - set(STAGES)
         if unknown:
             raise FacescanError(f"unknown stages in budgets: {sorted(unknown)}; stages are {', '.join(STAGES)}")
@@ -173,44 +266,23 @@ class ScanStation:
         if job.before_capture is not None:
             job.before_capture()
         job.capture = self.rig.capture(self.spec, progress=getattr(job, "_progress", None))
-        return job
-
-    def _decode(self, job):
-        job.grid = decode_and_triangulate(job.capture)
-        return job
-
-    def _surface(self, job):
-        job.surface = surface_from_grid(job.grid)
-        return job
-
-    def _mask(self, job):
-        job.crop, job.landmarks = landmarks_and_mask(job.surface)
-        return job
-
-    def _geodesics(self, job):
-        from recognition.geodesics import all_pairs
-        job.distances = all_pairs(job.crop.surface)
-        return job
-
-    def _embedding(self, job):
-        job.form = embed_crop(job.crop, job.landmarks, job.distances, space=self.space, radius=self.radius)
-        job.distances = None  # 50 MB at N = 2500: free it once embedded
-        return job
-
-    def _signature(self, job):
-        job.signature = self.matcher.signature(job.form)
-        job.form_signature = None if self.form_matcher is None else self.form_matcher.signature(job.form)
+        job.before_capture = None  # done; and a closure could not travel to the worker processes
+        job.__dict__.pop("_progress", None)
         return job
 
     def _match(self, job):
         job.decision = self.decide(job.action, job.signature, name=job.name, form=job.form,
-                                   extra=[s for s in (getattr(job, "form_signature", None),) if s is not None])
+                                   extra=[s for s in (job.form_signature,) if s is not None])
         return job
 
     def stages(self) -> list[Stage]:
-        funcs = [self._capture, self._decode, self._surface, self._mask, self._geodesics, self._embedding,
-                 self._signature, self._match]
-        return [Stage(name, func, self.budgets[name]) for name, func in zip(STAGES, funcs)]
+        """The eight stages, with their budgets; the isolated ones are picklable module-level functions."""
+        funcs = {"capture": self._capture, "decode": decode_stage, "surface": surface_stage, "mask": mask_stage,
+                 "geodesics": geodesics_stage,
+                 "embedding": partial(embedding_stage, space=self.space, radius=self.radius),
+                 "signature": partial(signature_stage, matcher=self.matcher_name, form_matcher=self.form_matcher_name),
+                 "match": self._match}
+        return [Stage(name, funcs[name], self.budgets[name], isolate=name in ISOLATED_STAGES) for name in STAGES]
 
     # ------------------------------------------------------------------ decisions
     def decide(self, action: str, signature, *, name: str | None = None, form=None, extra=()) -> dict | None:
@@ -290,17 +362,35 @@ class ScanStation:
         return self.result_of(job)
 
     def stream(self, jobs: list[ScanJob], *, log: TimingLog | None = None, streaming: bool = True,
-               queue_size: int = 1, run_id: str | None = None):
-        """Run `jobs` through the stages as a pipeline; returns the pipeline's finished items."""
-        pipeline = StreamingPipeline(self.stages(), queue_size=queue_size, log=log, streaming=streaming, run_id=run_id)
+               queue_size: int = 1, run_id: str | None = None, processes: bool = True):
+        """Run `jobs` through the stages as a pipeline; returns the pipeline's finished items.
+
+        ``processes=False`` keeps every stage in a thread of this process (see `ISOLATED_STAGES`).
+        """
+        stages = self.stages()
+        if processes and streaming and self._workers is None:
+            self._workers = StageWorkers(stages)  # kept for the station's later streams: imports paid once
+        pipeline = StreamingPipeline(stages, queue_size=queue_size, log=log, streaming=streaming, run_id=run_id,
+                                     processes=processes, workers=self._workers if processes else None)
         return pipeline.run(jobs)
+
+    def close(self) -> None:
+        """Stop the stage worker processes (the rig is the caller's to close)."""
+        if self._workers is not None:
+            self._workers.close()
+            self._workers = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
     @staticmethod
     def result_of(job: ScanJob) -> ScanResult:
-        frame = depth = None
-        if job.capture is not None:
-            white = job.capture.spec.white_index
-            frame = job.capture.frames[white]
-        if job.grid is not None:
+        frame, depth = job.frame, job.depth
+        if frame is None and job.capture is not None:
+            frame = job.capture.frames[job.capture.spec.white_index]
+        if depth is None and job.grid is not None:
             depth = np.where(job.grid.valid, job.grid.points[..., 2], np.nan)
         return ScanResult(frame=frame, depth=depth, timings=dict(job.timings), decision=job.decision, job=job)

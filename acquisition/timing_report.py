@@ -11,6 +11,7 @@ from __future__ import annotations
 import html
 import json
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -20,8 +21,8 @@ from facescan.errors import FacescanError
 PAPER_STAGE_SECONDS = {
     "capture": None,           # the paper reports acquisition and reconstruction together
     "decode": 0.90,            # "3D surface acquisition and reconstruction"
-    "surface": 0.33 + 0.08,    # smoothing + subsampling
-    "mask": 0.10 + 0.08,       # geodesic mask + cropping
+    "surface": 0.33,           # smoothing
+    "mask": 0.08 + 0.10 + 0.08,  # subsampling (our remesh to ~2500 points is in the mask stage) + geodesic mask + cropping
     "geodesics": 1.60,         # parallel parametric FMM
     "embedding": 2.08,         # 40 SMACOF iterations
     "signature": None,
@@ -51,38 +52,63 @@ def read_log(path: str | Path) -> list[dict]:
     return records
 
 
-def summarize(records: list[dict]) -> dict:
-    """Per-stage and per-run statistics of one or more runs in `records`."""
-    runs = {}
+def summarize(records: list[dict], *, runs: Iterable[str] | None = None) -> dict:
+    """Per-stage and per-run statistics of the runs in `records` (all of them, or those named in `runs`)."""
+    if runs is not None:
+        keep = set(runs)
+        records = [r for r in records if r.get("run") in keep]
+    run_stats = {}
     for record in records:
         if record.get("type") == "run":
-            runs[record["run"]] = {"mode": record["mode"], "machine": record.get("machine", {}),
-                                   "budgets_s": record.get("budgets_s", {}), "stages": record.get("stages", [])}
+            run_stats[record["run"]] = {"mode": record["mode"], "machine": record.get("machine", {}),
+                                        "budgets_s": record.get("budgets_s", {}), "stages": record.get("stages", []),
+                                        "worker_processes": record.get("worker_processes", [])}
     for record in records:
-        if record.get("type") == "summary" and record["run"] in runs:
-            runs[record["run"]].update(scans=record["scans"], ok=record["ok"], seconds=record["seconds"],
-                                       throughput_scans_per_s=record["throughput_scans_per_s"])
+        if record.get("type") == "summary" and record["run"] in run_stats:
+            run_stats[record["run"]].update(scans=record["scans"], ok=record["ok"], seconds=record["seconds"],
+                                            throughput_scans_per_s=record["throughput_scans_per_s"],
+                                            load_average_end=record.get("load_average"))
     stage_order = []
-    for run in runs.values():
+    for run in run_stats.values():
         stage_order += [s for s in run["stages"] if s not in stage_order]
+    stage_records = [r for r in records if r.get("type") == "stage"]
     stages = {}
-    for name in stage_order or sorted({r["stage"] for r in records if r.get("type") == "stage"}):
-        rows = [r for r in records if r.get("type") == "stage" and r["stage"] == name and r["status"] == "ok"]
+    for name in stage_order or sorted({r["stage"] for r in stage_records}):
+        rows = [r for r in stage_records if r["stage"] == name and r["status"] == "ok"]
         seconds = np.array([r["seconds"] for r in rows]) if rows else np.array([np.nan])
+        cpu = [r["cpu_s"] for r in rows if r.get("cpu_s") is not None]
+        transfer = [r["transfer_s"] for r in rows if r.get("transfer_s") is not None]
         budget = next((r["budget_s"] for r in rows), None)
         stages[name] = {"n": len(rows), "median_s": float(np.median(seconds)), "p95_s": float(np.percentile(seconds, 95)),
                         "max_s": float(np.max(seconds)), "budget_s": budget,
+                        "cpu_median_s": float(np.median(cpu)) if cpu else None,
+                        "transfer_median_s": float(np.median(transfer)) if transfer else None,
+                        "where": sorted({r.get("where", "thread") for r in rows}),
                         "overruns": int(sum(r["overrun"] for r in rows)),
                         "within_budget_on_median": bool(budget is not None and np.median(seconds) <= budget),
                         "paper_s": PAPER_STAGE_SECONDS.get(name)}
     scans = [r for r in records if r.get("type") == "scan"]
-    latency = np.array([s["latency_s"] for s in scans if s["status"] == "ok"]) if scans else np.array([])
+    ok_scans = [s for s in scans if s["status"] == "ok"]
+    for name, run in run_stats.items():
+        latency = [s["latency_s"] for s in ok_scans if s["run"] == name]
+        run["latency_median_s"] = float(np.median(latency)) if latency else None
+        run["latency_p95_s"] = float(np.percentile(latency, 95)) if latency else None
+    latency = np.array([s["latency_s"] for s in ok_scans])
+    # Processing per scan: the sum of its stages but the capture, for scans that went through every stage.
+    per_scan: dict = {}
+    for r in stage_records:
+        if r["stage"] != "capture":
+            per_scan.setdefault((r["run"], r["scan"]), []).append(r)
+    processing = [sum(r["seconds"] for r in rows) for rows in per_scan.values()
+                  if all(r["status"] == "ok" for r in rows) and len(rows) == len(stages) - ("capture" in stages)]
     return {
-        "runs": runs, "stages": stages,
-        "scans": len(scans), "failed_scans": sum(s["status"] != "ok" for s in scans),
+        "runs": run_stats, "stages": stages,
+        "scans": len(scans), "failed_scans": len(scans) - len(ok_scans),
         "latency_median_s": float(np.median(latency)) if latency.size else None,
         "latency_p95_s": float(np.percentile(latency, 95)) if latency.size else None,
         "processing_median_s": float(sum(v["median_s"] for k, v in stages.items() if k != "capture")),
+        "processing_per_scan_median_s": float(np.median(processing)) if processing else None,
+        "budget_overruns": int(sum(r["overrun"] for r in stage_records if r["status"] == "ok")),
         "paper_total_s": PAPER_TOTAL_SECONDS,
     }
 
@@ -118,11 +144,14 @@ def plot_stage_bars(summary: dict, path: Path) -> Path:
     return path
 
 
-def write_report(log_path: str | Path, out_dir: str | Path) -> dict:
-    """Write timing.json, timing.png and timing.html for the run log at `log_path`; returns the summary."""
+def write_report(log_path: str | Path, out_dir: str | Path, *, runs: Iterable[str] | None = None) -> dict:
+    """Write timing.json, timing.png and timing.html for the run log at `log_path` (all runs, or `runs`).
+
+    Returns the summary.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary = summarize(read_log(log_path))
+    summary = summarize(read_log(log_path), runs=runs)
     summary["log"] = str(log_path)
     (out_dir / "timing.json").write_text(json.dumps(summary, indent=2))
     plot_stage_bars(summary, out_dir / "timing.png")
@@ -137,11 +166,14 @@ def _html(summary: dict) -> str:
     rows = "".join(
         f"<tr class='{'over' if not s['within_budget_on_median'] else ''}'><td>{html.escape(n)}</td><td>{s['n']}</td>"
         f"<td>{fmt(s['median_s'])}</td><td>{fmt(s['p95_s'])}</td><td>{fmt(s['budget_s'])}</td>"
-        f"<td>{s['overruns']}</td><td>{fmt(s['paper_s'])}</td></tr>"
+        f"<td>{s['overruns']}</td><td>{fmt(s['paper_s'])}</td><td>{fmt(s.get('cpu_median_s'))}</td>"
+        f"<td>{fmt(s.get('transfer_median_s'))}</td><td>{html.escape(', '.join(s.get('where', [])))}</td></tr>"
         for n, s in summary["stages"].items())
     runs = "".join(
         f"<tr><td>{html.escape(k)}</td><td>{r['mode']}</td><td>{r.get('scans', '?')}</td><td>{r.get('ok', '?')}</td>"
-        f"<td>{fmt(r.get('seconds'))}</td><td>{fmt(r.get('throughput_scans_per_s'), ' scans/s')}</td></tr>"
+        f"<td>{fmt(r.get('seconds'))}</td><td>{fmt(r.get('throughput_scans_per_s'), ' scans/s')}</td>"
+        f"<td>{fmt(r.get('latency_median_s'))}</td><td>{fmt(r.get('latency_p95_s'))}</td>"
+        f"<td>{html.escape(str(r.get('load_average_end', '')))}</td></tr>"
         for k, r in summary["runs"].items())
     machine = next(iter(summary["runs"].values()), {}).get("machine", {})
     machine_rows = "".join(f"<tr><td>{html.escape(str(k))}</td><td>{html.escape(str(v))}</td></tr>" for k, v in machine.items())
@@ -154,8 +186,14 @@ tr.over td{{background:#fde2e2}}</style></head><body>
 Latency median {fmt(summary['latency_median_s'])}, p95 {fmt(summary['latency_p95_s'])};
 processing (all stages but capture) {fmt(summary['processing_median_s'])} on the median, against the paper's
 about {summary['paper_total_s']:.0f} s end to end.</p>
-<h2>Stages</h2><table><tr><th>stage</th><th>n</th><th>median</th><th>p95</th><th>budget</th><th>overruns</th><th>paper</th></tr>{rows}</table>
+<h2>Stages</h2><p>Seconds of each stage's function where it ran (a worker process or a thread of the
+station); CPU is that worker's CPU time (all its threads), or the calling thread's for a thread stage;
+transfer is the time spent moving the scan into and out of a worker process. Budgets come from the paper's
+stage times for a 5 s scan (see <code>acquisition/station.py</code>).</p>
+<table><tr><th>stage</th><th>n</th><th>median</th><th>p95</th><th>budget</th><th>overruns</th><th>paper</th>
+<th>CPU median</th><th>transfer median</th><th>where</th></tr>{rows}</table>
 <img src="timing.png" alt="stage times against budget">
-<h2>Runs</h2><table><tr><th>run</th><th>mode</th><th>scans</th><th>ok</th><th>wall time</th><th>throughput</th></tr>{runs}</table>
+<h2>Runs</h2><table><tr><th>run</th><th>mode</th><th>scans</th><th>ok</th><th>wall time</th><th>throughput</th>
+<th>latency median</th><th>latency p95</th><th>load average at the end</th></tr>{runs}</table>
 <h2>Machine</h2><table>{machine_rows}</table></body></html>
 """

@@ -81,6 +81,9 @@ def register(tree) -> None:
     p.add_argument("--subjects", type=int, default=3, help="simulated subjects to enroll (default 3)")
     p.add_argument("--virtual", action="store_true",
                    help="skip the coded-light rig: scans from the fast virtual range scanner instead")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON summary on stdout (scans, correct, budget_overruns, median_processing_s, "
+                        "report); the progress and the table go to stderr")
     p.set_defaults(func=cmd_demo)
 
 
@@ -322,17 +325,21 @@ def run_demo(out_dir: str | Path, *, n_subjects: int = 3, method: str = "r3", ma
 
 
 def cmd_demo(args) -> int:
+    as_json = getattr(args, "json", False)
+    echo = (lambda *a, **k: print(*a, file=sys.stderr, **k)) if as_json else print
     if args.virtual:
-        demo = lambda out: run_demo(out, n_subjects=args.subjects)  # noqa: E731
+        demo = lambda out: run_demo(out, n_subjects=args.subjects, echo=echo)  # noqa: E731
     else:
         from acquisition.demo import SUBJECTS, run_demo as run_scanner_demo
         seeds = (SUBJECTS + tuple(range(40, 40 + max(args.subjects - len(SUBJECTS), 0))))[: args.subjects]
-        demo = lambda out: run_scanner_demo(out, subjects=seeds)  # noqa: E731
+        demo = lambda out: run_scanner_demo(out, subjects=seeds, echo=echo)  # noqa: E731
     if args.out:
-        demo(args.out)
+        result = demo(args.out)
     else:
         with tempfile.TemporaryDirectory(prefix="facescan-demo-") as tmp:
-            demo(tmp)
-        print("(those files were in a temporary folder, now removed: pass --out DIR to keep the gallery, "
-              "the run log and the timing report)")
+            result = demo(tmp)
+        echo("(those files were in a temporary folder, now removed: pass --out DIR to keep the gallery, "
+             "the run log and the timing report)")
+    if as_json:
+        print(json.dumps(result, indent=2, default=str))
     return 0

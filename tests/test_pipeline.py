@@ -1,7 +1,8 @@
-"""The streaming pipeline: overlap, order, back-pressure, budgets, failures and the timing log."""
+"""The streaming pipeline: overlap, order, back-pressure, budgets, failures, worker processes and the timing log."""
 
 import json
 import time
+from pathlib import Path
 
 import pytest
 
@@ -90,3 +91,105 @@ def test_bad_configuration_is_refused():
         StreamingPipeline([])
     with pytest.raises(ValueError):
         StreamingPipeline([Stage("a", lambda v: v, 1.0)], queue_size=0)
+
+
+# ------------------------------------------------------------------ stages in worker processes
+# Module-level, so the worker processes (spawned) can import them by name.
+
+def add_pid(value):
+    import os
+    return value + [os.getpid()]
+
+
+def scale_big(value):
+    return value * 2.0  # a > 1 MiB array: it crosses the processes through shared memory
+
+
+def fail_on_one(value):
+    if value[0] == 1:
+        raise ValueError("no face in view")
+    return value + ["ok"]
+
+
+def die_on_one(value):
+    import os
+    if value[0] == 1:
+        os._exit(3)  # a crash the worker cannot report: its stage thread must notice
+    return value + ["ok"]
+
+
+def test_isolated_stages_run_in_their_own_processes_in_order():
+    import os
+    stages = [Stage("capture", sleeper(0.01, "c"), 1.0), Stage("a", add_pid, 1.0, isolate=True),
+              Stage("b", add_pid, 1.0, isolate=True), Stage("match", sleeper(0.0, "m"), 1.0)]
+    log = TimingLog(None)
+    done = StreamingPipeline(stages, log=log).run([[k] for k in range(5)])
+    values = [item.value for item in done]
+    assert [v[0] for v in values] == list(range(5)) and all(v[1] == "c" and v[4] == "m" for v in values)
+    pids_a, pids_b = {v[2] for v in values}, {v[3] for v in values}
+    assert len(pids_a) == 1 and len(pids_b) == 1 and pids_a != pids_b and os.getpid() not in pids_a | pids_b
+    where = {r["stage"]: r["where"] for r in log.records if r["type"] == "stage"}
+    assert where == {"capture": "thread", "a": "process", "b": "process", "match": "thread"}
+
+
+def test_big_arrays_cross_through_shared_memory_and_are_freed():
+    import numpy as np
+    from acquisition.pipeline import pack, release, unpack
+
+    big = np.arange(400_000, dtype=np.float64).reshape(-1, 4)  # 3.2 MB
+    packed = pack({"big": big, "small": np.ones(3)})
+    assert len(packed.blocks) == 1 and packed.blocks[0][1] == big.nbytes
+    name = packed.blocks[0][0]
+    assert (Path("/dev/shm") / name).exists()
+    back = unpack(packed)
+    np.testing.assert_array_equal(back["big"], big)
+    back["big"][0, 0] = -1.0  # a private, writable copy
+    np.testing.assert_array_equal(unpack(packed)["big"], big)
+    release(packed)
+    assert not (Path("/dev/shm") / name).exists()
+    release(packed)  # idempotent
+
+    stages = [Stage("src", lambda v: v, 1.0), Stage("x2", scale_big, 1.0, isolate=True),
+              Stage("x2 again", scale_big, 1.0, isolate=True)]
+    done = StreamingPipeline(stages).run([big, big + 1.0])
+    np.testing.assert_array_equal(done[0].value, big * 4.0)
+    np.testing.assert_array_equal(done[1].value, (big + 1.0) * 4.0)
+
+
+def test_a_failing_isolated_stage_fails_its_scan_keeps_its_last_value_and_the_stream_goes_on():
+    log = TimingLog(None)
+    stages = [Stage("decode", sleeper(0.0, "d"), 1.0), Stage("mask", fail_on_one, 1.0, isolate=True),
+              Stage("match", sleeper(0.0, "m"), 1.0)]
+    done = StreamingPipeline(stages, log=log).run([[0], [1], [2]])
+    assert done[1].error == "mask: no face in view" and done[1].value == [1, "d"]
+    assert done[0].value == [0, "d", "ok", "m"] and done[2].value == [2, "d", "ok", "m"]
+    assert not any(r["stage"] == "match" and r["scan"] == 1 for r in log.records if r["type"] == "stage")
+
+
+def test_a_worker_that_dies_fails_its_scan_clearly_and_is_restarted():
+    stages = [Stage("decode", sleeper(0.0, "d"), 1.0), Stage("geodesics", die_on_one, 1.0, isolate=True)]
+    done = StreamingPipeline(stages).run([[0], [1], [2]])
+    assert "worker process of stage 'geodesics' died (exit code 3" in done[1].error
+    assert done[1].value == [1, "d"]  # nothing half-processed, the input is intact
+    assert done[0].value == [0, "d", "ok"] and done[2].value == [2, "d", "ok"]
+
+
+def test_a_scan_that_cannot_travel_to_a_worker_fails_clearly():
+    stages = [Stage("capture", lambda v: v, 1.0), Stage("surface", add_pid, 1.0, isolate=True)]
+    done = StreamingPipeline(stages).run([[0], [lambda: None], [2]])
+    assert done[1].error.startswith("surface: the scan cannot be passed to its worker process")
+    assert done[0].error is None and done[2].error is None
+
+
+def test_workers_can_be_kept_across_runs_and_threads_mode_uses_none():
+    from acquisition.pipeline import StageWorkers
+    stages = [Stage("src", lambda v: v, 1.0), Stage("a", add_pid, 1.0, isolate=True)]
+    with StageWorkers(stages) as workers:
+        first = StreamingPipeline(stages, workers=workers).run([[0]])
+        second = StreamingPipeline(stages, workers=workers).run([[1]])
+        assert first[0].value[1] == second[0].value[1]  # the same worker process served both runs
+        assert workers.get("a").process.is_alive()
+    assert not workers.processes
+    import os
+    threads = StreamingPipeline(stages, processes=False).run([[0]])
+    assert threads[0].value[1] == os.getpid()

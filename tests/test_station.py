@@ -2,12 +2,13 @@
 
 import time
 
+import numpy as np
 import pytest
 
 from acquisition.pipeline import TimingLog
 from acquisition.rig import EmulatedSerialRig
 from acquisition.rig_cli import stream_jobs
-from acquisition.station import STAGES, ScanStation
+from acquisition.station import ISOLATED_STAGES, STAGES, ScanStation
 from facescan.errors import FacescanError
 from recognition.gallery import Gallery
 from sim.firmware import FaultPlan
@@ -23,9 +24,12 @@ def enroll_stream(world, gallery_path, faults, *, reply_timeout=1.0, retries=1, 
     rig = EmulatedSerialRig(world, faults=faults, reply_timeout=reply_timeout, retries=retries, exposure_us=0)
     log = TimingLog(None)
     try:
-        station = ScanStation(rig, gallery_path)
-        jobs = stream_jobs(world, runs=runs, action="enroll", name="subject", subject_seeds=[5, 6], expressions=["neutral"])
-        done = station.stream(jobs, log=log)
+        with ScanStation(rig, gallery_path) as station:
+            jobs = stream_jobs(world, runs=runs, action="enroll", name="subject", subject_seeds=[5, 6],
+                               expressions=["neutral"])
+            # Rig faults end in the capture, in this process: the processing stages stay in threads here
+            # (worker processes are covered by the stream test below).
+            done = station.stream(jobs, log=log, processes=False)
     finally:
         rig.close()
     return done, log
@@ -63,3 +67,44 @@ def test_station_refuses_a_file_that_is_not_a_gallery(world, tmp_path):
     with pytest.raises(FacescanError):
         ScanStation(SimRig(world), path)
     assert path.read_bytes() == b"this is not a gallery" * 100  # nothing overwritten
+
+
+def test_stream_through_worker_processes_enrolls_and_identifies(world, tmp_path):
+    """The real stages, isolated ones in worker processes: the right person, previews kept, frames dropped."""
+    rig = EmulatedSerialRig(world, exposure_us=0)
+    log = TimingLog(None)
+    try:
+        with ScanStation(rig, tmp_path / "g.sqlite") as station:
+            enrolled = station.stream(stream_jobs(world, runs=1, action="enroll", name="subject", subject_seeds=[6],
+                                                  expressions=["neutral"]), log=log, run_id="enroll")
+            probes = station.stream(stream_jobs(world, runs=1, action="identify", name=None, subject_seeds=[6],
+                                                expressions=["smile_mild"]), log=log, run_id="identify")
+    finally:
+        rig.close()
+    assert [item.error for item in enrolled + probes] == [None, None]
+    probe = probes[0].value
+    assert probe.decision["verdict"] == "IDENTIFIED" and probe.decision["name"] == "subject-6"
+    assert probe.capture is None and probe.grid is None and probe.distances is None  # dropped on the way
+    assert probe.frame.shape == (240, 320) and probe.depth.shape == (240, 320) and np.isfinite(probe.depth).any()
+    assert probe.form_signature is None and enrolled[0].value.form_signature is not None  # enrollment only
+    where = {r["stage"]: r["where"] for r in log.records if r.get("type") == "stage"}
+    assert where == {s: "process" if s in ISOLATED_STAGES else "thread" for s in STAGES}
+    with Gallery.open(tmp_path / "g.sqlite") as g:
+        assert len(g) == 1
+
+
+def test_isolated_stage_functions_can_travel_to_worker_processes(world, tmp_path):
+    import pickle
+    from acquisition.rig import SimRig
+    station = ScanStation(SimRig(world), tmp_path / "g.sqlite")
+    for stage in station.stages():
+        if stage.isolate:
+            assert pickle.loads(pickle.dumps(stage.func)) is not None
+    assert {s.name for s in station.stages() if s.isolate} == set(ISOLATED_STAGES)
+
+
+def test_default_budgets_add_up_to_the_per_scan_target():
+    from acquisition.station import DEFAULT_BUDGETS, PER_SCAN_TARGET_S
+    processing = sum(v for k, v in DEFAULT_BUDGETS.items() if k != "capture")
+    assert processing == pytest.approx(PER_SCAN_TARGET_S)
+    assert set(DEFAULT_BUDGETS) == set(STAGES)
