@@ -73,6 +73,12 @@ CHORD_TOL = 1e-4
 INIT_SMACOF_ITERATIONS = 0
 # L-BFGS memory (pairs of steps and gradient changes kept).
 LBFGS_MEMORY = 12
+# Backtracking steps before the line search gives up, and the relative decrease per iteration
+# below which the float32 objective (4e-8 relative rounding) cannot tell progress from noise:
+# with tol=None the optimizer stops there instead of spending the budget on failed line searches
+# (measured: 40-iteration S^2 runs cost 10x a converged one without this floor).
+LINE_SEARCH_TRIES = 20
+RESOLUTION = 1e-9
 # Reassociation and contraction only (no 'nnan'/'ninf': the kernels rely on exact guards).
 _FAST = {"reassoc", "contract", "arcp", "nsz"}
 
@@ -91,7 +97,8 @@ def embed_s3(D, *, radius: float, iterations: int = DEFAULT_ITERATIONS, tol: flo
         Maximum L-BFGS iterations.
     tol : float or None
         Stop when the relative decrease of sigma over an iteration falls below `tol`
-        (None: run until `iterations` or until L-BFGS finds no descent).
+        (None: run until `iterations`, until L-BFGS finds no descent, or until the decrease
+        falls below the float32 objective's resolution, `RESOLUTION`).
     init : (n, 3) float mm (an R^3 form, mapped onto the sphere) or (n, 4) float (points on
         or near the sphere, projected), or None (R^3 SMACOF, then mapped).
 
@@ -410,7 +417,7 @@ def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memor
             slope = _dot(g, p)
             step = 1.0 / max(float(np.sqrt(-slope)), 1e-300)
         accepted = False
-        for _ in range(30):
+        for _ in range(LINE_SEARCH_TRIES):
             y_new = y + step * p
             f_new, g_new = objective(y_new)
             f_new *= scale
@@ -432,8 +439,8 @@ def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memor
         y, f, g = y_new, f_new, g_new
         record(last["A"], last["f"])
         step = 1.0
-        if tol is not None and decrease < tol:
-            return y, it, 0, "relative decrease below tol"
+        if decrease < (tol if tol is not None else RESOLUTION):
+            return y, it, 0, "relative decrease below tol" if tol is not None else "decrease below float32 resolution"
     return y, iterations, 1, "iteration budget used"
 
 
