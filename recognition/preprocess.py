@@ -63,8 +63,92 @@ def view_frame(surface: Surface) -> np.ndarray:
     return np.diag([1.0, -1.0, -1.0])
 
 
+@numba.njit(cache=True, nogil=True)
+def _edge_table(faces, n):
+    """Per-vertex sorted neighbour lists of a triangle list, in one O(m) pass (no global sort).
+
+    Returns CSR rows ``ptr`` (n + 1,) and, per entry (v, x): ``nbr`` x, ``count`` the number of
+    triangles holding the edge v-x, and ``outgoing`` whether some triangle runs v -> x.
+    Corners of degenerate triangles (a repeated vertex) are not handled: see `_mesh_edges`.
+    """
+    m = faces.shape[0]
+    start = np.zeros(n + 1, np.int64)
+    for t in range(m):
+        for k in range(3):
+            start[faces[t, k] + 1] += 1
+    for v in range(n):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    corner = np.empty(3 * m, np.int64)      # incidences grouped by vertex: 3 * triangle + corner
+    for t in range(m):
+        for k in range(3):
+            v = faces[t, k]
+            corner[fill[v]] = 3 * t + k
+            fill[v] += 1
+    ptr = np.zeros(n + 1, np.int64)
+    nbr = np.empty(6 * m, np.int64)
+    count = np.empty(6 * m, np.int32)
+    outgoing = np.empty(6 * m, np.bool_)
+    e = 0
+    for v in range(n):
+        first = e
+        for q in range(start[v], start[v + 1]):
+            t = corner[q] // 3
+            k = corner[q] % 3
+            for side in range(2):
+                x = faces[t, (k + 1) % 3] if side == 0 else faces[t, (k + 2) % 3]
+                found = -1
+                for r in range(first, e):
+                    if nbr[r] == x:
+                        found = r
+                        break
+                if found < 0:
+                    # insertion keeps the row sorted
+                    r = e
+                    while r > first and nbr[r - 1] > x:
+                        nbr[r] = nbr[r - 1]
+                        count[r] = count[r - 1]
+                        outgoing[r] = outgoing[r - 1]
+                        r -= 1
+                    nbr[r] = x
+                    count[r] = 0
+                    outgoing[r] = False
+                    found = r
+                    e += 1
+                count[found] += 1
+                if side == 0:
+                    outgoing[found] = True
+        ptr[v + 1] = e
+    return ptr, nbr[:e], count[:e], outgoing[:e]
+
+
+def _mesh_edges(faces: np.ndarray, n_vertices: int | None = None):
+    """`_edge_table` of `faces` (m, 3), or None for meshes it does not handle (degenerate triangles)."""
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    if len(faces) and ((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])).any():
+        return None
+    n = (int(faces.max()) + 1 if len(faces) else 0) if n_vertices is None else int(n_vertices)
+    return _edge_table(faces, n)
+
+
+def _row_of_entries(ptr: np.ndarray) -> np.ndarray:
+    """(e,) int64 row index of each CSR entry."""
+    return np.repeat(np.arange(len(ptr) - 1, dtype=np.int64), np.diff(ptr))
+
+
 def unique_edges(faces: np.ndarray) -> np.ndarray:
-    """(e, 2) int64 undirected edges (sorted pairs) of a triangle list (m, 3)."""
+    """(e, 2) int64 undirected edges (sorted pairs) of a triangle list (m, 3), in ascending order."""
+    table = _mesh_edges(faces)
+    if table is None:
+        return _unique_edges_sorting(faces)
+    ptr, nbr, _, _ = table
+    row = _row_of_entries(ptr)
+    upper = nbr > row
+    return np.stack([row[upper], nbr[upper]], 1)
+
+
+def _unique_edges_sorting(faces: np.ndarray) -> np.ndarray:
+    """`unique_edges` by sorting integer keys (any triangle list, degenerate ones included)."""
     half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     lo, hi = half.min(1), half.max(1)
     base = int(hi.max()) + 1 if len(hi) else 1
@@ -75,19 +159,40 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
 
 
 def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sparse.csr_matrix:
-    """(n, n) symmetric 0/1 CSR matrix of mesh edges."""
-    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    rows, cols = np.r_[half[:, 0], half[:, 1]], np.r_[half[:, 1], half[:, 0]]
-    A = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
-    A.data[:] = 1.0  # shared edges were summed
+    """(n, n) symmetric 0/1 CSR matrix of mesh edges (sorted indices)."""
+    table = _mesh_edges(faces, n_vertices)
+    if table is None:
+        half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        rows, cols = np.r_[half[:, 0], half[:, 1]], np.r_[half[:, 1], half[:, 0]]
+        A = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, n_vertices))
+        A.data[:] = 1.0  # shared edges were summed
+        return A
+    ptr, nbr, _, _ = table
+    A = sparse.csr_matrix((np.ones(len(nbr)), nbr, ptr), shape=(n_vertices, n_vertices))
+    A.has_sorted_indices = True
     return A
 
 
 def boundary_half_edges(faces: np.ndarray) -> np.ndarray:
-    """(b, 2) int64 directed edges (a, b) whose triangle has no neighbour across them (mesh border)."""
+    """(b, 2) int64 directed edges (a, b) whose triangle has no neighbour across them (mesh border).
+
+    Ordered by their undirected edge (min, max) ascending.
+    """
+    if len(faces) == 0:
+        return np.zeros((0, 2), np.int64)
+    table = _mesh_edges(faces)
+    if table is None:
+        return _boundary_half_edges_sorting(faces)
+    ptr, nbr, count, outgoing = table
+    row = _row_of_entries(ptr)
+    pick = (nbr > row) & (count == 1)
+    a, b, forward = row[pick], nbr[pick], outgoing[pick]
+    return np.stack([np.where(forward, a, b), np.where(forward, b, a)], 1)
+
+
+def _boundary_half_edges_sorting(faces: np.ndarray) -> np.ndarray:
+    """`boundary_half_edges` by sorting integer keys (any triangle list, degenerate ones included)."""
     half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    if len(half) == 0:
-        return half
     base = int(half.max()) + 1
     key = half.min(1) * base + half.max(1)
     order = np.argsort(key, kind="stable")
@@ -127,12 +232,31 @@ def face_components(surface: Surface) -> tuple[int, np.ndarray]:
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit area-weighted vertex normals (zero for unused vertices)."""
-    face_normal = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    m = len(faces)
-    incidence = sparse.csr_matrix((np.ones(3 * m), (faces.ravel(), np.repeat(np.arange(m), 3))),
-                                  shape=(len(vertices), m))
-    normal = incidence @ face_normal
+    normal = _summed_face_normals(np.ascontiguousarray(vertices, dtype=np.float64),
+                                  np.ascontiguousarray(faces, dtype=np.int64))
     return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+
+
+@numba.njit(cache=True, nogil=True)
+def _summed_face_normals(vertices, faces):
+    """(n, 3) sum of the (twice-area) normals of each vertex's triangles, added in triangle order."""
+    out = np.zeros((vertices.shape[0], 3))
+    for t in range(faces.shape[0]):
+        a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+        u0 = vertices[b, 0] - vertices[a, 0]
+        u1 = vertices[b, 1] - vertices[a, 1]
+        u2 = vertices[b, 2] - vertices[a, 2]
+        w0 = vertices[c, 0] - vertices[a, 0]
+        w1 = vertices[c, 1] - vertices[a, 1]
+        w2 = vertices[c, 2] - vertices[a, 2]
+        n0 = u1 * w2 - u2 * w1
+        n1 = u2 * w0 - u0 * w2
+        n2 = u0 * w1 - u1 * w0
+        for v in (a, b, c):
+            out[v, 0] += n0
+            out[v, 1] += n1
+            out[v, 2] += n2
+    return out
 
 
 def surface_area(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -442,19 +566,59 @@ def smooth(surface: Surface, *, iterations: int = 5, lam: float = 0.5, mu: float
     """Taubin lambda|mu smoothing (uniform Laplacian, border vertices fixed): removes noise without shrinking."""
     if iterations <= 0:
         return surface
-    A = vertex_adjacency(surface.faces, surface.n_vertices)
-    degree = np.asarray(A.sum(axis=1)).ravel()
-    movable = degree > 0
-    movable[boundary_half_edges(surface.faces).ravel()] = False
-    W = sparse.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1), 0.0)) @ A
-    v = surface.vertices.copy()
-    for _ in range(iterations):
-        for step in (lam, mu):
-            delta = W @ v - v
-            v[movable] += step * delta[movable]
+    table = _mesh_edges(surface.faces, surface.n_vertices)
     out = surface.copy()
-    out.vertices = v
+    if table is None:  # degenerate triangles: the sparse-matrix way
+        A = vertex_adjacency(surface.faces, surface.n_vertices)
+        degree = np.asarray(A.sum(axis=1)).ravel()
+        movable = degree > 0
+        movable[boundary_half_edges(surface.faces).ravel()] = False
+        W = sparse.diags(np.where(degree > 0, 1.0 / np.maximum(degree, 1), 0.0)) @ A
+        v = surface.vertices.copy()
+        for _ in range(iterations):
+            for step in (lam, mu):
+                delta = W @ v - v
+                v[movable] += step * delta[movable]
+        out.vertices = v
+        return out
+    ptr, nbr, count, _ = table
+    movable = np.diff(ptr) > 0
+    movable[_row_of_entries(ptr)[count == 1]] = False   # border vertices (an edge with one triangle)
+    out.vertices = _taubin(np.array(surface.vertices, dtype=np.float64), ptr, nbr, movable, int(iterations),
+                           float(lam), float(mu))
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _taubin(v, ptr, nbr, movable, iterations, lam, mu):
+    """Taubin rounds in place on v (n, 3): v += step (mean of neighbours - v), Jacobi-style, movable vertices only."""
+    n = v.shape[0]
+    target = np.empty_like(v)
+    for _ in range(iterations):
+        for r in range(2):
+            step = lam if r == 0 else mu
+            for i in range(n):
+                if not movable[i]:
+                    continue
+                w = 1.0 / (ptr[i + 1] - ptr[i])
+                a0 = 0.0
+                a1 = 0.0
+                a2 = 0.0
+                # Descending neighbour order: the order scipy's (diag @ A) @ v summed in before (same bits).
+                for k in range(ptr[i + 1] - 1, ptr[i] - 1, -1):
+                    j = nbr[k]
+                    a0 += w * v[j, 0]
+                    a1 += w * v[j, 1]
+                    a2 += w * v[j, 2]
+                target[i, 0] = v[i, 0] + step * (a0 - v[i, 0])
+                target[i, 1] = v[i, 1] + step * (a1 - v[i, 1])
+                target[i, 2] = v[i, 2] + step * (a2 - v[i, 2])
+            for i in range(n):
+                if movable[i]:
+                    v[i, 0] = target[i, 0]
+                    v[i, 1] = target[i, 1]
+                    v[i, 2] = target[i, 2]
+    return v
 
 
 def keep_main_pieces(surface: Surface, *, min_fraction: float = 0.05) -> tuple[Surface, int]:
@@ -559,63 +723,163 @@ def _flip_to_delaunay(P: np.ndarray, F: np.ndarray, uv: np.ndarray, max_rounds: 
 
     A flip is taken only if both new triangles keep a positive orientation in
     the image plane `uv` (no fold-over) and the new edge does not exist yet.
+    Each round flips an independent set (a triangle takes part in at most one
+    flip: the one with the largest excess), so the result does not depend on
+    the order the edges are visited in.
     """
-    F = F.copy()
+    return _flip_rounds(np.ascontiguousarray(P, dtype=np.float64), np.array(F, dtype=np.int64),
+                        np.ascontiguousarray(uv, dtype=np.float64), int(max_rounds))
+
+
+@numba.njit(cache=True, nogil=True)
+def _corner_angle(P, at, p, q):
+    """Angle (radians) at vertex `at` between the edges to p and q (3-D)."""
+    x0 = P[p, 0] - P[at, 0]
+    x1 = P[p, 1] - P[at, 1]
+    x2 = P[p, 2] - P[at, 2]
+    y0 = P[q, 0] - P[at, 0]
+    y1 = P[q, 1] - P[at, 1]
+    y2 = P[q, 2] - P[at, 2]
+    norm = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) * np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    cos = (x0 * y0 + x1 * y1 + x2 * y2) / max(norm, 1e-300)
+    return np.arccos(min(max(cos, -1.0), 1.0))
+
+
+@numba.njit(cache=True, nogil=True)
+def _orient2(uv, p, q, r):
+    return (uv[q, 0] - uv[p, 0]) * (uv[r, 1] - uv[p, 1]) - (uv[q, 1] - uv[p, 1]) * (uv[r, 0] - uv[p, 0])
+
+
+@numba.njit(cache=True, nogil=True)
+def _flip_rounds(P, F, uv, max_rounds):
+    """`_flip_to_delaunay` in place on F (m, 3); returns F."""
+    n = P.shape[0]
+    m = F.shape[0]
+    start = np.zeros(n + 1, np.int64)
+    out_h = np.empty(3 * m, np.int64)       # half-edges grouped by their start vertex: h = k * m + t
+    fill = np.empty(n, np.int64)
+    cand = np.empty(3 * m, np.int64)
+    twin_of = np.empty(3 * m, np.int64)
+    excess = np.empty(3 * m)
+    fresh = np.empty(3 * m, np.bool_)
+    best = np.empty(m)
+    count = np.empty(m, np.int64)
     for _ in range(max_rounds):
-        m = len(F)
-        half = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        opposite = np.concatenate([F[:, 2], F[:, 0], F[:, 1]])
-        face = np.tile(np.arange(m), 3)
-        key = half[:, 0] * len(P) + half[:, 1]
-        twin_key = half[:, 1] * len(P) + half[:, 0]
-        order = np.argsort(key)
-        pos = np.searchsorted(key[order], twin_key)
-        pos = np.minimum(pos, len(order) - 1)
-        twin = order[pos]
-        has = key[twin] == twin_key
-        idx = np.flatnonzero(has & (half[:, 0] < half[:, 1]))
-        if idx.size == 0:
+        # Outgoing half-edges per vertex (edge k of triangle t runs F[t, k] -> F[t, (k + 1) % 3]).
+        start[:] = 0
+        for t in range(m):
+            for k in range(3):
+                start[F[t, k] + 1] += 1
+        for v in range(n):
+            start[v + 1] += start[v]
+        fill[:] = start[:n]
+        for k in range(3):
+            for t in range(m):
+                v = F[t, k]
+                out_h[fill[v]] = k * m + t
+                fill[v] += 1
+        sign_sum = 0.0
+        for t in range(m):
+            sign_sum += _orient2(uv, F[t, 0], F[t, 1], F[t, 2])
+        sign = 1.0 if sign_sum > 0 else (-1.0 if sign_sum < 0 else 0.0)
+        # Interior edges a -> b (a < b) with their twin b -> a, in half-edge order.
+        n_cand = 0
+        n_interior = 0
+        n_ok = 0
+        for h in range(3 * m):
+            k = h // m
+            t = h - k * m
+            a = F[t, k]
+            b = F[t, (k + 1) % 3]
+            if a >= b:
+                continue
+            twin = -1
+            for q in range(start[b], start[b + 1]):
+                g = out_h[q]
+                kg = g // m
+                if F[g - kg * m, (kg + 1) % 3] == a:
+                    twin = g
+                    break
+            if twin < 0:
+                continue
+            n_interior += 1
+            c = F[t, (k + 2) % 3]
+            kt = twin // m
+            d = F[twin - kt * m, (kt + 2) % 3]
+            ex = _corner_angle(P, c, a, b) + _corner_angle(P, d, a, b) - np.pi
+            if not (ex > 1e-6 and sign * _orient2(uv, a, d, c) > 0 and sign * _orient2(uv, d, b, c) > 0):
+                continue
+            n_ok += 1
+            # The new edge c-d must not exist yet.
+            exists = False
+            for q in range(start[c], start[c + 1]):
+                g = out_h[q]
+                kg = g // m
+                if F[g - kg * m, (kg + 1) % 3] == d:
+                    exists = True
+                    break
+            if not exists:
+                for q in range(start[d], start[d + 1]):
+                    g = out_h[q]
+                    kg = g // m
+                    if F[g - kg * m, (kg + 1) % 3] == c:
+                        exists = True
+                        break
+            cand[n_cand] = h
+            twin_of[n_cand] = twin
+            excess[n_cand] = ex
+            fresh[n_cand] = not exists
+            n_cand += 1
+        if n_interior == 0 or n_ok == 0:
             break
-        t = twin[idx]
-        a, b, c, d = half[idx, 0], half[idx, 1], opposite[idx], opposite[t]
-
-        def angle(at, p, q):
-            x, y = P[p] - P[at], P[q] - P[at]
-            return np.arccos(np.clip((x * y).sum(1) / np.maximum(np.linalg.norm(x, axis=1) * np.linalg.norm(y, axis=1),
-                                                                  1e-300), -1, 1))
-
-        excess = angle(c, a, b) + angle(d, a, b) - np.pi
-        # New triangles (a, d, c) and (d, b, c) must not fold over in the image plane.
-        def orient(p, q, r):
-            return (uv[q, 0] - uv[p, 0]) * (uv[r, 1] - uv[p, 1]) - (uv[q, 1] - uv[p, 1]) * (uv[r, 0] - uv[p, 0])
-
-        sign = np.sign(orient(F[:, 0], F[:, 1], F[:, 2]).sum())
-        ok = (excess > 1e-6) & (sign * orient(a, d, c) > 0) & (sign * orient(d, b, c) > 0)
-        if not ok.any():
+        # An independent set: each triangle takes the flip with the largest excess; ties keep neither.
+        best[:] = -np.inf
+        for i in range(n_cand):
+            if fresh[i]:
+                f1 = cand[i] % m
+                f2 = twin_of[i] % m
+                best[f1] = max(best[f1], excess[i])
+                best[f2] = max(best[f2], excess[i])
+        count[:] = 0
+        for i in range(n_cand):
+            f1 = cand[i] % m
+            f2 = twin_of[i] % m
+            take = fresh[i] and best[f1] == excess[i] and best[f2] == excess[i]
+            fresh[i] = take
+            if take:
+                count[f1] += 1
+                count[f2] += 1
+        flipped = 0
+        for i in range(n_cand):
+            if not fresh[i]:
+                continue
+            f1 = cand[i] % m
+            f2 = twin_of[i] % m
+            if count[f1] != 1 or count[f2] != 1:
+                fresh[i] = False
+                continue
+            flipped += 1
+        if flipped == 0:
             break
-        idx, t, a, b, c, d, excess = idx[ok], t[ok], a[ok], b[ok], c[ok], d[ok], excess[ok]
-        # Skip flips that would duplicate an existing edge c-d.
-        e = unique_edges(F)
-        existing = e[:, 0] * len(P) + e[:, 1]
-        new_key = np.minimum(c, d) * len(P) + np.maximum(c, d)
-        pos = np.minimum(np.searchsorted(existing, new_key), len(existing) - 1)  # `existing` is sorted
-        fresh = existing[pos] != new_key
-        f1, f2 = face[idx], face[t]
-        # An independent set: each triangle takes part in at most one flip per round (the one with the largest excess).
-        priority = np.where(fresh, excess, -np.inf)
-        best = np.full(m, -np.inf)
-        np.maximum.at(best, f1, priority)
-        np.maximum.at(best, f2, priority)
-        take = fresh & (best[f1] == priority) & (best[f2] == priority)
-        # Ties could still let one triangle take two flips: keep the first per triangle.
-        sel = np.flatnonzero(take)
-        both = np.concatenate([f1[sel], f2[sel]])
-        count = np.bincount(both, minlength=m)
-        sel = sel[(count[f1[sel]] == 1) & (count[f2[sel]] == 1)]
-        if sel.size == 0:
-            break
-        F[f1[sel]] = np.stack([a[sel], d[sel], c[sel]], 1)
-        F[f2[sel]] = np.stack([d[sel], b[sel], c[sel]], 1)
+        for i in range(n_cand):
+            if fresh[i]:
+                h = cand[i]
+                k = h // m
+                t = h - k * m
+                a = F[t, k]
+                b = F[t, (k + 1) % 3]
+                c = F[t, (k + 2) % 3]
+                g = twin_of[i]
+                kg = g // m
+                f2 = g - kg * m
+                d = F[f2, (kg + 2) % 3]
+                # Read all four corners before writing (f1 and f2 differ, and no other flip touches them).
+                F[t, 0] = a
+                F[t, 1] = d
+                F[t, 2] = c
+                F[f2, 0] = d
+                F[f2, 1] = b
+                F[f2, 2] = c
     return F
 
 
