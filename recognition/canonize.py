@@ -147,31 +147,14 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
     start = time.perf_counter()
     crop, landmarks = crop_scan(surface, n_points=n_points, timer=timer, clean_options=clean_options,
                                 crop_options=crop_options)
-    crop_surface = crop.surface
-    crop_landmarks = {str(k): int(v) for k, v in dict(crop.landmarks).items()}
-    meta = dict(source=dict(surface.meta), n_points=int(crop_surface.n_vertices),
-                mouth_open=bool(getattr(landmarks, "mouth_open", False)),
-                lip_cut=np.asarray(getattr(crop, "lip_cut", []), dtype=np.int64).tolist(),
-                crop=_jsonable(getattr(crop, "meta", {})), method=space)
-    if space == "rigid":
-        points, stress, used, converged, stored_space = crop_surface.vertices, 0.0, 0, True, "r3"
-    else:
-        distances = timer.run("geodesics", geodesics_stage, crop_surface)
+    embedding = None
+    if space != "rigid":
+        distances = timer.run("geodesics", geodesics_stage, crop.surface)
         embedding = timer.run("embed", embed_stage, distances, space=space, radius=radius, iterations=iterations,
-                              tol=tol, anchor=crop_landmarks.get("nose_tip"))
-        points = np.asarray(embedding.points, dtype=np.float64)
-        stress = float(getattr(embedding, "stress", math.nan))
-        used = int(getattr(embedding, "iterations", 0))
-        converged = bool(getattr(embedding, "converged", False))
-        stored_space = "r3" if space == "s3" and math.isinf(radius) else ("r2" if space == "s2" and math.isinf(radius) else space)
-        meta.update(stress_kind=str(getattr(embedding, "stress_kind", "normalized")),
-                    stress_raw=_finite(getattr(embedding, "raw_stress", None)),
-                    stress_d=_finite(getattr(embedding, "stress_d", None)))
+                              tol=tol, anchor=dict(crop.landmarks).get("nose_tip"))
     timer.timings["total"] = time.perf_counter() - start
-    meta.update(converged=converged, timings=dict(timer.timings))
-    return CanonicalForm(points=points, faces=crop_surface.faces, space=stored_space, radius=radius,
-                         surface_points=crop_surface.vertices, albedo=crop_surface.albedo,
-                         landmarks=crop_landmarks, stress=stress, iterations=used, meta=meta)
+    return assemble_form(crop, landmarks, embedding, space=space, radius=radius, timings=timer.timings,
+                         source_meta=surface.meta)
 
 
 def _finite(value):

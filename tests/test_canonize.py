@@ -92,3 +92,17 @@ def test_canonize_r3_and_rigid_on_a_scan(scan):
     rigid = cz.canonize(surface, space="rigid", n_points=1000)
     assert rigid.meta["method"] == "rigid" and "geodesics" not in rigid.meta["timings"]
     assert np.array_equal(rigid.points, rigid.surface_points)
+
+
+def test_canonize_builds_the_same_form_as_the_staged_path(scan):
+    """canonize() and the streaming path (crop_scan -> stages -> assemble_form) give one form."""
+    surface, _ = scan
+    form = cz.canonize(surface, space="r3", n_points=800, iterations=5)
+    crop, landmarks = cz.crop_scan(surface, n_points=800)
+    distances = cz.geodesics_stage(crop.surface)
+    embedding = cz.embed_stage(distances, space="r3", iterations=5)
+    staged = cz.assemble_form(crop, landmarks, embedding, space="r3", radius=math.inf,
+                              timings=form.meta["timings"], source_meta=surface.meta)
+    assert np.allclose(form.points, staged.points, atol=1e-9) and np.array_equal(form.faces, staged.faces)
+    assert form.landmarks == staged.landmarks and form.stress == pytest.approx(staged.stress, rel=1e-12)
+    assert form.meta == staged.meta
