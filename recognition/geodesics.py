@@ -69,9 +69,10 @@ def all_pairs(surface) -> np.ndarray:
     n = len(vertices)
     D = np.empty((n, n), dtype=np.float64)
     _march_sources(vertices, faces, np.arange(n, dtype=np.int64), D)
-    _raise_if_disconnected(D, np.arange(n))
-    # Symmetrise in place without a second (n, n) temporary.
-    _symmetrise(D)
+    # Symmetrise in place without a second (n, n) temporary; the same pass tells whether every
+    # pair was reached (an unreached one stays infinite).
+    if not _symmetrise(D):
+        _raise_if_disconnected(D, np.arange(n))
     return D
 
 
@@ -200,24 +201,32 @@ def _raise_if_disconnected(D, sources):
 
 @nb.njit(cache=True, parallel=True, nogil=True)
 def _symmetrise(D):
-    """D <- (D + D.T) / 2 in place, zero diagonal; in 64 x 64 tiles so the transposed reads stay in cache."""
+    """D <- (D + D.T) / 2 in place, zero diagonal; True when every entry is finite.
+
+    In 64 x 64 tiles so the transposed reads stay in cache.
+    """
     n = D.shape[0]
     tile = 64
     n_tiles = (n + tile - 1) // tile
+    finite = np.ones(n_tiles, dtype=np.bool_)
     for bi in nb.prange(n_tiles):
         i0 = bi * tile
         i1 = min(n, i0 + tile)
+        ok = True
         for bj in range(bi, n_tiles):
             j0 = bj * tile
             j1 = min(n, j0 + tile)
             for i in range(i0, i1):
                 for j in range(max(j0, i + 1), j1):
                     m = 0.5 * (D[i, j] + D[j, i])
+                    ok &= m < np.inf   # distances are >= 0; False for inf and NaN
                     D[i, j] = m
                     D[j, i] = m
             if bi == bj:
                 for i in range(i0, i1):
                     D[i, i] = 0.0
+        finite[bi] = ok
+    return finite.all()
 
 
 # The priority queue is a 4-ary min-heap of trial vertices with decrease-key (pos[v] is v's slot):
