@@ -19,7 +19,8 @@ worker processes is forwarded by name without being unpacked here. Only this
 pipeline's own processes ever read those pickles; user files are never unpickled.
 Each shared block is owned by the stage that consumes it, which frees it once
 that stage has answered, so a scan whose stage fails or whose worker dies still
-has its last good value.
+has its last good value. Workers run at a lower scheduling priority than the
+capture (`WORKER_NICENESS`, see `StageWorkers`), so the rig never waits for them.
 
 Policy when a stage falls behind: back-pressure. Queues hold `queue_size`
 scans; when one is full the stage before it waits instead of dropping scans, so
@@ -58,6 +59,7 @@ from typing import Any, Callable, Iterable
 _END = object()  # marks the end of the stream in a queue
 
 SHARED_MIN_BYTES = 1 << 20  # arrays at least this big cross processes through shared memory
+WORKER_NICENESS = 5  # worker processes yield the CPU to the capture (see StageWorkers)
 WORKER_START_TIMEOUT_S = 120.0  # a worker imports numpy, scipy, numba caches... on a loaded 2-core machine
 
 
@@ -189,9 +191,11 @@ def release(packed: Packed) -> None:
     packed.blocks = []
 
 
-def _serve_stage(connection, func) -> None:
+def _serve_stage(connection, func, niceness: int = 0) -> None:
     """Worker process main loop: a Packed value in, (status, Packed out, timings, message) back."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it stops us cleanly
+    if niceness:
+        os.nice(niceness)
     connection.send(("ready", os.getpid()))
     while True:
         try:
@@ -223,14 +227,15 @@ def _serve_stage(connection, func) -> None:
 class StageProcess:
     """The worker process of one isolated stage, and the pipe to it (used by that stage's thread only)."""
 
-    def __init__(self, stage: Stage, context):
+    def __init__(self, stage: Stage, context, *, niceness: int = 0):
         self.stage = stage
+        self.niceness = int(niceness)
         self._context = context
         self._start()
 
     def _start(self) -> None:
         self._connection, child = self._context.Pipe()
-        self.process = self._context.Process(target=_serve_stage, args=(child, self.stage.func),
+        self.process = self._context.Process(target=_serve_stage, args=(child, self.stage.func, self.niceness),
                                              name=f"facescan-stage-{self.stage.name}", daemon=True)
         self.process.start()
         child.close()
@@ -273,11 +278,17 @@ class StageWorkers:
     A worker pays its imports and its first kernel loads once; a station keeps
     its workers for all its streams (`close` them when done; they are daemons,
     so they also end with this process).
+
+    Workers run `niceness` steps below this process's scheduling priority. The
+    capture is a chain of short waits (a serial reply, a camera frame, about 200
+    per scan), light on CPU but delayed by every wake-up that has to wait for a
+    busy core; processing is throughput work. So the rig never waits for
+    processing, and processing takes whatever CPU the capture leaves.
     """
 
-    def __init__(self, stages: Iterable[Stage]):
+    def __init__(self, stages: Iterable[Stage], *, niceness: int = WORKER_NICENESS):
         context = multiprocessing.get_context("spawn")  # fork would copy the rig's threads and locks
-        self.processes = {s.name: StageProcess(s, context) for s in stages if s.isolate}
+        self.processes = {s.name: StageProcess(s, context, niceness=niceness) for s in stages if s.isolate}
 
     def get(self, name: str) -> StageProcess | None:
         return self.processes.get(name)

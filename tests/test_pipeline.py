@@ -111,6 +111,11 @@ def fail_on_one(value):
     return value + ["ok"]
 
 
+def niceness(value):
+    import os
+    return value + [os.nice(0)]
+
+
 def die_on_one(value):
     import os
     if value[0] == 1:
@@ -193,3 +198,10 @@ def test_workers_can_be_kept_across_runs_and_threads_mode_uses_none():
     import os
     threads = StreamingPipeline(stages, processes=False).run([[0]])
     assert threads[0].value[1] == os.getpid()
+
+
+def test_workers_yield_the_cpu_to_the_capture():
+    import os
+    from acquisition.pipeline import WORKER_NICENESS
+    done = StreamingPipeline([Stage("capture", lambda v: v, 1.0), Stage("mask", niceness, 1.0, isolate=True)]).run([[0]])
+    assert WORKER_NICENESS > 0 and done[0].value[1] == min(os.nice(0) + WORKER_NICENESS, 19)
