@@ -65,7 +65,7 @@ def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRES
             rows.append({"probe": item.scan, "subject": truth, "expression": job.label["expression"],
                          "identified": decision.get("name", f"(failed: {item.error})"),
                          "score": decision.get("score"), "correct": decision.get("name") == truth,
-                         "runner_up": (decision.get("ranked") or [None, None])[1]})
+                         "runner_up": ranked[1] if len(ranked := decision.get("ranked") or []) > 1 else None})
     finally:
         if station is not None:
             station.close()

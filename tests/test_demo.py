@@ -22,6 +22,9 @@ def test_demo_summary_report_and_log(data_dir, tmp_path):
     records = read_log(tmp_path / "demo" / "run.jsonl")
     runs = [r for r in records if r["type"] == "run"]
     assert [r["run"] for r in runs] == ["enroll", "identify"]
-    assert set(runs[1]["worker_processes"]) == {"surface", "mask", "geodesics", "embedding", "signature"}
+    isolated = {"surface", "mask", "geodesics", "embedding", "signature"}
+    assert set(runs[1]["worker_processes"]) == isolated
+    where = {r["stage"]: r["where"] for r in records if r["type"] == "stage"}
+    assert where == {s: "process" if s in isolated else "thread" for s in where} and len(where) == 8
     assert any("identified correctly" in line for line in lines)
     assert json.loads((tmp_path / "demo" / "demo.json").read_text())["correct"] == 1

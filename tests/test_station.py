@@ -69,28 +69,24 @@ def test_station_refuses_a_file_that_is_not_a_gallery(world, tmp_path):
     assert path.read_bytes() == b"this is not a gallery" * 100  # nothing overwritten
 
 
-def test_stream_through_worker_processes_enrolls_and_identifies(world, tmp_path):
-    """The real stages, isolated ones in worker processes: the right person, previews kept, frames dropped."""
-    rig = EmulatedSerialRig(world, exposure_us=0)
-    log = TimingLog(None)
-    try:
-        with ScanStation(rig, tmp_path / "g.sqlite") as station:
-            enrolled = station.stream(stream_jobs(world, runs=1, action="enroll", name="subject", subject_seeds=[6],
-                                                  expressions=["neutral"]), log=log, run_id="enroll")
-            probes = station.stream(stream_jobs(world, runs=1, action="identify", name=None, subject_seeds=[6],
-                                                expressions=["smile_mild"]), log=log, run_id="identify")
-    finally:
-        rig.close()
-    assert [item.error for item in enrolled + probes] == [None, None]
-    probe = probes[0].value
-    assert probe.decision["verdict"] == "IDENTIFIED" and probe.decision["name"] == "subject-6"
-    assert probe.capture is None and probe.grid is None and probe.distances is None  # dropped on the way
-    assert probe.frame.shape == (240, 320) and probe.depth.shape == (240, 320) and np.isfinite(probe.depth).any()
-    assert probe.form_signature is None and enrolled[0].value.form_signature is not None  # enrollment only
-    where = {r["stage"]: r["where"] for r in log.records if r.get("type") == "stage"}
-    assert where == {s: "process" if s in ISOLATED_STAGES else "thread" for s in STAGES}
-    with Gallery.open(tmp_path / "g.sqlite") as g:
-        assert len(g) == 1
+def test_stages_drop_what_later_stages_do_not_need_and_keep_previews(world):
+    """A scan that travels between worker processes carries megabytes, not the frames (the demo test streams one)."""
+    from acquisition.patterns import default_spec
+    from acquisition.rig import SimRig
+    from acquisition.station import ScanJob, decode_stage, mask_stage, surface_stage
+    rig = SimRig(world)
+    world.place(6)
+    job = ScanJob(action="identify", capture=rig.capture(default_spec(*rig.calibration.projector_size)))
+    job = decode_stage(job)
+    assert job.capture is None and job.grid is not None and job.frame.shape == (240, 320)
+    assert job.frame.dtype == np.float32 and job.capture_meta["rig"] == "sim"
+    job = surface_stage(job)
+    assert job.grid is None and job.surface is not None and job.depth.shape == (240, 320)
+    assert np.isfinite(job.depth).any() and np.isnan(job.depth).any()  # face in depth, background NaN
+    job = mask_stage(job)
+    assert job.surface is None and job.crop is not None and job.landmarks is not None
+    result = ScanStation.result_of(job)
+    assert result.frame is job.frame and result.depth is job.depth
 
 
 def test_isolated_stage_functions_can_travel_to_worker_processes(world, tmp_path):
