@@ -1,23 +1,43 @@
-"""Benchmark: per-stage canonization timings for one face at N = 2500, beside the paper's.
+"""Benchmark: per-stage canonization timings for one face at N = 2500, beside the paper's; prints JSON.
 
-Median over several scans of a dataset (default /work/out/datasets/small), after one warm-up
-canonization (numba compiles on first use; its cache makes later processes start warm).
+Usage: python benchmarks/bench_canonize.py [--dataset /work/out/datasets/db30] [--faces 6] [--repeats 3]
+       [--points 2500] [--space r3] [--baseline-rev REV] [--plot timings.png] [--profile-crop] > canonize.json
 
-Usage: python benchmarks/bench_canonize.py [--dataset DIR] [--faces 6] [--points 2500] [--space r3] > canonize.json
+Each of --faces scans (spread over subjects and expressions of --dataset) is canonized --repeats
+times after one warm-up canonization (numba compiles on first use; its cache makes later
+processes start warm). Per stage the median over all faces x repeats is reported, wall-clock
+(``time.perf_counter``, what `canonize` records) and the process CPU time of the whole
+canonization (``time.process_time``, all threads: the work done, the figure to compare on a
+shared machine). The load average is recorded before and after: on this 2-core machine a load
+above ~1 means other jobs took part of the cores and the wall times are inflated.
+
+--baseline-rev REV runs the same measurement, in a subprocess, with the canonization stages
+owned by this benchmark (recognition/preprocess.py, geodesics.py, smacof.py, canonize.py) as
+they were at git revision REV and every other module as it is now (the landmarks and the mask
+are another owner's and change independently): the before/after table. --plot writes a
+timing-bar PNG (stages stacked, one bar per version, the paper's beside them). --profile-crop
+adds where the crop stage (``recognition.mask.crop_face``) spends its time on the first face
+(cProfile, cumulative seconds of its heaviest calls).
 """
 
+from __future__ import annotations
+
 import argparse
+import cProfile
+import io
 import json
+import os
+import pstats
+import shutil
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from acquisition.surface import read_ply  # noqa: E402
-from recognition.canonize import canonize  # noqa: E402
-from recognition.evaluation import load_dataset_manifest  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 
 # Paper (Sec. V, ~2500 points, 2.0 GHz Pentium 4): seconds per stage.
 PAPER = {"smoothing": 0.33, "subsampling": 0.08, "mask": 0.10, "cropping": 0.08, "geodesics": 1.6,
@@ -25,33 +45,57 @@ PAPER = {"smoothing": 0.33, "subsampling": 0.08, "mask": 0.10, "cropping": 0.08,
 # Our stage -> the paper's stages it covers.
 MAPPING = {"clean": ["smoothing"], "landmarks": ["mask"], "crop": ["subsampling", "cropping"],
            "geodesics": ["geodesics"], "embed": ["smacof_40_iterations"]}
+STAGES = ("clean", "landmarks", "crop", "geodesics", "embed")
+OWNED = ("recognition/preprocess.py", "recognition/geodesics.py", "recognition/smacof.py", "recognition/canonize.py")
+PACKAGES = ("facescan", "acquisition", "calibration", "recognition", "sim")
+TARGET_TOTAL_S = 1.0
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", default="/work/out/datasets/small")
-    parser.add_argument("--faces", type=int, default=6)
-    parser.add_argument("--points", type=int, default=2500)
-    parser.add_argument("--space", default="r3")
-    parser.add_argument("--matchers", default="moments,default", help="matchers to time (signature + one comparison)")
-    args = parser.parse_args()
-    manifest = load_dataset_manifest(args.dataset)
-    scans = manifest["scans"]
-    step = max(1, len(scans) // args.faces)
-    chosen = scans[::step][: args.faces]
-    canonize(read_ply(Path(args.dataset) / chosen[0]["file"]), space=args.space, n_points=args.points)  # warm-up
-    timings, forms = [], []
-    for scan in chosen:
-        surface = read_ply(Path(args.dataset) / scan["file"])
-        form = canonize(surface, space=args.space, n_points=args.points)
-        timings.append(form.meta["timings"])
-        forms.append(form)
-    stages = list(timings[0])
-    median = {stage: statistics.median(t[stage] for t in timings) for stage in stages}
-    matching = {}
+def choose_scans(dataset: Path, count: int) -> list[str]:
+    """`count` scan files spread over the dataset's subjects and expressions (every k-th, offset per pick)."""
+    from recognition.evaluation import load_dataset_manifest
+
+    scans = load_dataset_manifest(dataset)["scans"]
+    step = max(1, len(scans) // count)
+    # An odd stride mixes expressions (consecutive scans are one subject's expressions).
+    return [scans[(i * step + 7 * i) % len(scans)]["file"] for i in range(count)]
+
+
+def measure(dataset: Path, files: list[str], *, repeats: int, points: int, space: str) -> dict:
+    """Per-stage wall times of `canonize` (all faces x repeats) and CPU seconds per canonization."""
+    from acquisition.surface import read_ply
+    from recognition import canonize as canonize_module
+    from recognition.canonize import canonize
+
+    surfaces = [read_ply(dataset / f) for f in files]
+    canonize(surfaces[0], space=space, n_points=points)  # warm-up (numba compilation or cache load)
+    runs, cpu, faces = [], [], []
+    for name, surface in zip(files, surfaces):
+        for _ in range(repeats):
+            start = time.process_time()
+            form = canonize(surface, space=space, n_points=points)
+            cpu.append(time.process_time() - start)
+            runs.append(form.meta["timings"])
+        faces.append(dict(file=name, n_points=form.n_points, stress=form.stress, iterations=form.iterations,
+                          quality={k: form.meta["crop"]["quality"][k]
+                                   for k in ("obtuse_percent", "min_angle_p5_deg", "edge_cv")}))
+    stages = [s for s in (*STAGES, "total") if s in runs[0]]
+    return dict(median_seconds={s: statistics.median(r[s] for r in runs) for s in stages},
+                min_seconds={s: min(r[s] for r in runs) for s in stages},
+                cpu_seconds_median=statistics.median(cpu), runs=len(runs), faces=faces,
+                stage_modules=str(Path(canonize_module.__file__).parent))
+
+
+def measure_matching(dataset: Path, files: list[str], *, points: int, space: str, names: list[str]) -> dict:
+    """Signature time per face and time per comparison for each matcher (paper: matching < 5 ms)."""
+    from acquisition.surface import read_ply
+    from recognition.canonize import canonize
     from recognition.matchers import default_matcher, get_matcher
-    for name in args.matchers.split(","):
-        matcher = get_matcher(default_matcher(args.space) if name == "default" else name)
+
+    forms = [canonize(read_ply(dataset / f), space=space, n_points=points) for f in files[:3]]
+    out = {}
+    for name in names:
+        matcher = get_matcher(default_matcher(space) if name == "default" else name)
         start = time.perf_counter()
         signatures = [matcher.signature(f) for f in forms]
         t_sig = (time.perf_counter() - start) / len(forms)
@@ -61,19 +105,156 @@ def main() -> int:
             for b in signatures:
                 matcher.dissimilarity(a, b)
                 pairs += 1
-        matching[matcher.name] = dict(signature_s=t_sig, comparison_s=(time.perf_counter() - start) / pairs)
-    result = dict(load_average=list(__import__("os").getloadavg()), space=args.space, n_points_target=args.points, faces=len(chosen), dataset=args.dataset,
-                  n_points=[f.n_points for f in forms], stress=[f.stress for f in forms],
-                  iterations=[f.iterations for f in forms], median_seconds=median, paper_seconds=PAPER,
-                  matching=matching, target_total_s=1.0, meets_target=median["total"] <= 1.0)
-    print(f"{'stage':<12} {'ours (s)':>9}   paper (s)", file=sys.stderr)
-    for stage in stages:
+        out[matcher.name] = dict(signature_s=t_sig, comparison_s=(time.perf_counter() - start) / pairs)
+    return out
+
+
+def profile_crop(dataset: Path, file: str, *, points: int, top: int = 14) -> dict:
+    """Cumulative seconds of the heaviest calls inside one `crop_face` (cProfile; inflates small calls)."""
+    from acquisition.surface import read_ply
+    from recognition.landmarks import find_landmarks
+    from recognition.mask import crop_face
+    from recognition.preprocess import clean
+
+    cleaned = clean(read_ply(dataset / file))
+    landmarks = find_landmarks(cleaned)
+    crop_face(cleaned, landmarks, n_points=points)
+    profiler = cProfile.Profile()
+    start = time.perf_counter()
+    profiler.runcall(crop_face, cleaned, landmarks, n_points=points)
+    total = time.perf_counter() - start
+    stats = pstats.Stats(profiler, stream=io.StringIO())
+    rows = []
+    for (path, line, func), (_, calls, tottime, cumtime, _) in stats.stats.items():
+        where = f"{Path(path).parent.name}/{Path(path).name}:{line}({func})" if line else func
+        rows.append((cumtime, tottime, calls, where))
+    rows.sort(reverse=True)
+    return dict(file=file, wall_seconds_profiled=total,
+                heaviest=[dict(call=w, calls=c, cumulative_s=round(cum, 4), own_s=round(own, 4))
+                          for cum, own, c, w in rows[1:top + 1]])
+
+
+def baseline_tree(rev: str) -> Path:
+    """A temporary copy of the current packages with this benchmark's owned modules as at `rev`."""
+    folder = Path(tempfile.mkdtemp(prefix="bench_canonize_baseline_"))
+    for package in PACKAGES:
+        shutil.copytree(REPO / package, folder / package, ignore=shutil.ignore_patterns("__pycache__"))
+    for path in OWNED:
+        text = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{path}"], check=True, capture_output=True,
+                              text=True).stdout
+        (folder / path).write_text(text)
+    return folder
+
+
+def run_baseline(rev: str, args) -> dict:
+    """`measure` in a subprocess whose imports resolve to `baseline_tree(rev)`."""
+    folder = baseline_tree(rev)
+    try:
+        env = dict(os.environ, PYTHONPATH=str(folder))
+        command = [sys.executable, str(Path(__file__).resolve()), "--dataset", str(args.dataset), "--faces",
+                   str(args.faces), "--repeats", str(args.repeats), "--points", str(args.points), "--space", args.space,
+                   "--_measure-only", "--_root", str(folder)]
+        done = subprocess.run(command, check=True, capture_output=True, text=True, env=env, cwd=folder)
+        return json.loads(done.stdout)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def plot_bars(path: Path, versions: dict) -> None:
+    """Stacked horizontal bars of the stage times, one per version (seconds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = dict(zip(STAGES, ("#8dd3c7", "#ffffb3", "#bebada", "#fb8072", "#80b1d3")))
+    fig, ax = plt.subplots(figsize=(9, 1.0 + 0.7 * len(versions)))
+    labels = list(versions)
+    for row, label in enumerate(labels):
+        left = 0.0
+        for stage in STAGES:
+            width = versions[label].get(stage, 0.0)
+            ax.barh(row, width, left=left, color=colours[stage], edgecolor="black", linewidth=0.5,
+                    label=stage if row == 0 else None)
+            if width > 0.06:
+                ax.text(left + width / 2, row, f"{width:.2f}", ha="center", va="center", fontsize=8)
+            left += width
+        ax.text(left + 0.03, row, f"{left:.2f} s", va="center", fontsize=9)
+    ax.axvline(TARGET_TOTAL_S, color="red", linestyle="--", linewidth=1)
+    ax.text(TARGET_TOTAL_S, len(labels) - 0.45, " 1 s target", color="red", fontsize=8)
+    ax.set_yticks(range(len(labels)), labels)
+    ax.invert_yaxis()
+    ax.set_xlabel("seconds per face (median), N = 2500")
+    ax.legend(ncol=5, fontsize=8, loc="lower right")
+    ax.set_title("canonization of one face: stage times")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def paper_stages() -> dict:
+    """The paper's stage times summed onto our stages."""
+    return {stage: sum(PAPER[k] for k in MAPPING[stage]) for stage in STAGES}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, default=Path("/work/out/datasets/db30"))
+    parser.add_argument("--faces", type=int, default=6)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--points", type=int, default=2500)
+    parser.add_argument("--space", default="r3")
+    parser.add_argument("--matchers", default="moments,default", help="matchers to time (signature + one comparison)")
+    parser.add_argument("--baseline-rev", default=None, help="git revision of the owned stage modules to compare")
+    parser.add_argument("--plot", type=Path, default=None, help="timing-bar PNG to write")
+    parser.add_argument("--profile-crop", action="store_true", help="cProfile breakdown of one crop_face")
+    parser.add_argument("--_measure-only", dest="measure_only", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--_root", dest="root", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.root:
+        sys.path.insert(0, args.root)
+    files = choose_scans(args.dataset, args.faces)
+    if args.measure_only:
+        json.dump(measure(args.dataset, files, repeats=args.repeats, points=args.points, space=args.space), sys.stdout)
+        return 0
+
+    load_start = list(os.getloadavg())
+    versions = {}
+    if args.baseline_rev:
+        versions[f"before ({args.baseline_rev})"] = run_baseline(args.baseline_rev, args)
+    versions["after (working tree)"] = measure(args.dataset, files, repeats=args.repeats, points=args.points,
+                                               space=args.space)
+    load_end = list(os.getloadavg())
+    result = dict(load_average_start=load_start, load_average_end=load_end, cpu_count=os.cpu_count(),
+                  space=args.space, n_points_target=args.points, dataset=str(args.dataset), files=files,
+                  repeats=args.repeats, paper_seconds=PAPER, paper_on_our_stages=paper_stages(), versions=versions,
+                  target_total_s=TARGET_TOTAL_S)
+    after = versions["after (working tree)"]["median_seconds"]
+    result["meets_target"] = after["total"] <= TARGET_TOTAL_S
+    if args.matchers:
+        result["matching"] = measure_matching(args.dataset, files, points=args.points, space=args.space,
+                                              names=args.matchers.split(","))
+    if args.profile_crop:
+        result["crop_profile"] = profile_crop(args.dataset, files[0], points=args.points)
+    if args.plot:
+        bars = {label: v["median_seconds"] for label, v in versions.items()}
+        bars["paper (2.0 GHz P4)"] = paper_stages()
+        plot_bars(args.plot, bars)
+        result["plot"] = str(args.plot)
+
+    labels = list(versions)
+    print(f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} ({os.cpu_count()} cores)", file=sys.stderr)
+    print(f"{'stage':<11}" + "".join(f"{label[:22]:>24}" for label in labels) + "   paper (s)", file=sys.stderr)
+    for stage in (*STAGES, "total"):
+        cells = "".join(f"{versions[label]['median_seconds'].get(stage, float('nan')):>24.3f}" for label in labels)
         if stage == "total":
             paper = f"{sum(v for k, v in PAPER.items() if k != 'matching'):.2f} (sum of stages)"
         else:
-            paper = " + ".join(f"{k} {PAPER[k]:.2f}" for k in MAPPING.get(stage, []))
-        print(f"{stage:<12} {median[stage]:>9.3f}   {paper}", file=sys.stderr)
-    for name, m in matching.items():
+            paper = " + ".join(f"{k} {PAPER[k]:.2f}" for k in MAPPING[stage])
+        print(f"{stage:<11}{cells}   {paper}", file=sys.stderr)
+    cells = "".join(f"{versions[label]['cpu_seconds_median']:>24.3f}" for label in labels)
+    print(f"{'cpu total':<11}{cells}   (process CPU seconds, both cores)", file=sys.stderr)
+    for name, m in result.get("matching", {}).items():
         print(f"match {name:<14} signature {m['signature_s'] * 1e3:.1f} ms, comparison {m['comparison_s'] * 1e3:.2f} ms "
               f"(paper matching < 5 ms)", file=sys.stderr)
     json.dump(result, sys.stdout, indent=2)

@@ -93,3 +93,40 @@ def test_bad_options():
         smacof.embed_euclidean(D, tol=-1.0)
     with pytest.raises(FacescanError, match="weights"):
         smacof.embed_euclidean(D, weights=-np.ones_like(D))
+
+
+def test_classical_mds_matches_a_dense_eigendecomposition():
+    rng = np.random.default_rng(7)
+    P = rng.normal(size=(150, 3)) * np.array([40.0, 25.0, 10.0])
+    D = _distances(P) * (1 + 0.02 * rng.random((150, 150)))
+    D = 0.5 * (D + D.T)
+    np.fill_diagonal(D, 0.0)
+    J = np.eye(150) - 1.0 / 150
+    values, vectors = np.linalg.eigh(-0.5 * J @ (D * D) @ J)
+    reference = vectors[:, ::-1][:, :3] * np.sqrt(values[::-1][:3])
+    X = smacof.classical_mds(D, dim=3)
+    signs = np.sign((X * reference).sum(0))
+    assert np.allclose(X * signs, reference, atol=1e-6 * np.abs(reference).max())
+
+
+@pytest.mark.parametrize("n", [3, 57, 400])
+def test_each_pair_once_transform_equals_the_full_one(n):
+    """The lower-triangle Guttman transform (R^3 path) gives the general kernel's iterate and stress."""
+    rng = np.random.default_rng(n)
+    P = rng.normal(size=(n, 3)) * 20
+    D = _distances(P) * (1 + 0.1 * rng.random((n, n)))
+    D = 0.5 * (D + D.T)
+    np.fill_diagonal(D, 0.0)
+    X = rng.normal(size=(n, 3)) * 20
+    X[1] = X[0]   # coincident points: their ratio is 0, not NaN
+    Y_full = np.empty_like(X)
+    raw_full = smacof._guttman_kernel(D, X, Y_full)
+    bounds = smacof._pair_balanced_bounds(n, 5)
+    assert bounds[0] == 0 and bounds[-1] == n and (np.diff(bounds) > 0).all()
+    Xc = np.ascontiguousarray(X.T)
+    Yc = np.empty_like(Xc)
+    raw = smacof._guttman3(D, Xc[0], Xc[1], Xc[2], Yc[0], Yc[1], Yc[2], bounds, np.empty((len(bounds) - 1, 4, n)),
+                           np.empty(len(bounds) - 1))
+    assert np.isfinite(Yc).all()
+    assert np.allclose(Yc.T, Y_full, rtol=1e-12, atol=1e-12 * np.abs(Y_full).max())
+    assert raw == pytest.approx(raw_full, rel=1e-12)
