@@ -114,7 +114,7 @@ def summarize(records: list[dict], *, runs: Iterable[str] | None = None) -> dict
 
 
 def plot_stage_bars(summary: dict, path: Path) -> Path:
-    """Horizontal bars: median and p95 per stage, budget ticks, the paper's time where it has one."""
+    """Horizontal bars: median and p95 per stage, budget ticks, CPU medians, the paper's time where it has one."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -132,6 +132,9 @@ def plot_stage_bars(summary: dict, path: Path) -> Path:
         if s["paper_s"]:
             ax.plot(s["paper_s"], i, marker="D", color="#444", ls="none",
                     label="paper (2007)" if not any(t["paper_s"] for t in stats[:i]) else None)
+        if s.get("cpu_median_s"):
+            ax.plot(s["cpu_median_s"], i - 0.2, marker="x", color="#111", ls="none",
+                    label="CPU median" if not any(t.get("cpu_median_s") for t in stats[:i]) else None)
     ax.set_yticks(y, names)
     ax.invert_yaxis()
     ax.set_xscale("log")
