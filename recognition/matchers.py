@@ -27,6 +27,9 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 'rigid-upper'       rigid  'rigid-icp' on the geodesic disc of 45 mm around the sellion (nose bridge, eyes,
                            brows: away from cheeks and mouth, which puffing and smiling stretch)
 'disc-upper'        r3     'disc' on that sellion disc
+'rigid-lts'         rigid  'rigid-icp' on the whole crop fitted and scored on its best-matching half (trim 0.5,
+                           least trimmed squares): the half of the face the expression moved least, wherever
+                           it is, so no fixed region has to be guessed
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
                            (Fisher LDA after PCA); 'pca:NAME' projects on the leading principal axes
                            (the paper's "weights found from a training set by PCA")
@@ -582,6 +585,7 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "rigid-core": lambda **o: _disc("rigid-core", "rigid-icp", reembed=False, **o),
     "rigid-upper": lambda **o: _disc("rigid-upper", "rigid-icp", reembed=False, **{"centre": "sellion", "core_radius": 45.0, **o}),
     "disc-upper": lambda **o: _disc("disc-upper", "aligned", reembed=True, **{"centre": "sellion", "core_radius": 45.0, **o}),
+    "rigid-lts": lambda **o: IcpMatcher("rigid-lts", "rigid", use_surface=True, reflections=False, **{"trim": 0.5, **o}),
 }
 
 DEFAULTS = {"r3": "disc", "rigid": "rigid-icp", "s3": "s3-moments", "s2": "sh-alm"}

@@ -118,9 +118,10 @@ def test_canonical_signatures_are_invariant_and_discriminative(faces, name, opti
     assert d["A noisy"] < 0.25 * between
 
 
-def test_rigid_icp_on_the_surfaces(faces):
-    d = distances("rigid-icp", faces)
-    print("rigid-icp", {k: round(v, 4) for k, v in d.items()})
+@pytest.mark.parametrize("name", ["rigid-icp", "rigid-lts"])
+def test_rigid_icp_on_the_surfaces(faces, name):
+    d = distances(name, faces)
+    print(name, {k: round(v, 4) for k, v in d.items()})
     assert d["A moved"] < 1e-3
     assert d["A resampled"] < 0.5 * min(d["B"], d["C"])
     assert d["A noisy"] < 0.25 * min(d["B"], d["C"])  # the residual is the noise itself
