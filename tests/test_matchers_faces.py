@@ -191,7 +191,7 @@ def test_rolled_sheets_give_the_same_canonical_form():
     other = roll(plane, 30.0)
     forms["other"] = CanonicalForm(points=smacof(all_pairs_heat(other, tri), iterations=100),
                                    faces=tri, space="r3", radius=math.inf, surface_points=other)
-    for name in ("moments-mesh", "aligned"):
+    for name in ("moments", "moments-mesh", "aligned"):  # the paper's point moments (eq. 5-6), mesh moments (eq. 7)
         m = get_matcher(name, alignment="pca") if name.startswith("moments") else get_matcher(name)
         sig = {r: m.signature(f) for r, f in forms.items()}
         ext = {r: m.signature(f) for r, f in extrinsic.items()}
