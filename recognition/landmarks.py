@@ -2,14 +2,15 @@
 
 The paper segmented the lips by hand; here they come from geometry, with
 texture (lips are darker) as a guide, on a height map of the surface seen
-from the viewer (`preprocess.height_map`):
+along the face's own out axis (`face_frame`: a plane fitted around the nose,
+so the frame turns with the head's yaw instead of staying the camera's):
 
 - nose tip: the point that stands out most of both a 12-18 mm and a 30-42 mm
   ring around it (the upper of the strong peaks: puckered lips can compete),
-  refined to the highest point nearby;
+  refined to the centroid of the top 1 mm of the nose's cap;
 - face midline: a line fitted through the nasal ridge (handles head roll);
-- sellion: where the midline profile above the nose first comes within 1 mm
-  of the bridge's deepest point (the valley is flat, its argmin wanders);
+- sellion: the deepest point of the midline profile below its upper convex
+  hull (nose to brow), moved up to where the model's sellion lies;
 - mouth: a window below the nose in the face-aligned frame. An open mouth is
   the widest hole (no return from the cavity) or pit far behind the lips
   there; its upper and lower borders are the inner lip lines. Where the lips
@@ -34,7 +35,7 @@ from scipy import ndimage
 
 from acquisition.surface import Surface
 from facescan.errors import FacescanError
-from recognition.preprocess import NOSE_PROTRUSION_MM, HeightMap, height_map, nose_protrusion
+from recognition.preprocess import NOSE_PROTRUSION_MM, HeightMap, height_map, nose_protrusion, view_frame
 
 PIXEL_MM = 0.5                  # height-map resolution for landmarks
 NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
@@ -46,10 +47,14 @@ MIN_OPENING_WIDTH_MM = 10.0     # a mouth opening is at least this wide (dropout
 OPEN_SLIT_EXTENSION_MM = 5.0    # an open mouth's slit goes at most this far beyond the opening
 MAX_CORNER_ASYMMETRY_MM = 8.0   # one corner at most this much farther from the midline than the other
 MIN_MOUTH_WINDOW_SEEN = 0.6     # fraction of the mouth window that must have data
-SELLION_DEPTH_MM = 1.0         # the sellion: where the bridge profile gets this close to its deepest
+SELLION_SEARCH_MM = (12.0, 65.0)   # the bridge's deepest point is searched this far above the nose tip
+SELLION_ABOVE_DEEPEST_MM = 4.0     # the model's sellion lies this far above it (db30 neutral median 3.8 mm)
 MAX_SLIT_GAP_MM = 8.0          # gaps in the traced mouth line up to this wide are bridged
 LIP_CONTRAST = 0.03             # texture difference (0..1) lips vs skin below which texture is not used
 SLIT_FADE = 0.15                # the slit ends where its concavity falls below this fraction of the centre's
+NOSE_CAP_MM = 1.0               # the nose tip: centroid of the top this-many mm of the nose's cap
+FACE_FRAME_RADIUS_MM = 60.0     # the face plane (out axis of the landmark frame) is fitted within this of the nose
+MAX_FRAME_TILT_DEG = 30.0       # a face plane tilted more than this from the view is not trusted
 SLIT_STEP_MM = 1.0              # the slit moves at most this much vertically per mm sideways
 
 
@@ -100,20 +105,27 @@ def _nearest_vertex(hm: HeightMap, surface: Surface, points: np.ndarray) -> np.n
     return out
 
 
-def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.ndarray:
-    """(row, col) float pixel of the nose tip in `hm`."""
-    coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=hm.frame)
-    protrusion = nose_protrusion(coarse)
-    best = protrusion.max()
-    # Puckered lips or a chin can score close to the nose: of the strong local peaks, the nose is the upper one.
-    peaks = (protrusion == ndimage.maximum_filter(protrusion, size=int(30.0 / coarse.pixel_mm) | 1)) & \
+def _nose_peak(protrusion: np.ndarray, pixel_mm: float) -> tuple[int, int]:
+    """(row, col) of the nose in a protrusion map: of the strong local peaks, the upper one.
+
+    Puckered lips, a chin or puffed cheeks can score close to the nose.
+    """
+    best = np.nanmax(protrusion)
+    peaks = (protrusion == ndimage.maximum_filter(protrusion, size=int(30.0 / pixel_mm) | 1)) & \
         (protrusion >= max(0.5 * best, 0.75 * NOSE_PROTRUSION_MM))
     rows, cols = np.nonzero(peaks)
     if rows.size:
         k = int(np.argmax(rows))      # rows grow with the view frame's up axis
-        r, c = rows[k], cols[k]
-    else:
-        r, c = np.unravel_index(np.argmax(protrusion), protrusion.shape)
+        return int(rows[k]), int(cols[k])
+    r, c = np.unravel_index(np.nanargmax(protrusion), protrusion.shape)
+    return int(r), int(c)
+
+
+def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.ndarray:
+    """(row, col) float pixel of the nose tip in `hm`."""
+    coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=hm.frame)
+    protrusion = nose_protrusion(coarse)
+    r, c = _nose_peak(protrusion, coarse.pixel_mm)
     if not protrusion[r, c] >= 0.75 * NOSE_PROTRUSION_MM:
         raise FacescanError("no nose found: no point stands out of its surroundings on every side; "
                             "is a face in view?")
@@ -123,8 +135,11 @@ def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.
     r, c = np.rint(peak).astype(int)
     r0, c0 = max(r - k, 0), max(c - k, 0)
     window = smooth_h[r0:r + k + 1, c0:c + k + 1]
-    rr, cc = np.unravel_index(np.nanargmax(window), window.shape)
-    return np.array([r0 + rr, c0 + cc], dtype=np.float64)
+    # The tip is a rounded cap: its single highest pixel wanders by ~2 mm with noise and pose, the centroid of
+    # the cap's top NOSE_CAP_MM does not.
+    weight = np.nan_to_num(window - (np.nanmax(window) - NOSE_CAP_MM), nan=0.0).clip(min=0.0)
+    rr, cc = np.mgrid[0:window.shape[0], 0:window.shape[1]]
+    return np.array([r0 + (weight * rr).sum() / weight.sum(), c0 + (weight * cc).sum() / weight.sum()])
 
 
 def _midline(hm: HeightMap, smooth_h: np.ndarray, tip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -152,31 +167,44 @@ def _profile_points(tip, up, lateral, s_mm, t_mm, px):
 
 
 def _find_sellion(hm, smooth_h, tip, up, lateral) -> np.ndarray:
-    """(row, col) pixel of the sellion: deepest point of the midline ridge profile 12-55 mm above the tip."""
+    """(row, col) pixel of the sellion, from the midline ridge profile 0-80 mm above the tip.
+
+    The bridge's valley is flat along the profile and the forehead slopes
+    back with the head's pitch, so neither the profile's lowest point nor a
+    level above it is stable. The deepest point below the profile's upper
+    convex hull (the line resting on nose and brow) is; the sellion is
+    SELLION_ABOVE_DEEPEST_MM above it along the midline (the ICT model's
+    sellion; db30 neutral scans: median 3.8 mm).
+    """
     px = hm.pixel_mm
-    t = np.arange(12.0, 55.0, px)
+    t = np.arange(0.0, 80.0, px)
     s = np.arange(-4.0, 4.0 + 1e-9, px)
     grid = _profile_points(tip, up, lateral, s, t, px)
     h = hm.sample(smooth_h, grid.reshape(-1, 2)).reshape(len(t), len(s))
     ridge = np.nanmax(np.where(np.isfinite(h), h, -np.inf), axis=1)   # across the bridge it is a ridge
-    if not np.isfinite(ridge).any():
-        raise FacescanError("no nasal bridge above the nose tip: the scan is missing the upper face")
     ok = np.isfinite(ridge)
-    i = int(np.argmin(np.where(ok, ridge, np.inf)))
-    # The valley is flat along the bridge (within ~0.3 mm over 10 mm), so its argmin wanders with noise and
-    # expression: take where the profile, coming up from the nose, first gets within SELLION_DEPTH_MM of it.
-    close = ok & (ridge <= ridge[i] + SELLION_DEPTH_MM) & (np.arange(len(t)) <= i)
-    first = int(np.argmax(close))
-    if first > 0 and ok[first - 1]:
-        # Interpolate between the two profile samples that straddle the level.
-        level = ridge[i] + SELLION_DEPTH_MM
-        f = (ridge[first - 1] - level) / max(ridge[first - 1] - ridge[first], 1e-9)
-        t_best = t[first - 1] + np.clip(f, 0.0, 1.0) * (t[first] - t[first - 1])
-    else:
-        t_best = t[first]
+    search = ok & (t >= SELLION_SEARCH_MM[0]) & (t <= SELLION_SEARCH_MM[1])
+    if search.sum() < 5:
+        raise FacescanError("no nasal bridge above the nose tip: the scan is missing the upper face")
+    depth = np.where(search, _upper_hull(t[ok], ridge[ok], t) - ridge, -np.inf)
+    t_best = min(t[int(np.argmax(depth))] + SELLION_ABOVE_DEEPEST_MM, t[ok].max())
     i = int(np.argmin(np.abs(t - t_best)))
-    j = int(np.nanargmax(np.where(np.isfinite(h[i]), h[i], -np.inf)))
+    j = int(np.nanargmax(np.where(np.isfinite(h[i]), h[i], -np.inf))) if np.isfinite(h[i]).any() else len(s) // 2
     return tip + (t_best * up + s[j] * lateral) / px
+
+
+def _upper_hull(x: np.ndarray, y: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The upper convex hull of the points (x, y) (x increasing), evaluated at `at`."""
+    hull: list[int] = []
+    for k in range(len(x)):  # monotone chain: a few hundred profile samples
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            if (x[b] - x[a]) * (y[k] - y[a]) - (y[b] - y[a]) * (x[k] - x[a]) >= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(k)
+    return np.interp(at, x[hull], y[hull])
 
 
 @dataclass
@@ -234,6 +262,7 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     # Closed lips often leave a thin gap with no return along the slit: it is still the contour, but not "open".
     is_open = bool(opening.sum() * px * px >= OPEN_AREA_MM2 and gap >= OPEN_GAP_MM)
     seen = valid
+    slit_row = None  # a dropout hole is no guide to where the lips meet (it can sit below the slit)
     if not is_open:
         # A closed mouth's groove loses its steep pixels at grazing angles (a dropout hole along the slit): such a
         # hole is no opening and must neither seed nor stop the slit. Fill the window's enclosed holes and trace
@@ -251,8 +280,8 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
     if hm.albedo is not None:
         texture = hm.sample(np.nan_to_num(hm.albedo, nan=0.0), grid.reshape(-1, 2)).reshape(valid.shape)
         texture = np.where(valid, texture, np.nan)
-    lip_like = _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, texture)
-    _track_slit(s, t, concavity, upper, lower, cols_open, lip_like, texture)
+    lip_like = _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, texture, slit_row)
+    _track_slit(s, t, concavity, upper, lower, cols_open, lip_like, texture, slit_row)
     if is_open:
         # Parted lips part nearly to the corners: the slit beyond the opening is short.
         open_s = s[cols_open]
@@ -303,7 +332,7 @@ def _fill_enclosed(h: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.nda
     return np.where(holes, filled, h), valid | holes
 
 
-def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, texture=None):
+def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, texture=None, slit_row=None):
     """(T, S) bool 'darker like lips' image of the mouth window, or None without usable texture contrast.
 
     Lips are darker than the skin around them; the slit ends at the mouth
@@ -319,7 +348,7 @@ def _lip_texture(hm, grid, valid, s, t, upper, lower, cols_open, concavity, text
     if cols_open.any():
         t_mid = float(np.nanmedian(0.5 * (upper + lower)[cols_open]))
     else:
-        t_mid = float(t[_central_slit_row(s, t, concavity, texture)])
+        t_mid = float(t[_central_slit_row(s, t, concavity, texture) if slit_row is None else slit_row])
     box = (np.abs(s)[None, :] < 5.0) & (np.abs(t - t_mid)[:, None] < 3.0) & valid
     if box.sum() < 10 or valid.sum() < 100:
         return None
@@ -356,7 +385,7 @@ def _central_slit_row(s, t, concavity, texture=None):
     return int(rows[peaks[int(np.argmin(dark))]])
 
 
-def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture=None):
+def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture=None, slit_row=None):
     """Fill columns without an opening with the slit valley, tracked outwards from the opening or the centre.
 
     Tracking stops where the valley fades (below SLIT_FADE of where it started)
@@ -372,10 +401,14 @@ def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture
         starts = [(j, -1) for j in left_ends] + [(j, +1) for j in right_ends]
         ref_strength = None
     else:
-        r = _central_slit_row(s, t, concavity, texture)
+        if slit_row is None:
+            r = _central_slit_row(s, t, concavity, texture)
+        else:  # the valley nearest the hole's middle (within 2 mm)
+            lo = max(slit_row - int(round(2.0 / px)), 0)
+            r = lo + int(np.argmax(concavity[lo:slit_row + int(round(2.0 / px)) + 1, centre]))
         upper[centre] = lower[centre] = t[r]
         starts = [(centre, -1), (centre, +1)]
-        ref_strength = concavity[r, centre]
+        ref_strength = max(concavity[r, centre], 1e-6)
     max_misses = int(round(0.5 * MAX_SLIT_GAP_MM / px))
     for start, step in starts:
         r_prev = int(np.argmin(np.abs(t - 0.5 * (upper[start] + lower[start]))))
@@ -411,6 +444,38 @@ def _disk(radius_px: float) -> np.ndarray:
     return (yy * yy + xx * xx) <= radius_px * radius_px
 
 
+def face_frame(surface: Surface, *, radius_mm: float = FACE_FRAME_RADIUS_MM) -> np.ndarray:
+    """(3, 3) float64 rows right, up, out: the view frame turned about its up axis with the head's yaw.
+
+    The out axis is the normal of a plane fitted to the surface within
+    `radius_mm` of a first nose estimate (the view frame's strongest
+    protrusion), projected on the view's horizontal plane, so "most
+    protruding" means the same point of the face whatever the head's yaw.
+    """
+    view = view_frame(surface)
+    coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=view)
+    protrusion = nose_protrusion(coarse)
+    if not np.isfinite(protrusion).any() or np.nanmax(protrusion) < 0.75 * NOSE_PROTRUSION_MM:
+        return view  # _find_nose_tip will say what is wrong
+    r, c = _nose_peak(protrusion, coarse.pixel_mm)
+    tip = coarse.to_points(np.array([[r, c]], dtype=float), height=coarse.height[r, c][None])[0]
+    near = surface.vertices[np.linalg.norm(surface.vertices - tip, axis=1) <= radius_mm]
+    if len(near) < 100:
+        return view
+    centred = near - near.mean(0)
+    out = np.linalg.svd(centred, full_matrices=False)[2][2]
+    out = out if out @ view[2] > 0 else -out
+    if out @ view[2] < np.cos(np.radians(MAX_FRAME_TILT_DEG)):
+        return view  # not a plausible face plane (a profile view, a fragment): keep the camera's
+    # Only the turn about the view's up axis (yaw) is taken from the fit: the face plane's pitch differs from
+    # face to face and expression to expression (the chin, the brows), and the mouth search below is tuned in
+    # the camera's pitch.
+    up = view[1]
+    out = out - (out @ up) * up
+    out /= np.linalg.norm(out)
+    return np.stack([np.cross(up, out), up, out])
+
+
 def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks:
     """Find nose tip, sellion, the inner lip contour and whether the mouth is open.
 
@@ -430,7 +495,7 @@ def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks
     FacescanError
         No nose, no nasal bridge or no mouth found (not a frontal face).
     """
-    hm = height_map(surface, pixel_mm=pixel_mm)
+    hm = height_map(surface, pixel_mm=pixel_mm, frame=face_frame(surface))
     filled = np.where(hm.valid, hm.height, np.nanmin(hm.height))
     weight = ndimage.gaussian_filter(hm.valid.astype(float), 1.0 / pixel_mm)
     smooth_h = ndimage.gaussian_filter(filled * hm.valid, 1.0 / pixel_mm) / np.maximum(weight, 1e-6)

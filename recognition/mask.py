@@ -9,12 +9,15 @@
    keeps the mask from drifting with expression: geodesic distances on the
    cut surface go around the mouth whether it is open or closed, so the chin
    is measured the same way in both.
-2. A coarse resampling (spacing ~2.2x the final one) to measure the mask:
-   geodesic distance (heat method, potpourri3d) to the nearer of nose tip and
-   sellion <= `radius_mm`, or to the lip cut's border <= `lip_radius_mm`
-   (union, as in the paper). Its area sets the final spacing for `n_points`.
-3. The final isotropic resampling (`preprocess.resample`) over the mask plus
-   a margin, geodesics again on that mesh, and the crop at the exact radii.
+2. The mask, measured once on a mesh of fixed spacing (`MASK_SPACING_MM`,
+   whatever `n_points` is): geodesic distance (heat method, potpourri3d) to
+   the nearer of nose tip and sellion <= `radius_mm`, or to the lip cut's
+   border <= `lip_radius_mm` (union, as in the paper). Its area sets the
+   final spacing for `n_points`; its zero level, interpolated into the
+   height map's pixels, is the crop's fixed boundary.
+3. The final isotropic resampling (`preprocess.resample`) inside that
+   boundary: the resampled mesh is the crop (no second threshold on a
+   re-triangulated mesh, which moved the border with the resampling).
    Nose tip and sellion are forced vertices 0 and 1.
 4. Topology: small enclosed holes of the height map (eyes, nostrils,
    dropouts) are filled before resampling, bow-tie vertices and small loops
