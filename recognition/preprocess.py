@@ -989,10 +989,18 @@ def _orient_up(P: np.ndarray, F: np.ndarray) -> np.ndarray:
 def _relax(hm, region, P, rc, F, fixed):
     """One round of tangential (uniform Laplacian) relaxation, lifted back onto the height map; borders fixed."""
     n = len(P)
-    A = vertex_adjacency(F, n)
+    table = _mesh_edges(F, n)
+    if table is None:
+        A = vertex_adjacency(F, n)
+        border = boundary_half_edges(F).ravel()
+    else:  # one neighbour table gives both the adjacency and the border
+        ptr, nbr, count, _ = table
+        A = sparse.csr_matrix((np.ones(len(nbr)), nbr, ptr), shape=(n, n))
+        A.has_sorted_indices = True
+        border = _row_of_entries(ptr)[count == 1]
     degree = np.asarray(A.sum(axis=1)).ravel()
     movable = (degree > 0) & ~fixed
-    movable[boundary_half_edges(F).ravel()] = False
+    movable[border] = False
     target = (A @ P) / np.maximum(degree, 1)[:, None]
     normal = vertex_normals(P, F)
     delta = target - P
