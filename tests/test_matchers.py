@@ -7,7 +7,7 @@ import pytest
 
 from facescan.errors import FacescanError
 from recognition.canonical import CanonicalForm, Signature
-from recognition.matchers import (MATCHERS, LearnedMatcher, Matcher, default_matcher, dissimilarity_matrix,
+from recognition.matchers import (MATCHERS, LearnedMatcher, default_matcher, dissimilarity_matrix,
                                   get_matcher)
 
 
@@ -26,7 +26,8 @@ def test_registry_names_and_defaults():
     assert {"moments", "moments-mesh", "aligned", "rigid-icp", "s3-moments", "sh-alm", "sh-band"} <= set(MATCHERS)
     for name in MATCHERS:
         m = get_matcher(name)
-        assert isinstance(m, Matcher) and m.name == name
+        # the Matcher protocol (registered matchers from other modules may duck-type it rather than subclass)
+        assert all(callable(getattr(m, a, None)) for a in ("signature", "dissimilarity", "fit")) and m.name == name
         assert m.space in ("r3", "s3", "s2", "rigid")
     for method in ("r3", "rigid", "s3", "s2"):
         assert get_matcher(default_matcher(method)).space == method
