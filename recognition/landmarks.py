@@ -35,7 +35,16 @@ from scipy import ndimage
 
 from acquisition.surface import Surface
 from facescan.errors import FacescanError
-from recognition.preprocess import NOSE_PROTRUSION_MM, HeightMap, height_map, nose_protrusion, view_frame
+from recognition.preprocess import (
+    NOSE_NEAR_RING_MM,
+    NOSE_PROTRUSION_MM,
+    NOSE_RING_MM,
+    NOSE_SHARPNESS_MM,
+    HeightMap,
+    height_map,
+    sector_means,
+    view_frame,
+)
 
 PIXEL_MM = 0.5                  # height-map resolution for landmarks
 NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
@@ -52,6 +61,7 @@ SELLION_ABOVE_DEEPEST_MM = 4.0     # the model's sellion lies this far above it 
 MAX_SLIT_GAP_MM = 8.0          # gaps in the traced mouth line up to this wide are bridged
 LIP_CONTRAST = 0.03             # texture difference (0..1) lips vs skin below which texture is not used
 SLIT_FADE = 0.15                # the slit ends where its concavity falls below this fraction of the centre's
+NOSE_HIGH_SECTORS = 3           # the nose's far-ring bar: the 3rd highest of 8 sector means (puffed cheeks)
 NOSE_CAP_MM = 1.0               # the nose tip: centroid of the top this-many mm of the nose's cap
 FACE_FRAME_RADIUS_MM = 60.0     # the face plane (out axis of the landmark frame) is fitted within this of the nose
 MAX_FRAME_TILT_DEG = 30.0       # a face plane tilted more than this from the view is not trusted
@@ -105,6 +115,28 @@ def _nearest_vertex(hm: HeightMap, surface: Surface, points: np.ndarray) -> np.n
     return out
 
 
+def nose_score(hm: HeightMap, *, high_sectors: int = NOSE_HIGH_SECTORS, min_sectors: int = 6) -> np.ndarray:
+    """(R, C) float64 nose score (mm, -inf where unmeasurable): `preprocess.nose_protrusion` made puff-proof.
+
+    As there, the smaller of the height above a 30-42 mm ring and the
+    (scaled) height above a 12-18 mm ring; but the far ring's bar is its
+    `high_sectors`-th highest of 8 sector means, not the highest: puffed
+    cheeks (or a raised lip) stand as high as the nose in up to two sectors,
+    and with the highest sector as the bar the nose scored below the puckered
+    lips (db30 puff_cheeks: 5 of 30 tips at the mouth).
+    """
+    means, fractions = sector_means(hm.height, hm.valid, (NOSE_RING_MM[0] / hm.pixel_mm,
+                                                          NOSE_RING_MM[1] / hm.pixel_mm))
+    seen = fractions >= 0.3
+    far = np.sort(np.where(seen, means, -np.inf), axis=0)[-high_sectors]
+    near, near_fraction = sector_means(hm.height, hm.valid, (NOSE_NEAR_RING_MM[0] / hm.pixel_mm,
+                                                             NOSE_NEAR_RING_MM[1] / hm.pixel_mm), n_sectors=1)
+    sharp = (hm.height - near[0]) * (NOSE_PROTRUSION_MM / NOSE_SHARPNESS_MM)
+    score = np.minimum(hm.height - far, sharp)
+    ok = hm.valid & (seen.sum(0) >= min_sectors) & (near_fraction[0] > 0.5)
+    return np.where(ok & np.isfinite(score), score, -np.inf)
+
+
 def _nose_peak(protrusion: np.ndarray, pixel_mm: float) -> tuple[int, int]:
     """(row, col) of the nose in a protrusion map: of the strong local peaks, the upper one.
 
@@ -124,7 +156,7 @@ def _nose_peak(protrusion: np.ndarray, pixel_mm: float) -> tuple[int, int]:
 def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.ndarray:
     """(row, col) float pixel of the nose tip in `hm`."""
     coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=hm.frame)
-    protrusion = nose_protrusion(coarse)
+    protrusion = nose_score(coarse)
     r, c = _nose_peak(protrusion, coarse.pixel_mm)
     if not protrusion[r, c] >= 0.75 * NOSE_PROTRUSION_MM:
         raise FacescanError("no nose found: no point stands out of its surroundings on every side; "
@@ -454,7 +486,7 @@ def face_frame(surface: Surface, *, radius_mm: float = FACE_FRAME_RADIUS_MM) -> 
     """
     view = view_frame(surface)
     coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=view)
-    protrusion = nose_protrusion(coarse)
+    protrusion = nose_score(coarse)
     if not np.isfinite(protrusion).any() or np.nanmax(protrusion) < 0.75 * NOSE_PROTRUSION_MM:
         return view  # _find_nose_tip will say what is wrong
     r, c = _nose_peak(protrusion, coarse.pixel_mm)
