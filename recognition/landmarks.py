@@ -18,7 +18,10 @@ so the frame turns with the head's yaw instead of staying the camera's):
   slit: the valley of largest concavity along the vertical (of the candidate
   valleys, the one between the darkest surroundings, else the strongest), tracked
   column by column out to the corners, where it fades or leaves the dark lips.
-  `mouth_open` means the lips are at least OPEN_GAP_MM apart.
+  `mouth_open` means the lips are at least OPEN_GAP_MM apart. A hole that
+  is not an opening (the closed groove's steep pixels lost at grazing
+  angles) is filled and the slit traced through it from the centre, so a
+  closed mouth's slit runs corner to corner whatever the dropout.
 
 `lip_contour` is the inner lip contour (the mouth opening's border, the line
 the lip cut follows), ordered: upper lip from the left corner (image left) to
