@@ -4,15 +4,15 @@ The stages of one scan, each a plain function of the previous one's output
 (so each can be timed alone and run as a pipeline stage):
 
 =========== =============================================== ================================
-stage       function                                        gives
+stage       function (on a `ScanJob`, then the plain one)   gives
 =========== =============================================== ================================
 capture     ``Rig.capture(spec)``                           Capture (frames, spec, calibration)
-decode      `decode_and_triangulate`                        RangeGrid, mm, camera frame
-surface     `surface_from_grid`                             cleaned Surface
-mask        `landmarks_and_mask`                            (FaceCrop, Landmarks)
-geodesics   ``recognition.geodesics.all_pairs``             (n, n) geodesic distances, mm
-embedding   `embed_crop`                                    CanonicalForm
-signature   ``Matcher.signature``                           Signature
+decode      `decode_stage`: `decode_and_triangulate`        RangeGrid, mm, camera frame
+surface     `surface_stage`: `surface_from_grid`            cleaned Surface
+mask        `mask_stage`: `landmarks_and_mask`              (FaceCrop, Landmarks)
+geodesics   `geodesics_stage`: ``geodesics.all_pairs``      (n, n) geodesic distances, mm
+embedding   `embedding_stage`: `embed_crop`                 CanonicalForm
+signature   `signature_stage`: ``Matcher.signature``        Signature
 match       `ScanStation.decide`                            decision dict (enroll/identify/verify)
 =========== =============================================== ================================
 
