@@ -394,15 +394,39 @@ def height_map(surface: Surface, *, pixel_mm: float = 1.0, frame: np.ndarray | N
     uv_px = (local[:, :2] - lo) / pixel_mm
     height, tri, bary = _rasterize_max(uv_px, local[:, 2], faces, int(rows), int(cols))
     valid = tri >= 0
-    corners = faces[np.where(valid, tri, 0)]
-    vertex = np.take_along_axis(corners, np.argmax(bary, axis=2)[..., None], axis=2)[..., 0]
-    vertex[~valid] = -1
     height[~valid] = np.nan
-    albedo = None
-    if surface.albedo is not None:
-        albedo = np.einsum("rck,rck->rc", bary, surface.albedo[corners]).astype(np.float32)
-        albedo[~valid] = np.nan
-    return HeightMap(height, valid, vertex, albedo, frame, float(lo[0]), float(lo[1]), float(pixel_mm))
+    has_albedo = surface.albedo is not None
+    vertex, albedo = _pixel_lookup(tri, bary, faces, np.asarray(surface.albedo if has_albedo else np.zeros(1),
+                                                               dtype=np.float64), has_albedo)
+    return HeightMap(height, valid, vertex, albedo if has_albedo else None, frame, float(lo[0]), float(lo[1]),
+                     float(pixel_mm))
+
+
+@numba.njit(cache=True, nogil=True)
+def _pixel_lookup(tri, bary, faces, albedo, has_albedo):
+    """Per pixel: the triangle corner with the largest barycentric weight (-1 off the surface) and,
+    if `has_albedo`, the barycentric albedo (float32, NaN off the surface)."""
+    rows, cols = tri.shape
+    vertex = np.full((rows, cols), -1, np.int64)
+    image = np.full((rows, cols) if has_albedo else (1, 1), np.nan, np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            t = tri[r, c]
+            if t < 0:
+                continue
+            k = 0
+            best = bary[r, c, 0]
+            for q in range(1, 3):
+                if bary[r, c, q] > best:   # the first largest, as np.argmax
+                    best = bary[r, c, q]
+                    k = q
+            vertex[r, c] = faces[t, k]
+            if has_albedo:
+                total = 0.0
+                for q in range(3):
+                    total += bary[r, c, q] * albedo[faces[t, q]]
+                image[r, c] = np.float32(total)
+    return vertex, image
 
 
 def sector_means(image: np.ndarray, valid: np.ndarray, radii_px: tuple, n_sectors: int = 8):
