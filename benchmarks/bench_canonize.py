@@ -168,7 +168,7 @@ def plot_bars(path: Path, versions: dict) -> None:
     import matplotlib.pyplot as plt
 
     colours = dict(zip(STAGES, ("#8dd3c7", "#ffffb3", "#bebada", "#fb8072", "#80b1d3")))
-    fig, ax = plt.subplots(figsize=(9, 1.0 + 0.7 * len(versions)))
+    fig, ax = plt.subplots(figsize=(9, 1.6 + 0.7 * len(versions)))
     labels = list(versions)
     for row, label in enumerate(labels):
         left = 0.0
@@ -181,11 +181,11 @@ def plot_bars(path: Path, versions: dict) -> None:
             left += width
         ax.text(left + 0.03, row, f"{left:.2f} s", va="center", fontsize=9)
     ax.axvline(TARGET_TOTAL_S, color="red", linestyle="--", linewidth=1)
-    ax.text(TARGET_TOTAL_S, len(labels) - 0.45, " 1 s target", color="red", fontsize=8)
+    ax.text(TARGET_TOTAL_S, -0.5, " 1 s target", color="red", fontsize=8, va="bottom")
     ax.set_yticks(range(len(labels)), labels)
     ax.invert_yaxis()
     ax.set_xlabel("seconds per face (median), N = 2500")
-    ax.legend(ncol=5, fontsize=8, loc="lower right")
+    ax.legend(ncol=5, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.22 - 0.05 * (4 - len(labels))))
     ax.set_title("canonization of one face: stage times")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
