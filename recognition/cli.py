@@ -258,7 +258,8 @@ def format_result(result: dict) -> str:
     pct = lambda v: "  n/a" if v is None else f"{v * 100:5.2f} %"  # noqa: E731
     lines = [f"{result['method']} / {result['matcher']}: {result['n_subjects']} subjects, {result['n_probes']} probes "
              f"({result['expression_model']})",
-             f"  rank-1 error {pct(result['rank1_error'])}   EER {pct(result['eer'])}   "
+             f"  rank-1 error {pct(result['rank1_error'])}   EER {pct(result['eer'])} "
+             f"(per-probe normalized {pct(result.get('eer_probe_normalized'))})   "
              f"twin errors {result['twin_errors']}   {result['seconds_per_face']:.2f} s/face",
              f"  open mouth {pct(result['rank1_error_open'])}   closed mouth {pct(result['rank1_error_closed'])}"]
     for strength, block in result["by_strength"].items():

@@ -27,9 +27,9 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 'rigid-upper'       rigid  'rigid-icp' on the geodesic disc of 45 mm around the sellion (nose bridge, eyes,
                            brows: away from cheeks and mouth, which puffing and smiling stretch)
 'disc-upper'        r3     'disc' on that sellion disc
-'rigid-lts'         rigid  'rigid-icp' on the whole crop fitted and scored on its best-matching half (trim 0.5,
-                           least trimmed squares): the half of the face the expression moved least, wherever
-                           it is, so no fixed region has to be guessed
+'rigid-lts'         rigid  'rigid-icp' on the whole crop, every point (up to 1500, not a 600-point subsample),
+                           fitted and scored on its best-matching 40 % (least trimmed squares): the part of the
+                           face the expression moved least, wherever it is, so no fixed region has to be guessed
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
                            (Fisher LDA after PCA); 'pca:NAME' projects on the leading principal axes
                            (the paper's "weights found from a training set by PCA")
@@ -173,7 +173,8 @@ class MomentMatcher(Matcher):
 class IcpMatcher(Matcher):
     """Trimmed point-to-plane ICP between subsampled point sets in their landmark frames.
 
-    Options: points (subsample size carried by the signature), trim, iterations, tolerance (mm),
+    Options: points (subsample size carried by the signature), source_points (the moving side's subsample of
+    those, 0 = all; the fixed side always uses all `points`), trim, iterations, tolerance (mm),
     coarse_points and coarse_iterations (the multi-start stage, all starts in one batch),
     start_angles (deg) about start_axes (frame axes; 2 = the face normal, the least certain one),
     reflections (also start from the mirror image), symmetric (average the a->b RMS with a short
@@ -183,14 +184,14 @@ class IcpMatcher(Matcher):
     def __init__(self, name: str, space: str, *, use_surface: bool, reflections: bool, points: int = 600,
                  trim: float = 0.85, iterations: int = 12, coarse_points: int = 150, coarse_iterations: int = 6,
                  start_angles: tuple = (-15.0, 15.0), start_axes: tuple = (2,), back_iterations: int = 6,
-                 tolerance: float = 1e-3, symmetric: bool = True):
+                 tolerance: float = 1e-3, symmetric: bool = True, source_points: int = 0):
         self.name, self.space = name, space
         self.use_surface = use_surface
         self.options = dict(points=int(points), trim=float(trim), iterations=int(iterations),
                             coarse_points=int(coarse_points), coarse_iterations=int(coarse_iterations),
                             start_angles=[float(a) for a in start_angles], start_axes=[int(a) for a in start_axes],
                             back_iterations=int(back_iterations), tolerance=float(tolerance),
-                            reflections=bool(reflections), symmetric=bool(symmetric))
+                            reflections=bool(reflections), symmetric=bool(symmetric), source_points=int(source_points))
         base = rotations_about_axes(tuple(start_angles), tuple(start_axes))
         self._starts = np.concatenate([base, base @ REFLECTION_3]) if reflections else base
 
@@ -216,7 +217,10 @@ class IcpMatcher(Matcher):
         pts = s.values[: 3 * n].reshape(n, 3)
         nrm = s.values[3 * n:].reshape(n, 3)
         coarse = subsample_indices(n, self.options["coarse_points"], seed=1)
-        packed = (pts, IcpTarget.build(pts, nrm), pts[coarse])
+        # the source side may be a subsample of the (dense) target side: the cost follows the source,
+        # the accuracy of the nearest neighbours the target
+        source = pts[subsample_indices(n, self.options["source_points"], seed=2)] if self.options["source_points"] else pts
+        packed = (source, IcpTarget.build(pts, nrm), pts[coarse])
         if len(cache) > 4096:
             cache.clear()
         cache[key] = (s, packed)
@@ -585,10 +589,11 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "rigid-core": lambda **o: _disc("rigid-core", "rigid-icp", reembed=False, **o),
     "rigid-upper": lambda **o: _disc("rigid-upper", "rigid-icp", reembed=False, **{"centre": "sellion", "core_radius": 45.0, **o}),
     "disc-upper": lambda **o: _disc("disc-upper", "aligned", reembed=True, **{"centre": "sellion", "core_radius": 45.0, **o}),
-    "rigid-lts": lambda **o: IcpMatcher("rigid-lts", "rigid", use_surface=True, reflections=False, **{"trim": 0.5, **o}),
+    "rigid-lts": lambda **o: IcpMatcher("rigid-lts", "rigid", use_surface=True, reflections=False,
+                                        **{"trim": 0.4, "points": 1500, **o}),
 }
 
-DEFAULTS = {"r3": "disc", "rigid": "rigid-icp", "s3": "s3-moments", "s2": "sh-alm"}
+DEFAULTS = {"r3": "disc", "rigid": "rigid-lts", "s3": "s3-moments", "s2": "sh-alm"}
 
 
 def get_matcher(name: str, **options) -> Matcher:
