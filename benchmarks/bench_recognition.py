@@ -51,9 +51,10 @@ SYSTEM_MATCHERS = {"rigid": "rigid-icp", "rigid-lts": "rigid-lts", "rigid-core":
 FUSIONS = {"fusion-rigid": ("rigid-upper", "rigid-lts"), "fusion-all": ("rigid-upper", "rigid-lts", "r3-best"),
            "fusion-core": ("rigid-core", "r3-best"), "fusion-upper": ("rigid-upper", "r3-upper"),
            "fusion-wide": ("rigid-upper", "rigid-lts", "rigid-core", "r3-best", "r3-upper")}
-DEFAULT_SYSTEMS = "rigid,rigid-lts,rigid-upper,r3-moments,r3-moments-mesh,r3-best,fusion-rigid,fusion-all"
+DEFAULT_SYSTEMS = "rigid,rigid-lts,rigid-core,rigid-upper,r3-moments,r3-moments-mesh,r3-best,fusion-rigid,fusion-all"
 # which canonical-form system extends which surface system (for `canonical_forms_help`)
-CANONICAL_VS_SURFACE = (("r3-best", "rigid"), ("r3-aligned", "rigid"), ("r3-upper", "rigid-upper"),
+# (the same patch of skin both ways: the nose disc, the whole crop, the sellion disc; and the fusions)
+CANONICAL_VS_SURFACE = (("r3-best", "rigid-core"), ("r3-aligned", "rigid"), ("r3-upper", "rigid-upper"),
                         ("fusion-all", "fusion-rigid"))
 STRENGTHS = ("mild", "moderate", "strong", "extreme")
 
