@@ -54,6 +54,15 @@ best; the errors come from expressions the linear model does not bend isometrica
 (smile, pucker), not from alignment (rigid motion and mirroring are matched exactly, see
 tests/test_matchers_faces.py).
 
+Which rigid matcher is best: on the same 330 probes (session-1 crops), 'rigid-icp' trimmed to the
+best-matching half of the crop (trim 0.5, 600 points) made 15 errors (4.5 %) against rigid-upper's 19
+(5.8 %); on the hardest four expressions (puff_cheeks, smile_broad, laugh, frown_extreme; 120 probes)
+rigid-icp 33 %, rigid-upper 11.7 %, trim 0.5 7.5 %, and with every crop point instead of a 600-point
+subsample and trim 0.4 ('rigid-lts') 4.2 %, twins taken for their twin 2 (was 7). A sparse target
+costs the twins most: 12 of 66 twin probes went to the twin with 600 points, 4-6 with all points.
+So `default_matcher('rigid')` is 'rigid-lts'. Fused with 'rigid-upper' (per-probe normalized scores,
+cross-validated weights, `evaluation.cross_validated_fusion`) the errors left are nearly all twins.
+
 `dissimilarity_matrix(matcher, probes, gallery)` fills a (P, G) matrix, vectorized for vector
 signatures. Signatures carry the options they were made with in ``meta``; comparing signatures of
 different matchers or options raises `FacescanError`.
