@@ -123,15 +123,18 @@ def nose_score(hm: HeightMap, *, high_sectors: int = NOSE_HIGH_SECTORS, min_sect
 
     As there, the smaller of the height above a 30-42 mm ring and the
     (scaled) height above a 12-18 mm ring; but the far ring's bar is its
-    `high_sectors`-th highest of 8 sector means, not the highest: puffed
-    cheeks (or a raised lip) stand as high as the nose in up to two sectors,
+    highest sector above (the forehead), or else its `high_sectors`-th highest of
+    8: puffed cheeks stand as high as the nose in two or so lateral sectors,
     and with the highest sector as the bar the nose scored below the puckered
-    lips (db30 puff_cheeks: 5 of 30 tips at the mouth).
+    lips (db30 puff_cheeks: 5 of 30 tips at the mouth), while the bridge,
+    with the forehead above it, must not score.
     """
     means, fractions = sector_means(hm.height, hm.valid, (NOSE_RING_MM[0] / hm.pixel_mm,
                                                           NOSE_RING_MM[1] / hm.pixel_mm))
     seen = fractions >= 0.3
-    far = np.sort(np.where(seen, means, -np.inf), axis=0)[-high_sectors]
+    means = np.where(seen, means, -np.inf)
+    # Sectors 5, 6 of `sector_means` look up: a nasal bridge has the forehead there, a nose tip has not.
+    far = np.maximum(np.sort(means, axis=0)[-high_sectors], means[[5, 6]].max(axis=0))
     near, near_fraction = sector_means(hm.height, hm.valid, (NOSE_NEAR_RING_MM[0] / hm.pixel_mm,
                                                              NOSE_NEAR_RING_MM[1] / hm.pixel_mm), n_sectors=1)
     sharp = (hm.height - near[0]) * (NOSE_PROTRUSION_MM / NOSE_SHARPNESS_MM)
