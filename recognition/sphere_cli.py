@@ -353,6 +353,7 @@ def plot_sweep(result: dict, folder: Path) -> Path:
         ax.plot(x, [r[f"{key}_mean"] for r in finite], "k-o", lw=2, ms=3, label="mean over scans")
         for r in euclid:
             ax.axhline(r[f"{key}_mean"], color="k", ls="--", lw=1, label=f"R = inf ({r['space']})")
+        ax.set_yscale("log")  # small radii distort by orders of magnitude more than the minimum
         ax.set_xlabel("sphere radius R (mm)")
         ax.set_ylabel(label)
         ax.set_title(f"embedding error, {result['method']} ({len(subjects)} subjects, 95 % CI)")
