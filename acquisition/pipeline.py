@@ -37,7 +37,10 @@ Every stage execution writes one timing record (JSON lines, monotonic clock):
 `seconds` is the stage function's wall time where it ran, `cpu_s` its CPU time
 (the worker process's, all its threads, for an isolated stage; the calling
 thread's for a thread stage), `transfer_s` the time spent moving the scan in
-and out of a worker. `acquisition.timing_report` turns a log into tables and plots.
+and out of a worker. A scan's latency runs from the start of its first stage
+(the capture) to the end of its last: the time the subject waits for the answer,
+not the time its request queued behind earlier scans. `acquisition.timing_report`
+turns a log into tables and plots.
 """
 
 from __future__ import annotations
@@ -414,6 +417,8 @@ class StreamingPipeline:
         if item.error is not None:
             return  # an earlier stage failed: skip, so nothing half-processed goes further
         start = time.monotonic()
+        if not item.records:
+            item.started = start - t0  # latency runs from the start of the scan's first stage (its capture)
         if process is not None:
             status, seconds, cpu_s, transfer, message = self._in_process(process, item)
         else:

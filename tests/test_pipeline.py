@@ -205,3 +205,13 @@ def test_workers_yield_the_cpu_to_the_capture():
     from acquisition.pipeline import WORKER_NICENESS
     done = StreamingPipeline([Stage("capture", lambda v: v, 1.0), Stage("mask", niceness, 1.0, isolate=True)]).run([[0]])
     assert WORKER_NICENESS > 0 and done[0].value[1] == min(os.nice(0) + WORKER_NICENESS, 19)
+
+
+def test_latency_runs_from_the_start_of_the_capture_not_from_the_queue():
+    log = TimingLog(None)
+    StreamingPipeline([Stage("capture", sleeper(0.05, "c"), 1.0), Stage("match", sleeper(0.0, "m"), 1.0)],
+                      log=log, processes=False).run([[k] for k in range(4)])
+    captures = {r["scan"]: r for r in log.records if r["type"] == "stage" and r["stage"] == "capture"}
+    for scan in (r for r in log.records if r["type"] == "scan"):
+        assert scan["started_s"] == captures[scan["scan"]]["start_s"]
+        assert scan["latency_s"] == pytest.approx(scan["finished_s"] - scan["started_s"])
