@@ -42,7 +42,7 @@ import numpy as np
 
 from acquisition.capture import Capture
 from acquisition.patterns import PatternSpec, default_spec
-from acquisition.pipeline import Stage, StageWorkers, StreamingPipeline, TimingLog
+from acquisition.pipeline import WORKER_NICENESS, Stage, StageWorkers, StreamingPipeline, TimingLog
 from acquisition.surface import RangeGrid, Surface
 from facescan.errors import FacescanError
 
@@ -237,11 +237,14 @@ class ScanStation:
         Verification threshold (default: the gallery's stored one).
     budgets : dict, optional
         Seconds per stage (defaults: `DEFAULT_BUDGETS`).
+    worker_niceness : int, optional
+        Scheduling priority of the stage worker processes below this one's
+        (default `acquisition.pipeline.WORKER_NICENESS`: the capture comes first).
     """
 
     def __init__(self, rig, gallery_path: str | Path, *, spec: PatternSpec | None = None, matcher: str | None = None,
                  form_matcher: str | None = None, threshold: float | None = None, budgets: dict | None = None,
-                 space: str = "r3", radius: float = math.inf):
+                 space: str = "r3", radius: float = math.inf, worker_niceness: int = WORKER_NICENESS):
         from recognition.gallery import Gallery
         from recognition.matchers import get_matcher
 
@@ -257,6 +260,7 @@ class ScanStation:
         self.threshold = threshold
         self.budgets = dict(DEFAULT_BUDGETS, **(budgets or {}))
         self._workers: StageWorkers | None = None
+        self.worker_niceness = int(worker_niceness)
         unknown = set(self.budgets) - set(STAGES)
         if unknown:
             raise FacescanError(f"unknown stages in budgets: {sorted(unknown)}; stages are {', '.join(STAGES)}")
@@ -369,7 +373,8 @@ class ScanStation:
         """
         stages = self.stages()
         if processes and streaming and self._workers is None:
-            self._workers = StageWorkers(stages)  # kept for the station's later streams: imports paid once
+            # kept for the station's later streams: imports paid once
+            self._workers = StageWorkers(stages, niceness=self.worker_niceness)
         pipeline = StreamingPipeline(stages, queue_size=queue_size, log=log, streaming=streaming, run_id=run_id,
                                      processes=processes, workers=self._workers if processes else None)
         return pipeline.run(jobs)

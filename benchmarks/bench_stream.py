@@ -34,7 +34,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from acquisition.pipeline import TimingLog  # noqa: E402
+from acquisition.pipeline import WORKER_NICENESS, TimingLog  # noqa: E402
 from acquisition.rig import open_rig  # noqa: E402
 from acquisition.rig_cli import stream_jobs  # noqa: E402
 from acquisition.station import PER_SCAN_TARGET_S, ScanStation  # noqa: E402
@@ -73,6 +73,8 @@ def main() -> int:
     parser.add_argument("--resolution", default="640x480")
     parser.add_argument("--spp", type=int, default=4)
     parser.add_argument("--modes", default="streaming,sequential", help=f"comma-separated, of {', '.join(MODES)}")
+    parser.add_argument("--worker-niceness", type=int, default=WORKER_NICENESS,
+                        help=f"nice steps of the stage worker processes below the capture (default {WORKER_NICENESS})")
     parser.add_argument("--out", default="bench-results/stream")
     args = parser.parse_args()
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
@@ -92,7 +94,7 @@ def main() -> int:
     results = {}
     station = None
     try:
-        station = ScanStation(rig, out / "gallery.sqlite")
+        station = ScanStation(rig, out / "gallery.sqlite", worker_niceness=args.worker_niceness)
         enroll = stream_jobs(world, runs=len(seeds), action="enroll", name="subject", subject_seeds=seeds,
                              expressions=["neutral"])
         station.stream(enroll[:1], log=log, streaming=False, run_id="enroll-warm-up")
@@ -111,6 +113,7 @@ def main() -> int:
     report = {
         "rig": "emulated firmware on a pty, Mitsuba camera", "resolution": args.resolution, "spp": args.spp,
         "subjects": len(seeds), "runs_per_mode": args.runs, "per_scan_target_s": PER_SCAN_TARGET_S,
+        "worker_niceness": args.worker_niceness, "modes_order": modes,
         "cpus": os.cpu_count(), "modes": results,
         "load_average_start": [round(v, 2) for v in load_start], "load_average_end": [round(v, 2) for v in os.getloadavg()],
         "seconds": time.monotonic() - started, "timing_reports": reports,
