@@ -6,9 +6,9 @@ Usage: python benchmarks/bench_canonize.py [--dataset /work/out/datasets/db30] [
 Each of --faces scans (spread over subjects and expressions of --dataset) is canonized --repeats
 times after one warm-up canonization (numba compiles on first use; its cache makes later
 processes start warm). Per stage the median over all faces x repeats is reported, wall-clock
-(``time.perf_counter``, what `canonize` records) and the process CPU time of the whole
-canonization (``time.process_time``, all threads: the work done, the figure to compare on a
-shared machine). The load average is recorded before and after: on this 2-core machine a load
+(``time.perf_counter``, what `canonize` records), with the process CPU time of the whole
+canonization and of each stage function run alone once per face (``time.process_time``, all
+threads: the work done, the figure to compare on a shared machine). The load average is recorded before and after: on this 2-core machine a load
 above ~1 means other jobs took part of the cores and the wall times are inflated.
 
 --baseline-rev REV runs the same measurement, in a subprocess, with the canonization stages
@@ -80,10 +80,36 @@ def measure(dataset: Path, files: list[str], *, repeats: int, points: int, space
                           quality={k: form.meta["crop"]["quality"][k]
                                    for k in ("obtuse_percent", "min_angle_p5_deg", "edge_cv")}))
     stages = [s for s in (*STAGES, "total") if s in runs[0]]
+    cpu_stages = [stage_cpu_seconds(surface, points=points, space=space) for surface in surfaces]
     return dict(median_seconds={s: statistics.median(r[s] for r in runs) for s in stages},
+                cpu_stage_seconds_median={s: statistics.median(c[s] for c in cpu_stages) for s in cpu_stages[0]},
                 min_seconds={s: min(r[s] for r in runs) for s in stages},
                 cpu_seconds_median=statistics.median(cpu), runs=len(runs), faces=faces,
                 stage_modules=str(Path(canonize_module.__file__).parent))
+
+
+def stage_cpu_seconds(surface, *, points: int, space: str) -> dict:
+    """Process CPU seconds (all threads) of each stage function run alone: less load-sensitive than wall time."""
+    import math
+
+    from recognition import canonize as cz
+
+    out = {}
+
+    def timed(name, function, *args, **kwargs):
+        start = time.process_time()
+        result = function(*args, **kwargs)
+        out[name] = time.process_time() - start
+        return result
+
+    cleaned = timed("clean", cz.clean_stage, surface)
+    landmarks = timed("landmarks", cz.landmarks_stage, cleaned)
+    crop = timed("crop", cz.crop_stage, cleaned, landmarks, n_points=points)
+    distances = timed("geodesics", cz.geodesics_stage, crop.surface)
+    timed("embed", cz.embed_stage, distances, space=space, radius=math.inf if space == "r3" else 75.0,
+          anchor=dict(crop.landmarks).get("nose_tip"))
+    out["total"] = sum(out.values())
+    return out
 
 
 def measure_matching(dataset: Path, files: list[str], *, points: int, space: str, names: list[str]) -> dict:
@@ -244,16 +270,21 @@ def main() -> int:
 
     labels = list(versions)
     print(f"load average {load_start[0]:.2f} -> {load_end[0]:.2f} ({os.cpu_count()} cores)", file=sys.stderr)
-    print(f"{'stage':<11}" + "".join(f"{label[:22]:>24}" for label in labels) + "   paper (s)", file=sys.stderr)
+    print(f"{'stage':<14}" + "".join(f"{label[:22]:>24}" for label in labels) + "   paper (s)", file=sys.stderr)
     for stage in (*STAGES, "total"):
         cells = "".join(f"{versions[label]['median_seconds'].get(stage, float('nan')):>24.3f}" for label in labels)
         if stage == "total":
             paper = f"{sum(v for k, v in PAPER.items() if k != 'matching'):.2f} (sum of stages)"
         else:
             paper = " + ".join(f"{k} {PAPER[k]:.2f}" for k in MAPPING[stage])
-        print(f"{stage:<11}{cells}   {paper}", file=sys.stderr)
+        print(f"{stage:<14}{cells}   {paper}", file=sys.stderr)
     cells = "".join(f"{versions[label]['cpu_seconds_median']:>24.3f}" for label in labels)
-    print(f"{'cpu total':<11}{cells}   (process CPU seconds, both cores)", file=sys.stderr)
+    print(f"{'cpu canonize':<14}{cells}   (process CPU seconds of canonize(), both cores)", file=sys.stderr)
+    print("process CPU seconds per stage, each stage run alone (median over faces):", file=sys.stderr)
+    for stage in (*STAGES, "total"):
+        cells = "".join(f"{versions[label]['cpu_stage_seconds_median'].get(stage, float('nan')):>24.3f}"
+                        for label in labels)
+        print(f"{'cpu ' + stage:<14}{cells}", file=sys.stderr)
     for name, m in result.get("matching", {}).items():
         print(f"match {name:<14} signature {m['signature_s'] * 1e3:.1f} ms, comparison {m['comparison_s'] * 1e3:.2f} ms "
               f"(paper matching < 5 ms)", file=sys.stderr)
