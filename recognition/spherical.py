@@ -79,6 +79,14 @@ LBFGS_MEMORY = 12
 # (measured: 40-iteration S^2 runs cost 10x a converged one without this floor).
 LINE_SEARCH_TRIES = 20
 RESOLUTION = 1e-9
+# Starts never put a point farther than this arc (rad) from the pole: at pi every point farther
+# away (a face larger than pi R, e.g. an open mouth at R = 75 mm) would land on the one antipode,
+# where arcs are not differentiable, and the first line search found no descent (db30 sweep: 4 of
+# 240 S^2 embeddings at R = 75 mm, 54 at 50 mm).
+ANTIPODE_CAP = 0.9 * math.pi
+# Pairs closer to antipodal than cos^2(d/2) < ANTIPODE_EPS contribute no gradient (its direction is
+# undefined there and 1/sin d explodes); their stress still counts.
+ANTIPODE_EPS = 1e-6
 # Reassociation and contraction only (no 'nnan'/'ninf': the kernels rely on exact guards).
 _FAST = {"reassoc", "contract", "arcp", "nsz"}
 
@@ -193,7 +201,7 @@ def exp_map_at_pole(points, *, radius: float) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64)
     p = p - p.mean(axis=0)
     r = np.linalg.norm(p, axis=1)
-    angle = r / radius
+    angle = np.minimum(r / radius, ANTIPODE_CAP)
     with np.errstate(invalid="ignore", divide="ignore"):
         direction = np.where(r[:, None] > 0, p / r[:, None], 0.0)
     return np.column_stack([np.sin(angle)[:, None] * direction, np.cos(angle)])
@@ -212,7 +220,7 @@ def azimuthal_map(plane, from_anchor, *, anchor: int, radius: float) -> np.ndarr
     p = np.asarray(plane, dtype=np.float64)
     p = p - p[anchor]
     azimuth = np.arctan2(p[:, 1], p[:, 0])
-    colatitude = np.minimum(np.asarray(from_anchor, dtype=np.float64) / radius, math.pi)
+    colatitude = np.minimum(np.asarray(from_anchor, dtype=np.float64) / radius, ANTIPODE_CAP)
     X = np.column_stack([np.sin(colatitude) * np.cos(azimuth), np.sin(colatitude) * np.sin(azimuth),
                          np.cos(colatitude)])
     X[anchor] = (0.0, 0.0, 1.0)
@@ -627,7 +635,7 @@ def _sphere_value_grad(X, Dn, grad_a, grad_b):
             sa += e * e
             sb += d * d
             sine = rho * cos_half
-            inv = 2.0 / sine if sine > 0.0 else 0.0
+            inv = 2.0 / sine if (sine > 0.0 and cos_half * cos_half > ANTIPODE_EPS) else 0.0
             ca = e * inv
             cb = d * inv
             va0 += ca * d0
@@ -726,6 +734,7 @@ def _sphere_value_grad32(X, Dn, grad_a, grad_b):
     two = _F32(2.0)
     tiny = _F32(1e-30)
     pi = _F32(math.pi)
+    antipode = _F32(ANTIPODE_EPS)
     pa = np.zeros(n)
     pb = np.zeros(n)
     G = np.zeros((8, n))
@@ -767,7 +776,7 @@ def _sphere_value_grad32(X, Dn, grad_a, grad_b):
             sa += e * e
             sb += d * d
             sine = rho * s
-            inv = two / sine if sine > zero else zero
+            inv = two / sine if (sine > zero and c2 > antipode) else zero
             ca = e * inv
             cb = d * inv
             va0 += ca * d0

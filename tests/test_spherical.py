@@ -178,3 +178,17 @@ def test_bad_inputs():
         spherical.embed_s2(D, radius=80.0, anchor=0, tol=-1e-3)
     with pytest.raises(FacescanError, match="radius"):
         spherical.sphere_stress(D, np.ones((12, 4)), radius=0.0)
+
+
+def test_s2_face_larger_than_half_the_sphere_still_descends():
+    """Distances beyond pi R from the anchor: the start must not pile points on the antipode (no descent there)."""
+    rng = np.random.default_rng(13)
+    P = rng.uniform(-1, 1, size=(400, 2)) * np.array([110.0, 80.0])
+    P[0] = 0.0
+    D = np.linalg.norm(P[:, None] - P[None], axis=2)
+    radius = 30.0                                       # pi R = 94 mm < the farthest point (~135 mm)
+    assert D[0].max() > math.pi * radius
+    e = spherical.embed_s2(D, radius=radius, anchor=0, iterations=200)
+    assert e.iterations > 3 and e.meta["optimizer_message"] != "line search found no descent"
+    assert e.history[-1, 1] < 0.7 * e.history[0, 1]
+    assert np.isfinite(e.points).all()
