@@ -186,36 +186,45 @@ def run_baseline(rev: str, args) -> dict:
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def plot_bars(path: Path, versions: dict) -> None:
-    """Stacked horizontal bars of the stage times, one per version (seconds)."""
+def plot_bars(path: Path, versions: dict, cpu: dict | None = None) -> None:
+    """Stacked horizontal bars of the stage times, one per version (seconds); `cpu` adds a CPU-seconds panel."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colours = dict(zip(STAGES, ("#8dd3c7", "#ffffb3", "#bebada", "#fb8072", "#80b1d3")))
-    fig, ax = plt.subplots(figsize=(9, 1.6 + 0.7 * len(versions)))
-    labels = list(versions)
-    for row, label in enumerate(labels):
-        left = 0.0
-        for stage in STAGES:
-            width = versions[label].get(stage, 0.0)
-            ax.barh(row, width, left=left, color=colours[stage], edgecolor="black", linewidth=0.5,
-                    label=stage if row == 0 else None)
-            if width > 0.06:
-                ax.text(left + width / 2, row, f"{width:.2f}", ha="center", va="center", fontsize=8)
-            left += width
-        ax.text(left + 0.03, row, f"{left:.2f} s", va="center", fontsize=9)
-    ax.axvline(TARGET_TOTAL_S, color="red", linestyle="--", linewidth=1)
-    ax.text(TARGET_TOTAL_S, -0.5, " 1 s target", color="red", fontsize=8, va="bottom")
-    ax.set_yticks(range(len(labels)), labels)
-    ax.invert_yaxis()
-    ax.set_xlabel("seconds per face (median), N = 2500")
-    ax.legend(ncol=5, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.22 - 0.05 * (4 - len(labels))))
-    ax.set_title("canonization of one face: stage times")
+    panels = [("wall-clock seconds per face (median), N = 2500", versions)]
+    if cpu:
+        panels.append(("process CPU seconds per face, each stage alone (both cores summed)", cpu))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, len(panels) * (1.4 + 0.7 * len(versions))), squeeze=False)
+    for k, (ax, (title, data)) in enumerate(zip(axes[:, 0], panels)):
+        _stacked(ax, data, target=k == 0)   # the 1 s target is wall-clock
+        ax.set_xlabel(title)
+    axes[0, 0].set_title("canonization of one face: stage times")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _stacked(ax, data: dict, *, target: bool) -> None:
+    colours = dict(zip(STAGES, ("#8dd3c7", "#ffffb3", "#bebada", "#fb8072", "#80b1d3")))
+    labels = list(data)
+    for row, label in enumerate(labels):
+        left = 0.0
+        for stage in STAGES:
+            width = data[label].get(stage, 0.0)
+            ax.barh(row, width, left=left, color=colours[stage], edgecolor="black", linewidth=0.5,
+                    label=stage if row == 0 else None)
+            if width > 0.12 * max(1.0, ax.get_xlim()[1] / 5):
+                ax.text(left + width / 2, row, f"{width:.2f}", ha="center", va="center", fontsize=8)
+            left += width
+        ax.text(left + 0.03, row, f"{left:.2f} s", va="center", fontsize=9)
+    if target:
+        ax.axvline(TARGET_TOTAL_S, color="red", linestyle="--", linewidth=1)
+        ax.text(TARGET_TOTAL_S, -0.5, " 1 s target", color="red", fontsize=8, va="bottom")
+    ax.set_yticks(range(len(labels)), labels)
+    ax.invert_yaxis()
+    ax.legend(ncol=5, fontsize=7, loc="lower right")
 
 
 def paper_stages() -> dict:
@@ -265,7 +274,7 @@ def main() -> int:
     if args.plot:
         bars = {label: v["median_seconds"] for label, v in versions.items()}
         bars["paper (2.0 GHz P4)"] = paper_stages()
-        plot_bars(args.plot, bars)
+        plot_bars(args.plot, bars, {label: v["cpu_stage_seconds_median"] for label, v in versions.items()})
         result["plot"] = str(args.plot)
 
     labels = list(versions)
