@@ -17,6 +17,16 @@ Two parts (either or both):
            geometry in the texture result is visible. --scores saves every (P, G) score matrix (with
            probe_files and gallery_files) for score fusion.
 
+Measured (db30, 30 subjects, neutral gallery, expressions 1,2,3,5,9,13,15 = 210 probes, n = 1500 crops of
+/work/out/H12/cache_db30, S^3 and S^2 at R = 100 mm, the radius of least embedding error; rank-1 / EER):
+rigid 24.29 / 19.52 %, rigid-upper 4.29 / 0.66 %, r3-moments-mesh 82.38 / 38.83 %, r3-best ('disc') 26.19 / 15.24 %,
+s3-moments 79.05 / 35.71 %, s3-aligned 78.10 / 38.92 %, s3-disc 26.67 / 15.24 %, s2-alm 80.00 / 35.71 %,
+s2-band 84.76 / 39.05 %, s2-pca-alm 79.52 / 33.99 %; with the shared albedo s2-alm 83.81 / 40.20 %,
+s2-band 90.00 / 42.92 %, s2-pca-alm 83.33 / 38.10 %; CV fusion rigid-upper + s3-disc 1.90 / 1.90 %,
+rigid-upper + r3-best + s2-alm 2.38 / 2.45 %. Timing (N ~ 2450-2480, 3 db30 crops, 2 threads, load average
+~11 on 2 cores): S^3 to convergence 1.0-1.7 CPU-s (24-45 L-BFGS iterations), 2.4-3.6 s wall; at 40 iterations
+the same stress to 4 digits; R^3 SMACOF converged 1.2-1.9 CPU-s (98-164 iterations), at 40 iterations within 0.3 %.
+
 Usage: nice -n 5 python benchmarks/bench_sphere.py --timing [--timing-scans s000_e06,s007_e13] > timing.json
        nice -n 5 python benchmarks/bench_sphere.py --systems --dataset DIR --cache DIR --points 1500
            --expressions 1,2,3 --s3-radius 90 --s2-radius 90 [--shared DIR2] [--scores FILE.npz] > systems.json
