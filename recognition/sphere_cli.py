@@ -18,6 +18,14 @@ converge (listed, not hidden); and the EER and rank-1 error of the method's matc
 counterpart of 's3-moments'; the R^2 end of an S^2 sweep has no canonical image, so no
 recognition there).
 
+Measured on db30 (30 subjects, neutral + expressions 1,2,3,5,9,13,15 = 240 scans, n = 1500 crops of
+/work/out/H12/cache_db30, every optimizer to convergence): S^3 stress (both normalizations agree within
+0.3 %) is lowest at R = 100-120 mm, 0.00116, 19 % below converged R^3 (0.00142; per subject 4-28 %
+below), 14 % below at 90 mm and 19 % *above* at 75 mm; R = 50 mm (a face wider than pi R) is 24x worse.
+S^2: lowest at 100 mm, 20 % below R^2. Recognition by 's3-moments' (rank-1 79-84 %, EER 35-41 %) and
+'sh-alm' (80-85 %, 35-38 %) barely moves with R: its best rank-1 (79.0 %, R = 100 mm) sits at the least
+embedding error, its best EER (34.7 %) at 75 mm.
+
 `--texture-from DIR` warps another dataset's albedo (same geometry, e.g. db30-shared, whose
 scans share one albedo) onto the crops: the S^2 canonical images then show how much of the
 texture result is geometry.
