@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 import potpourri3d as pp3d
+from scipy.spatial import cKDTree
 
 from acquisition.surface import Surface
 from facescan.errors import FacescanError
@@ -219,8 +220,9 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     anchors = np.vstack([P["nose_tip"], P["sellion"]])
     lip = np.asarray(P["lip_contour"]).reshape(-1, 3)
     # Geodesic >= Euclidean: nothing outside these balls can be in the mask.
-    d_anchor = np.min(np.linalg.norm(surface.vertices[:, None, :] - anchors[None], axis=2), axis=1)
-    d_lip = np.min(np.linalg.norm(surface.vertices[:, None, :] - lip[::3][None], axis=2), axis=1)
+    # k-d tree queries: the broadcast (n, k, 3) differences cost a third of the crop.
+    d_anchor = cKDTree(anchors).query(surface.vertices)[0]
+    d_lip = cKDTree(lip[::3]).query(surface.vertices)[0]
     keep = (d_anchor <= radius_mm + 5.0) | (d_lip <= lip_radius_mm + 5.0)
     hm = height_map(surface, pixel_mm=pixel_mm, keep=keep)
     mouth = mouth_region(hm, landmarks, cut_width_mm)
