@@ -24,6 +24,13 @@ with the gallery as cohort uses; identical for fusions, which are normalized alr
 open/closed mouth, twin errors (probes taken for their twin) counted apart, ROC/CMC plots (--plots).
 `canonical_forms_help` compares, per split, the canonical-form systems with the surface systems they extend.
 
+Measured (06:16 UTC, db30 = 30 subjects incl. 3 twin pairs, ict-linear, virtual scanner; neutral gallery and the 13
+odd expressions 1, 3, ..., 25 = 390 probes, held out from the matcher tuning; forms canonized afresh at N = 1500 with
+the code of commit eec95a1; `--points 1500 --expressions 1,3,5,7,9,11,13,15,17,19,21,23,25`), rank-1 / EER / EER-pn:
+rigid 15.4 / 13.7 / 6.0 %, rigid-lts 2.6 / 2.1 / 2.2 %, rigid-core 14.9 / 12.3 / 7.4 %, rigid-upper 4.6 / 5.4 / 3.1 %,
+r3-moments 81.8 / 35.6 / 31.3 %, r3-moments-mesh 73.6 / 32.4 / 30.8 %, r3-best ('disc') 32.6 / 15.9 / 13.5 %,
+fusion-rigid 1.8 / 1.8 % (7 errors, all twins), fusion-all 2.1 / 2.2 % (8, all twins).
+
 Usage: python benchmarks/bench_recognition.py --dataset DIR [--plots DIR] [--cache DIR] [--points N]
        [--limit-subjects N] [--limit-expressions K | --expressions e01,e05,...] [--systems rigid,...]
        [--scores FILE.npz] > recognition.json       (progress and the table go to stderr)
