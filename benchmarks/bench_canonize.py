@@ -1,6 +1,6 @@
 """Benchmark: per-stage canonization timings for one face at N = 2500, beside the paper's; prints JSON.
 
-Usage: python benchmarks/bench_canonize.py [--dataset /work/out/datasets/db30] [--faces 6] [--repeats 3]
+Usage: python benchmarks/bench_canonize.py [--dataset out/datasets/db30] [--faces 6] [--repeats 3]
        [--points 2500] [--space r3] [--baseline-rev REV] [--plot timings.png] [--profile-crop] > canonize.json
 
 Each of --faces scans (spread over subjects and expressions of --dataset) is canonized --repeats
@@ -38,6 +38,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from benchmarks.defaults import require_dataset, standard_dataset  # noqa: E402
 
 # Paper (Sec. V, ~2500 points, 2.0 GHz Pentium 4): seconds per stage.
 PAPER = {"smoothing": 0.33, "subsampling": 0.08, "mask": 0.10, "cropping": 0.08, "geodesics": 1.6,
@@ -234,7 +235,7 @@ def paper_stages() -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, default=Path("/work/out/datasets/db30"))
+    parser.add_argument("--dataset", type=Path, default=standard_dataset())
     parser.add_argument("--faces", type=int, default=6)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--points", type=int, default=2500)
@@ -246,6 +247,7 @@ def main() -> int:
     parser.add_argument("--_measure-only", dest="measure_only", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--_root", dest="root", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    require_dataset(args.dataset)
     if args.root:
         sys.path.insert(0, args.root)
     files = choose_scans(args.dataset, args.faces)

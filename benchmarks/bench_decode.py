@@ -19,7 +19,7 @@
 Targets (issue 3): agreement >= 99.9 %, speed-up >= 100x, decode +
 triangulation <= 0.1 s. Prints JSON (also written to --out if given).
 
-    python benchmarks/bench_decode.py [--samples 50000] [--out /work/out/h6/bench_decode.json]
+    python benchmarks/bench_decode.py [--samples 50000] [--out out/bench/decode.json]
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Benchmark: geodesic accuracy and speed, SMACOF, and S^3 / S^2 embeddings on ICT face crops; prints JSON.
 
-Usage: nice -n 10 python benchmarks/bench_embeddings.py [--cache /work/out/h3] [--radii 50,75,90,100,150,200,inf]
-       [--baseline-rev REV] [--dataset /work/out/datasets/db30 --real 3]
+Usage: nice -n 10 python benchmarks/bench_embeddings.py [--cache out/bench/embeddings] [--radii 50,75,90,100,150,200,inf]
+       [--baseline-rev REV] [--dataset out/datasets/db30 --real 3]
 
 Face crops: the ICT model (subjects drawn from fixed seeds, one neutral and two with
 expressions), its narrow face area within 90 mm (Euclidean) of the nose tip, the largest
@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.defaults import output_dir, standard_dataset  # noqa: E402
 
 from acquisition.surface import Surface  # noqa: E402
 from recognition import geodesics, smacof, spherical  # noqa: E402
@@ -264,12 +265,12 @@ def bench_before_after(crops, versions, dataset, n_real, n_sources):
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cache", default="/work/out/h3", help="folder for crops and exact reference distances")
+    parser.add_argument("--cache", default=str(output_dir("embeddings")), help="folder for crops and exact reference distances")
     parser.add_argument("--radii", default="50,75,90,100,150,200,inf")
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--baseline-rev", default=None,
                         help="git revision whose geodesics/smacof/spherical modules are timed beside the current ones")
-    parser.add_argument("--dataset", default="/work/out/datasets/db30", help="dataset folder for --real")
+    parser.add_argument("--dataset", default=str(standard_dataset()), help="dataset folder for --real")
     parser.add_argument("--real", type=int, default=3, help="number of real pipeline crops in the before/after table")
     parser.add_argument("--error-sources", type=int, default=16,
                         help="sources of exact MMP rows used for the geodesic error on real crops")

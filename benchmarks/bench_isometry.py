@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.defaults import output_dir  # noqa: E402
 
 from recognition import isometry_check  # noqa: E402
 from sim.face_model import FaceModel  # noqa: E402
@@ -20,7 +21,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--subjects", default="0,1,2", help="subject seeds, comma separated")
     parser.add_argument("--points", type=int, default=130)
-    parser.add_argument("--plots", default="/work/out/H5/isometry", help="folder for the histogram PNG")
+    parser.add_argument("--plots", default=str(output_dir("isometry")), help="folder for the histogram PNG")
     args = parser.parse_args()
     seeds = tuple(int(s) for s in args.subjects.split(","))
     start = time.perf_counter()

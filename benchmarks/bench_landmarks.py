@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.defaults import require_dataset, standard_dataset  # noqa: E402
 
 POINT_LANDMARKS = ("nose_tip", "sellion")
 
@@ -199,7 +200,7 @@ def summarize(results: list[dict], *, points: int) -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", default="/work/out/datasets/db30")
+    parser.add_argument("--dataset", default=str(standard_dataset()))
     parser.add_argument("--subjects", type=int, default=30, help="first N subjects")
     parser.add_argument("--expressions", default="0,1,2,3,5", help="comma-separated expression indices")
     parser.add_argument("--crop", action="store_true", help="also crop (lip cut, mask stability)")
@@ -209,6 +210,7 @@ def main() -> int:
     parser.add_argument("--processes", type=int, default=1)
     parser.add_argument("--raw", help="write per-scan numbers (no meshes) to this JSON file")
     args = parser.parse_args()
+    require_dataset(args.dataset)
     from recognition.evaluation import map_jobs
     from sim.dataset import load_manifest
 

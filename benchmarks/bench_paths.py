@@ -30,7 +30,7 @@ errors against the model's ground truth, crop size and mean geodesic distance pe
 diagnose where the paths would part (scale, crop, landmarks, albedo).
 
     nice -n 10 python benchmarks/bench_paths.py --subjects 4 \
-        --expressions neutral,smile_mild,jaw_open_half --resolution 640x480 --out /work/out/h9/bench
+        --expressions neutral,smile_mild,jaw_open_half --resolution 640x480 --out out/bench/paths
 
 Prints JSON (also written to OUT/paths.json).
 

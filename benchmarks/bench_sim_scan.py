@@ -19,7 +19,7 @@ valid >= 95 % of lit face pixels at 640x480 and 1280x1024; a full simulated
 scan (render of all patterns) <= 10 s at 640x480. Prints a table, writes JSON
 and an error-map PNG per resolution.
 
-    python benchmarks/bench_sim_scan.py --out /work/out/h7/bench
+    python benchmarks/bench_sim_scan.py --out out/bench/sim_scan
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.defaults import output_dir  # noqa: E402
 
 from acquisition.capture import read_capture  # noqa: E402
 from acquisition.patterns import default_spec  # noqa: E402
@@ -195,7 +196,7 @@ def main(argv=None) -> int:
     parser.add_argument("--expressions", default=",".join(DEFAULT_EXPRESSIONS))
     parser.add_argument("--spp", type=int, default=4)
     parser.add_argument("--skin", default="diffuse", choices=("diffuse", "glossy"))
-    parser.add_argument("--out", default="/work/out/h7/bench", help="folder for the JSON and the error maps")
+    parser.add_argument("--out", default=str(output_dir("sim_scan")), help="folder for the JSON and the error maps")
     parser.add_argument("--keep", action="store_true", help="keep the capture directories")
     args = parser.parse_args(argv)
     args.expressions = [e for e in args.expressions.split(",") if e]

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.defaults import output_dir, require_dataset, standard_dataset  # noqa: E402
 
 from recognition import evaluation, sphere_cli  # noqa: E402
 
@@ -200,13 +201,13 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--timing", action="store_true")
     parser.add_argument("--systems-run", dest="run_systems", action="store_true", help="alias of --systems")
-    parser.add_argument("--dataset", default="/work/out/datasets/db30")
+    parser.add_argument("--dataset", default=str(standard_dataset()))
     parser.add_argument("--timing-scans", default="s000_e06,s007_e13,s021_e15")
     parser.add_argument("--timing-points", type=int, default=2500)
     parser.add_argument("--timing-radii", default="75,90")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=2)
-    parser.add_argument("--cache", default="/work/out/D/cache_db30")
+    parser.add_argument("--cache", default=str(output_dir("sphere") / "cache"))
     parser.add_argument("--points", type=int, default=1500)
     parser.add_argument("--expressions", default="1,2,3,5,9,13,15")
     parser.add_argument("--limit-subjects", type=int)
@@ -220,6 +221,7 @@ def main() -> int:
     parser.add_argument("--processes", type=int, default=2)
     parser.add_argument("--scores", help="save every (P, G) score matrix to this .npz")
     args = parser.parse_args()
+    require_dataset(args.dataset)
     if args.run_systems and args.systems is None:
         args.systems = ",".join(SYSTEMS)
     out = {}
