@@ -32,7 +32,7 @@ from facescan.errors import FacescanError
 from recognition.canonical import CanonicalForm
 
 METHODS = ("r3", "s3", "s2", "r2", "rigid")
-DEFAULT_RADIUS = {"s3": 75.0, "s2": 75.0}  # mm; the paper's best S^3 radius
+DEFAULT_RADIUS = {"s3": 100.0, "s2": 100.0}  # mm; least embedding error on db30 (the paper's best was 75 mm)
 
 
 @dataclass
@@ -122,7 +122,7 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
     space : {'r3', 's3', 's2', 'r2', 'rigid'}
         Embedding space; 'rigid' keeps the crop itself (no geodesics, no embedding).
     radius : float, mm
-        Sphere radius for 's3'/'s2' (default 75 mm); ``inf`` gives the Euclidean limit.
+        Sphere radius for 's3'/'s2' (default 100 mm); ``inf`` gives the Euclidean limit.
     n_points : int
         Target number of points of the remeshed crop.
     iterations, tol : int or None, float or None

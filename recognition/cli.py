@@ -64,7 +64,7 @@ def register(tree) -> None:
     p.add_argument("--dataset", required=True, help="dataset folder with manifest.json (facescan sim dataset)")
     p.add_argument("--method", choices=EVAL_METHODS, default="r3")
     p.add_argument("--matcher", help="matcher name (default: the method's best; 'moments' is the paper's)")
-    p.add_argument("--radius", type=float, help="sphere radius in mm for s3/s2 (default 75)")
+    p.add_argument("--radius", type=float, help="sphere radius in mm for s3/s2 (default 100)")
     p.add_argument("--points", type=int, default=2500, help="points of the remeshed crop")
     p.add_argument("--cache", help="folder for cached canonical forms (default DATASET/.forms)")
     p.add_argument("--limit-subjects", type=int)
@@ -90,7 +90,7 @@ def register(tree) -> None:
 def _add_form_options(p) -> None:
     p.add_argument("--space", "--method", dest="space", choices=("r3", "s3", "s2", "rigid"), default="r3",
                    help="embedding space of the canonical form (rigid: the crop itself)")
-    p.add_argument("--radius", type=float, help="sphere radius, mm (s3/s2; default 75)")
+    p.add_argument("--radius", type=float, help="sphere radius, mm (s3/s2; default 100)")
     p.add_argument("--points", type=int, default=2500, help="points of the remeshed crop")
     p.add_argument("--iterations", type=int, help="embedding iterations (default: SMACOF 40, spheres to convergence)")
 
