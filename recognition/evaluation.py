@@ -16,6 +16,8 @@ matrices for a dataset directory (canonize every scan once, with a cache, then m
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -359,22 +361,46 @@ def form_cache_path(cache_dir, scan_file: str, *, method: str, radius: float, n_
     return Path(cache_dir) / f"{Path(scan_file).stem}.{space}{r}_n{n_points}.npz"
 
 
+# The modules whose code decides a canonical form. A cached form made by other code is stale:
+# its file name (scan, method, R, N) cannot tell, so each form carries a hash of this code.
+FORM_CODE_MODULES = ("preprocess", "landmarks", "mask", "geodesics", "smacof", "spherical", "canonize")
+
+
+@functools.lru_cache(maxsize=1)
+def form_code_version() -> str:
+    """12 hex digits of SHA-1 over the source of `FORM_CODE_MODULES` (stored as ``meta['code_version']``)."""
+    digest = hashlib.sha1()
+    folder = Path(__file__).resolve().parent
+    for name in FORM_CODE_MODULES:
+        digest.update((folder / f"{name}.py").read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def cached_form_is_current(path) -> bool:
+    """True if `path` holds a readable form made by the current canonization code."""
+    from recognition.canonical import CanonicalForm
+    path = Path(path)
+    if not path.is_file():
+        return False
+    try:
+        return CanonicalForm.load(path).meta.get("code_version") == form_code_version()
+    except FacescanError:
+        return False
+
+
 def _canonize_job(job: tuple) -> tuple:
     """Worker: canonize one scan (or load its cached form). Returns (index, cache path or None, error or None)."""
     index, scan_path, cache_path, method, radius, n_points = job
-    from recognition.canonical import CanonicalForm
     cache_path = Path(cache_path)
-    if cache_path.is_file():
-        try:
-            CanonicalForm.load(cache_path)
-            return index, str(cache_path), None
-        except FacescanError:
-            cache_path.unlink(missing_ok=True)  # a stale or broken cache entry is recomputed
+    if cached_form_is_current(cache_path):
+        return index, str(cache_path), None
+    cache_path.unlink(missing_ok=True)  # a stale, broken or older-code entry is recomputed
     try:
         from acquisition.surface import read_ply
         from recognition.canonize import canonize
         form = canonize(read_ply(scan_path), space=method, radius=radius, n_points=n_points)
         form.meta["scan_file"] = Path(scan_path).name
+        form.meta["code_version"] = form_code_version()
         form.save(cache_path)
         return index, str(cache_path), None
     except FacescanError as error:
@@ -408,11 +434,12 @@ def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: flo
         cached = form_cache_path(cache_dir, scan["file"], method=method, radius=radius, n_points=n_points)
         if method == "rigid":  # an R^3 form carries its crop: reuse it rather than cropping again
             r3 = form_cache_path(cache_dir, scan["file"], method="r3", radius=math.inf, n_points=n_points)
-            cached = r3 if r3.is_file() else cached
+            cached = r3 if cached_form_is_current(r3) else cached
         jobs.append((i, str(dataset_dir / scan["file"]), str(cached), method, radius, n_points))
     results = [None] * len(jobs)
-    todo = [job for job in jobs if not Path(job[2]).is_file()]
-    done = [(job[0], job[2], None) for job in jobs if Path(job[2]).is_file()]
+    current = [cached_form_is_current(job[2]) for job in jobs]
+    todo = [job for job, ok in zip(jobs, current) if not ok]
+    done = [(job[0], job[2], None) for job, ok in zip(jobs, current) if ok]
     bar = None
     if progress:
         from tqdm import tqdm

@@ -113,9 +113,11 @@ def _sweep_job(job: tuple) -> tuple:
     from acquisition.surface import Surface
     from recognition.canonical import CanonicalForm
     from recognition.canonize import StageTimer, embed_stage, geodesics_stage
+    from recognition.evaluation import cached_form_is_current, form_code_version
     from recognition.spherical import default_init
     try:
-        if all(Path(p).is_file() for p in out_paths):
+        fresh = [cached_form_is_current(p) for p in out_paths]
+        if all(fresh):
             return index, out_paths, None
         base = CanonicalForm.load(r3_path)
         crop = Surface(base.surface_points, base.faces, base.albedo)
@@ -124,8 +126,8 @@ def _sweep_job(job: tuple) -> tuple:
         dim = 3 if method == "s3" else 2
         # the embedders' default start, made once for all radii
         start = timer.run("init", default_init, distances, dim=dim)
-        for radius, out in zip(radii, out_paths):
-            if Path(out).is_file():
+        for radius, out, done in zip(radii, out_paths, fresh):
+            if done:
                 continue
             t = StageTimer()
             its, stop, init = iterations, tol, start
@@ -137,7 +139,7 @@ def _sweep_job(job: tuple) -> tuple:
             embedding = t.run("embed", embed_stage, distances, space=method, radius=radius, iterations=its,
                               tol=stop, anchor=base.landmarks.get("nose_tip"), init=init)
             space = method if math.isfinite(radius) else euclidean_space(method)
-            meta = dict(base.meta, method=space, converged=bool(embedding.converged),
+            meta = dict(base.meta, method=space, code_version=form_code_version(), converged=bool(embedding.converged),
                         stress_raw=float(embedding.raw_stress), stress_d=float(embedding.stress_d),
                         evaluations=int(embedding.meta.get("evaluations", embedding.iterations)),
                         timings=dict(geodesics=timer.timings["geodesics"], init=timer.timings["init"],

@@ -58,6 +58,29 @@ def test_sweep_cache_is_reused(s3_result, tiny):
         [row["embedding_error_mean"] for row in s3_result["radii"]]
 
 
+def test_forms_made_by_other_code_are_recomputed(s3_result, tiny):
+    """Cached forms carry a hash of the canonization code: another hash (or a broken file) is not reused."""
+    from recognition import evaluation
+    from recognition.canonical import CanonicalForm
+    crops = sorted((tiny / "forms").glob(f"*.r3_n{POINTS}.npz"))
+    sweeps = sorted((tiny / "forms").glob(f"*.sweep-s3_R60_conv_n{POINTS}.npz"))
+    assert crops and sweeps
+    assert all(evaluation.cached_form_is_current(p) for p in crops + sweeps)
+    for path in (crops[0], sweeps[0]):
+        form = CanonicalForm.load(path)
+        form.meta["code_version"] = "older-code"
+        form.save(path)
+        assert not evaluation.cached_form_is_current(path)
+    crops[1].write_bytes(b"not an npz file")
+    assert not evaluation.cached_form_is_current(crops[1])
+    again = sphere_cli.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
+                                 cache=tiny / "forms", processes=1, progress=False)
+    assert all(evaluation.cached_form_is_current(p) for p in (crops[0], crops[1], sweeps[0]))
+    assert not again["failures"]
+    assert [row["embedding_error_mean"] for row in again["radii"]] == \
+        pytest.approx([row["embedding_error_mean"] for row in s3_result["radii"]], rel=1e-9)
+
+
 def test_s2_sweep_with_shared_texture(tiny):
     own = sphere_cli.run_sweep(tiny / "own", method="s2", radii=[90.0, math.inf], n_points=POINTS,
                                cache=tiny / "forms", processes=1, progress=False)
