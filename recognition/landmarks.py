@@ -38,16 +38,7 @@ from scipy import ndimage
 
 from acquisition.surface import Surface
 from facescan.errors import FacescanError
-from recognition.preprocess import (
-    NOSE_NEAR_RING_MM,
-    NOSE_PROTRUSION_MM,
-    NOSE_RING_MM,
-    NOSE_SHARPNESS_MM,
-    HeightMap,
-    height_map,
-    sector_means,
-    view_frame,
-)
+from recognition.preprocess import NOSE_PROTRUSION_MM, HeightMap, height_map, nose_protrusion, view_frame
 
 PIXEL_MM = 0.5                  # height-map resolution for landmarks
 NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
@@ -129,18 +120,11 @@ def nose_score(hm: HeightMap, *, high_sectors: int = NOSE_HIGH_SECTORS, min_sect
     lips (db30 puff_cheeks: 5 of 30 tips at the mouth), while the bridge,
     with the forehead above it, must not score.
     """
-    means, fractions = sector_means(hm.height, hm.valid, (NOSE_RING_MM[0] / hm.pixel_mm,
-                                                          NOSE_RING_MM[1] / hm.pixel_mm))
-    seen = fractions >= 0.3
-    means = np.where(seen, means, -np.inf)
-    # Sectors 5, 6 of `sector_means` look up: a nasal bridge has the forehead there, a nose tip has not.
-    far = np.maximum(np.sort(means, axis=0)[-high_sectors], means[[5, 6]].max(axis=0))
-    near, near_fraction = sector_means(hm.height, hm.valid, (NOSE_NEAR_RING_MM[0] / hm.pixel_mm,
-                                                             NOSE_NEAR_RING_MM[1] / hm.pixel_mm), n_sectors=1)
-    sharp = (hm.height - near[0]) * (NOSE_PROTRUSION_MM / NOSE_SHARPNESS_MM)
-    score = np.minimum(hm.height - far, sharp)
-    ok = hm.valid & (seen.sum(0) >= min_sectors) & (near_fraction[0] > 0.5)
-    return np.where(ok & np.isfinite(score), score, -np.inf)
+    def far_bar(means):
+        # Sectors 5, 6 of `sector_means` look up: a nasal bridge has the forehead there, a nose tip has not.
+        return np.maximum(np.sort(means, axis=0)[-high_sectors], means[[5, 6]].max(axis=0))
+
+    return nose_protrusion(hm, min_sectors=min_sectors, far_bar=far_bar)
 
 
 def _nose_peak(protrusion: np.ndarray, pixel_mm: float) -> tuple[int, int]:

@@ -455,7 +455,7 @@ def sector_means(image: np.ndarray, valid: np.ndarray, radii_px: tuple, n_sector
     return np.stack(means), np.stack(fractions)
 
 
-def nose_protrusion(hm: HeightMap, *, min_sectors: int = 6) -> np.ndarray:
+def nose_protrusion(hm: HeightMap, *, min_sectors: int = 6, far_bar=None) -> np.ndarray:
     """(R, C) nose score (mm): how far each pixel stands out of its near and far surroundings.
 
     The score is the smaller of (a) the height above the highest of 8 sector
@@ -465,11 +465,14 @@ def nose_protrusion(hm: HeightMap, *, min_sectors: int = 6) -> np.ndarray:
     out on every side (a chin does not: the lips above are nearly as high) and
     falls off within 15 mm (a large sphere or a puffed cheek does not).
     Pixels with fewer than `min_sectors` sectors at least 30 % seen get -inf.
+    `far_bar`, if given, replaces the highest sector as the far ring's bar: a
+    function of the (8, R, C) sector means (-inf where unseen) giving (R, C).
     """
     means, fractions = sector_means(hm.height, hm.valid, (NOSE_RING_MM[0] / hm.pixel_mm,
                                                           NOSE_RING_MM[1] / hm.pixel_mm))
     seen = fractions >= 0.3
-    highest = np.max(np.where(seen, means, -np.inf), axis=0)
+    means = np.where(seen, means, -np.inf)
+    highest = np.max(means, axis=0) if far_bar is None else far_bar(means)
     near, near_fraction = sector_means(hm.height, hm.valid, (NOSE_NEAR_RING_MM[0] / hm.pixel_mm,
                                                              NOSE_NEAR_RING_MM[1] / hm.pixel_mm), n_sectors=1)
     sharp = (hm.height - near[0]) * (NOSE_PROTRUSION_MM / NOSE_SHARPNESS_MM)
