@@ -376,16 +376,22 @@ def form_code_version() -> str:
     return digest.hexdigest()[:12]
 
 
-def cached_form_is_current(path) -> bool:
-    """True if `path` holds a readable form made by the current canonization code."""
+def load_current_form(path):
+    """The CanonicalForm cached at `path` if it is readable and made by the current code, else None."""
     from recognition.canonical import CanonicalForm
     path = Path(path)
     if not path.is_file():
-        return False
+        return None
     try:
-        return CanonicalForm.load(path).meta.get("code_version") == form_code_version()
+        form = CanonicalForm.load(path)
     except FacescanError:
-        return False
+        return None
+    return form if form.meta.get("code_version") == form_code_version() else None
+
+
+def cached_form_is_current(path) -> bool:
+    """True if `path` holds a readable form made by the current canonization code."""
+    return load_current_form(path) is not None
 
 
 def _canonize_job(job: tuple) -> tuple:
@@ -423,28 +429,25 @@ def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: flo
     forms : list of CanonicalForm or None (None where canonization failed)
     failures : list of {file, error}
     """
-    from multiprocessing import get_context
-
     from recognition.canonical import CanonicalForm
     dataset_dir = Path(dataset_dir)
     cache_dir = Path(cache_dir) if cache_dir else dataset_dir / ".forms"
     cache_dir.mkdir(parents=True, exist_ok=True)
-    jobs = []
+    results, todo = [None] * len(scans), []
     for i, scan in enumerate(scans):
         cached = form_cache_path(cache_dir, scan["file"], method=method, radius=radius, n_points=n_points)
         if method == "rigid":  # an R^3 form carries its crop: reuse it rather than cropping again
             r3 = form_cache_path(cache_dir, scan["file"], method="r3", radius=math.inf, n_points=n_points)
-            cached = r3 if cached_form_is_current(r3) else cached
-        jobs.append((i, str(dataset_dir / scan["file"]), str(cached), method, radius, n_points))
-    results = [None] * len(jobs)
-    current = [cached_form_is_current(job[2]) for job in jobs]
-    todo = [job for job, ok in zip(jobs, current) if not ok]
-    done = [(job[0], job[2], None) for job, ok in zip(jobs, current) if ok]
+            results[i] = load_current_form(r3)
+        if results[i] is None:
+            results[i] = load_current_form(cached)
+        if results[i] is None:
+            todo.append((i, str(dataset_dir / scan["file"]), str(cached), method, radius, n_points))
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(jobs), initial=len(done), desc=f"canonize ({method})", unit="scan")
-    outcomes = list(done) + map_jobs(_canonize_job, todo, processes=processes, bar=bar)
+        bar = tqdm(total=len(scans), initial=len(scans) - len(todo), desc=f"canonize ({method})", unit="scan")
+    outcomes = map_jobs(_canonize_job, todo, processes=processes, bar=bar)
     if bar:
         bar.close()
     failures = []
