@@ -154,6 +154,10 @@ def main() -> int:
                         help="dataset folder with manifest.json (make one with `facescan sim dataset ... --out DIR`)")
     parser.add_argument("--plots", help="folder for ROC/CMC/MDS PNGs (none without it)")
     parser.add_argument("--cache", help="canonical-form cache (default DATASET/.forms)")
+    parser.add_argument("--pinned-cache", metavar="DIR",
+                        help="use the forms cached in DIR as they are, WITHOUT the canonization-code check "
+                             "(forms of a fixed code snapshot while that code changes); the JSON's form_cache "
+                             "says so and counts the code versions used; missing forms are made by the current code")
     parser.add_argument("--limit-subjects", type=int)
     parser.add_argument("--limit-expressions", type=int)
     parser.add_argument("--expressions", help="comma-separated expression ids to probe with (e.g. 1,5,6); neutral always")
@@ -175,9 +179,15 @@ def main() -> int:
     manifest = evaluation.load_dataset_manifest(args.dataset)
     scans = pick_scans(manifest, args)
     start = time.perf_counter()
+    if args.pinned_cache and args.cache:
+        parser.error("give --cache or --pinned-cache, not both")
     forms, failures = evaluation.canonize_dataset(args.dataset, scans, method="r3", radius=math.inf,
-                                                  n_points=args.points, cache_dir=args.cache, processes=args.processes)
+                                                  n_points=args.points, cache_dir=args.pinned_cache or args.cache,
+                                                  processes=args.processes, check_code_version=not args.pinned_cache)
     canonize_wall = time.perf_counter() - start
+    form_cache = dict(dir=args.pinned_cache or args.cache or str(Path(args.dataset) / ".forms"),
+                      code_version_checked=not args.pinned_cache, current_code_version=evaluation.form_code_version(),
+                      code_versions_used=evaluation.cache_code_versions(forms))
     own_plots = set(args.plot_systems.split(","))
     results, extras = {}, {}
     singles = [s for s in SYSTEM_MATCHERS if s in wanted]
@@ -217,7 +227,7 @@ def main() -> int:
     out = dict(dataset=args.dataset, expression_model=manifest.get("expression_model"), albedo=manifest.get("albedo"),
                texture_used=False, n_scans=len(scans), n_points=args.points,
                expressions=sorted({s.get("expression") for s in scans}), canonization_failures=failures,
-               canonize_wall_s=canonize_wall, best_system=best,
+               canonize_wall_s=canonize_wall, form_cache=form_cache, best_system=best,
                targets=dict(best_rank1_error=0.02, best_eer=0.03, eer_used="eer_probe_normalized",
                             met=bool(results[best]["rank1_error"] <= 0.02 and results[best]["eer_probe_normalized"] <= 0.03)),
                paper=dict(s3_rank1_error=0.0548, s3_eer=0.0709), systems=results, canonical_forms_help=helps,

@@ -376,8 +376,13 @@ def form_code_version() -> str:
     return digest.hexdigest()[:12]
 
 
-def load_current_form(path):
-    """The CanonicalForm cached at `path` if it is readable and made by the current code, else None."""
+def load_current_form(path, *, check_code_version: bool = True):
+    """The CanonicalForm cached at `path` if it is readable and made by the current code, else None.
+
+    ``check_code_version=False`` accepts a readable form made by any code (a pinned cache: forms of
+    one fixed code snapshot, kept while the canonization code changes; its version is in
+    ``form.meta['code_version']`` for the caller to report).
+    """
     from recognition.canonical import CanonicalForm
     path = Path(path)
     if not path.is_file():
@@ -386,12 +391,24 @@ def load_current_form(path):
         form = CanonicalForm.load(path)
     except FacescanError:
         return None
+    if not check_code_version:
+        return form
     return form if form.meta.get("code_version") == form_code_version() else None
 
 
 def cached_form_is_current(path) -> bool:
     """True if `path` holds a readable form made by the current canonization code."""
     return load_current_form(path) is not None
+
+
+def cache_code_versions(forms: list) -> dict[str, int]:
+    """How many of `forms` (None entries skipped) each canonization code version made ('unknown' if unrecorded)."""
+    counts: dict[str, int] = {}
+    for form in forms:
+        if form is not None:
+            key = str(form.meta.get("code_version", "unknown"))
+            counts[key] = counts.get(key, 0) + 1
+    return counts
 
 
 def _canonize_job(job: tuple) -> tuple:
@@ -421,8 +438,13 @@ def _canonize_job(job: tuple) -> tuple:
 
 
 def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: float, n_points: int = 2500,
-                     cache_dir=None, processes: int = 2, progress: bool = True) -> tuple[list, list]:
+                     cache_dir=None, processes: int = 2, progress: bool = True,
+                     check_code_version: bool = True) -> tuple[list, list]:
     """Canonize every scan once (cached under `cache_dir`, default DATASET/.forms), in parallel.
+
+    ``check_code_version=False`` uses every readable cached form as it is, whatever code made it
+    (a pinned cache, see `load_current_form`; `cache_code_versions` says which code that was);
+    scans missing from the cache are still canonized with the current code.
 
     Returns
     -------
@@ -438,9 +460,9 @@ def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: flo
         cached = form_cache_path(cache_dir, scan["file"], method=method, radius=radius, n_points=n_points)
         if method == "rigid":  # an R^3 form carries its crop: reuse it rather than cropping again
             r3 = form_cache_path(cache_dir, scan["file"], method="r3", radius=math.inf, n_points=n_points)
-            results[i] = load_current_form(r3)
+            results[i] = load_current_form(r3, check_code_version=check_code_version)
         if results[i] is None:
-            results[i] = load_current_form(cached)
+            results[i] = load_current_form(cached, check_code_version=check_code_version)
         if results[i] is None:
             todo.append((i, str(dataset_dir / scan["file"]), str(cached), method, radius, n_points))
     bar = None
@@ -607,6 +629,54 @@ def cross_validated_fusion(score_matrices: list[np.ndarray], probes: list[ScanLa
                              weights=[float(w) for w in best], scales=scales, normalization=normalization,
                              train_rank1_error=best_key[0] / max(int(train_rows.sum()), 1), train_eer=best_key[1]))
     return fused, per_fold
+
+
+def top_candidates(scores: np.ndarray, top: int) -> np.ndarray:
+    """(P, min(top, G)) int64 gallery columns of each probe's `top` lowest scores, best first."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.ndim != 2 or scores.shape[1] < 1:
+        raise FacescanError(f"re-ranking needs a (P, G >= 1) score matrix, got {scores.shape}")
+    if int(top) < 1:
+        raise FacescanError(f"re-ranking needs top >= 1 candidates, got {top}")
+    top = min(int(top), scores.shape[1])
+    return np.argsort(scores, axis=1, kind="stable")[:, :top]
+
+
+def rerank(scores: np.ndarray, refined: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """Re-rank each probe's candidates by a finer (costlier) dissimilarity, keeping the score scale.
+
+    The first stage (`scores`, e.g. per-probe normalized fused scores) picks `candidates` per probe;
+    only those pairs are scored again (`refined`). The candidates' first-stage scores, sorted, are
+    handed out in the refined order: the candidate the finer matcher finds closest gets the best
+    first-stage score, and so on. So the order within the short list is the refined one while the
+    set of score values, and everything outside the list, stays as it was: a verification threshold
+    set on the first stage's scale still applies, and the EER moves only through which candidate gets
+    which value.
+
+    Parameters
+    ----------
+    scores : (P, G) float64, first-stage dissimilarities (small = same face)
+    refined : (P, k) float64, finer dissimilarities of the candidate pairs (any scale; small = same face)
+    candidates : (P, k) int64, gallery columns (from `top_candidates`)
+
+    Returns
+    -------
+    (P, G) float64
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    refined = np.asarray(refined, dtype=np.float64)
+    candidates = np.asarray(candidates)
+    if candidates.ndim != 2 or candidates.shape[0] != scores.shape[0] or refined.shape != candidates.shape:
+        raise FacescanError(f"re-ranking needs candidates and refined scores of shape (P={scores.shape[0]}, k), "
+                            f"got {candidates.shape} and {refined.shape}")
+    if not np.isfinite(refined).all():
+        raise FacescanError("a refined score is not finite: the finer matcher failed on a candidate pair")
+    rows = np.arange(len(scores))[:, None]
+    values = np.sort(scores[rows, candidates], axis=1)
+    order = np.argsort(refined, axis=1, kind="stable")
+    out = scores.copy()
+    out[rows, candidates[rows, order]] = values
+    return out
 
 
 def _simplex_grid(k: int, steps: int) -> np.ndarray:

@@ -114,3 +114,47 @@ def test_plots_are_written(tmp_path):
     mds = ev.plot_mds_map(d + d.T, labels, tmp_path / "mds.png")
     for path in (roc, cmc, mds):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000
+
+
+def test_pinned_cache_uses_forms_of_other_code_only_when_asked(tmp_path):
+    """check_code_version=False (a pinned cache) takes a readable form of older code as it is; the default remakes it."""
+    from recognition.canonical import CanonicalForm
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(10, 3)) * 20
+    form = CanonicalForm(points=pts, faces=np.array([[0, 1, 2], [2, 3, 4]]), space="r3", radius=np.inf,
+                         surface_points=pts.copy(), meta=dict(code_version="older-code"))
+    scans = [dict(file="s000_e00.ply", subject=0, expression="neutral")]
+    form.save(ev.form_cache_path(tmp_path, "s000_e00.ply", method="r3", radius=np.inf, n_points=10))
+    pinned, failures = ev.canonize_dataset(tmp_path, scans, method="r3", radius=np.inf, n_points=10,
+                                           cache_dir=tmp_path, processes=1, progress=False, check_code_version=False)
+    assert not failures and np.array_equal(pinned[0].points, pts)
+    assert ev.cache_code_versions(pinned + [None]) == {"older-code": 1}
+    # the checked default does not reuse it: it tries to remake the form (the PLY is absent here, so it fails)
+    checked, failures = ev.canonize_dataset(tmp_path, scans, method="r3", radius=np.inf, n_points=10,
+                                            cache_dir=tmp_path, processes=1, progress=False)
+    assert checked[0] is None and len(failures) == 1 and failures[0]["file"] == "s000_e00.ply"
+
+
+def test_rerank_reorders_only_the_short_list_and_keeps_the_values():
+    scores = np.array([[0.0, 1.0, 2.0, 9.0],      # probe 0: first stage prefers column 0
+                       [5.0, 4.0, 3.0, 0.5]])     # probe 1: prefers column 3, then 2
+    candidates = ev.top_candidates(scores, 2)
+    assert candidates.tolist() == [[0, 1], [3, 2]]
+    refined = np.array([[7.0, 2.0],               # the finer matcher says column 1 for probe 0
+                        [1.0, 8.0]])              # and agrees with the first stage for probe 1
+    out = ev.rerank(scores, refined, candidates)
+    assert out[0].tolist() == [1.0, 0.0, 2.0, 9.0]
+    assert out[1].tolist() == scores[1].tolist()
+    assert sorted(out.ravel()) == sorted(scores.ravel())   # same values: a threshold keeps its meaning
+    ranks = ev.match_ranks(out, np.array([1, 3]), np.arange(4))
+    assert ranks.tolist() == [1, 1]
+
+
+def test_rerank_bad_input():
+    scores = np.zeros((2, 3))
+    with pytest.raises(FacescanError, match="top >= 1"):
+        ev.top_candidates(scores, 0)
+    with pytest.raises(FacescanError, match="shape"):
+        ev.rerank(scores, np.zeros((2, 2)), np.zeros((2, 3), dtype=int))
+    with pytest.raises(FacescanError, match="not finite"):
+        ev.rerank(scores, np.array([[0.0, np.nan], [0.0, 1.0]]), np.array([[0, 1], [0, 1]]))
