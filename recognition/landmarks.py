@@ -253,7 +253,7 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
                             "mouth should be was scanned; is the lower face in view?")
     # Cavity: no return, or far behind the surface closed over it (teeth, tongue seen through the lips).
     floor = np.nanmin(h) if valid.any() else 0.0
-    closed_over = ndimage.grey_closing(np.where(valid, h, floor - 30.0), footprint=_disk(6.0 / px))
+    closed_over = _grey_closing(np.where(valid, h, floor - 30.0), _disk(6.0 / px))
     cavity = ~valid | (np.nan_to_num(closed_over - h, nan=0.0) > CAVITY_DEPTH_MM)
     labels, n = ndimage.label(cavity)
     central = (np.abs(s)[None, :] < 12.0) & (t[:, None] < -24.0) & (t[:, None] > -75.0)
@@ -460,6 +460,17 @@ def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture
             j += step
 
 
+def _grey_closing(image: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+    """Grey closing of a float64 image by a symmetric footprint, mirrored borders: ``ndimage.grey_closing``'s
+    values (max and min are exact) from OpenCV's morphology, ~7x faster on the mouth window."""
+    import cv2
+
+    kernel = footprint.astype(np.uint8)
+    image = np.ascontiguousarray(image, dtype=np.float64)
+    dilated = cv2.dilate(image, kernel, borderType=cv2.BORDER_REFLECT)
+    return cv2.erode(dilated, kernel, borderType=cv2.BORDER_REFLECT)
+
+
 def _disk(radius_px: float) -> np.ndarray:
     k = int(np.ceil(radius_px))
     yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
@@ -559,8 +570,24 @@ def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks
 
 
 def _nearest_valid_height(hm: HeightMap, rc: np.ndarray) -> np.ndarray:
-    """Height of the nearest valid pixel to each (row, col)."""
-    _, (ri, ci) = ndimage.distance_transform_edt(~hm.valid, return_indices=True)
-    r = np.clip(np.rint(rc[:, 0]).astype(int), 0, hm.valid.shape[0] - 1)
-    c = np.clip(np.rint(rc[:, 1]).astype(int), 0, hm.valid.shape[1] - 1)
-    return hm.height[ri[r, c], ci[r, c]]
+    """Height of the nearest valid pixel to each (row, col).
+
+    The distance transform runs on a window around the queries (grown until every nearest valid pixel lies
+    well inside it, at worst the whole map): the same nearest pixels as on the whole map, ties included (the
+    transform's choice among equally near pixels depends only on their relative positions), for a tenth of
+    the time.
+    """
+    R, C = hm.valid.shape
+    r = np.clip(np.rint(rc[:, 0]).astype(int), 0, R - 1)
+    c = np.clip(np.rint(rc[:, 1]).astype(int), 0, C - 1)
+    margin = 16
+    while True:
+        r0, r1 = max(int(r.min()) - margin, 0), min(int(r.max()) + margin + 1, R)
+        c0, c1 = max(int(c.min()) - margin, 0), min(int(c.max()) + margin + 1, C)
+        whole = r0 == 0 and c0 == 0 and r1 == R and c1 == C
+        missing = ~hm.valid[r0:r1, c0:c1]
+        if not missing.all() or whole:
+            dist, (ri, ci) = ndimage.distance_transform_edt(missing, return_indices=True)
+            if whole or (dist[r - r0, c - c0] <= margin - 2).all():
+                return hm.height[ri[r - r0, c - c0] + r0, ci[r - r0, c - c0] + c0]
+        margin *= 2

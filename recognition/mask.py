@@ -45,9 +45,12 @@ from recognition.preprocess import (
     boundary_half_edges,
     fill_holes,
     boundary_loops,
+    column_max,
+    column_min,
     face_components,
     height_map,
     resample,
+    row_norms,
     spacing_for,
     surface_area,
     triangle_quality,
@@ -81,6 +84,28 @@ class FaceCrop:
     landmarks: dict
     lip_cut: np.ndarray
     meta: dict = field(default_factory=dict)
+
+
+def within_reach(points: np.ndarray, centres: np.ndarray, radius_mm: float) -> np.ndarray:
+    """(n,) bool: each of `points` (n, 3) mm lies within `radius_mm` of one of `centres` (k, 3) mm.
+
+    Only the points inside the centres' bounding box grown by the radius are measured (a k-d tree query
+    costs ~0.4 us a point whatever the tree: querying all of a 50 k-vertex scan took 20-30 ms); the
+    distances measured, and so the answer, are the k-d tree's.
+    """
+    lo, hi = column_min(centres) - radius_mm, column_max(centres) + radius_mm
+    box = ((points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0]) & (points[:, 1] >= lo[1]) & (points[:, 1] <= hi[1])
+           & (points[:, 2] >= lo[2]) & (points[:, 2] <= hi[2]))
+    inside = np.zeros(len(points), bool)
+    idx = np.flatnonzero(box)
+    if len(centres) <= 4:  # a few centres: direct distances (the tree's sums: same bits)
+        d = np.full(len(idx), np.inf)
+        for c in centres:
+            d = np.minimum(d, row_norms(points[idx] - c))
+    else:
+        d = cKDTree(centres).query(points[idx])[0]
+    inside[idx] = d <= radius_mm
+    return inside
 
 
 def mouth_region(hm: HeightMap, landmarks: Landmarks, cut_width_mm: float) -> np.ndarray:
@@ -220,10 +245,8 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     anchors = np.vstack([P["nose_tip"], P["sellion"]])
     lip = np.asarray(P["lip_contour"]).reshape(-1, 3)
     # Geodesic >= Euclidean: nothing outside these balls can be in the mask.
-    # k-d tree queries: the broadcast (n, k, 3) differences cost a third of the crop.
-    d_anchor = cKDTree(anchors).query(surface.vertices)[0]
-    d_lip = cKDTree(lip[::3]).query(surface.vertices)[0]
-    keep = (d_anchor <= radius_mm + 5.0) | (d_lip <= lip_radius_mm + 5.0)
+    keep = within_reach(surface.vertices, anchors, radius_mm + 5.0) | within_reach(surface.vertices, lip[::3],
+                                                                                    lip_radius_mm + 5.0)
     hm = height_map(surface, pixel_mm=pixel_mm, keep=keep)
     mouth = mouth_region(hm, landmarks, cut_width_mm)
     filled = fill_interior_holes(hm, keep_open=mouth)

@@ -63,6 +63,29 @@ def view_frame(surface: Surface) -> np.ndarray:
     return np.diag([1.0, -1.0, -1.0])
 
 
+# numpy reduces along a short axis (an (n, 3) array's rows, an (n, 2) array's columns) one row at a time,
+# 10-40x slower than the same sums and extrema written per column; these give the same bits.
+
+def row_norms(x: np.ndarray) -> np.ndarray:
+    """(k,) float64 Euclidean norms of the rows of `x` (k, 3): the bits of ``np.linalg.norm(x, axis=1)``."""
+    return np.sqrt(x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1] + x[:, 2] * x[:, 2])
+
+
+def rows_all(mask: np.ndarray) -> np.ndarray:
+    """(k,) bool: every entry of each row of `mask` (k, 3) bool is set."""
+    return mask[:, 0] & mask[:, 1] & mask[:, 2]
+
+
+def column_min(x: np.ndarray) -> np.ndarray:
+    """(d,) smallest entry of each column of `x` (k, d)."""
+    return np.array([x[:, j].min() for j in range(x.shape[1])])
+
+
+def column_max(x: np.ndarray) -> np.ndarray:
+    """(d,) largest entry of each column of `x` (k, d)."""
+    return np.array([x[:, j].max() for j in range(x.shape[1])])
+
+
 @numba.njit(cache=True, nogil=True)
 def _edge_table(faces, n):
     """Per-vertex sorted neighbour lists of a triangle list, in one O(m) pass (no global sort).
@@ -234,7 +257,7 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(n, 3) unit area-weighted vertex normals (zero for unused vertices)."""
     normal = _summed_face_normals(np.ascontiguousarray(vertices, dtype=np.float64),
                                   np.ascontiguousarray(faces, dtype=np.int64))
-    return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    return normal / np.maximum(row_norms(normal), 1e-12)[:, None]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -380,13 +403,14 @@ def height_map(surface: Surface, *, pixel_mm: float = 1.0, frame: np.ndarray | N
     keep : (n,) bool, optional; only triangles with all corners kept are drawn
     """
     frame = view_frame(surface) if frame is None else np.asarray(frame, dtype=np.float64)
-    faces = surface.faces if keep is None else surface.faces[np.asarray(keep, bool)[surface.faces].all(1)]
+    faces = surface.faces if keep is None else surface.faces[rows_all(np.asarray(keep, bool)[surface.faces])]
     if len(faces) == 0:
         raise FacescanError("nothing to rasterize: the surface has no triangles in the requested region")
     local = surface.vertices @ frame.T
     used = np.zeros(len(local), bool)
     used[faces.ravel()] = True
-    lo, hi = local[used, :2].min(0) - pixel_mm, local[used, :2].max(0) + pixel_mm
+    corners = local[used, :2]
+    lo, hi = column_min(corners) - pixel_mm, column_max(corners) + pixel_mm
     cols, rows = (np.ceil((hi - lo) / pixel_mm).astype(int) + 1)
     if rows * cols > 40_000_000:
         raise FacescanError(f"a {rows}x{cols} height map at {pixel_mm} mm is too large: the surface spans "
@@ -492,7 +516,8 @@ def check_scan(surface: Surface, *, min_points: int = MIN_POINTS, min_faces: int
     """
     if not isinstance(surface, Surface):
         raise FacescanError(f"expected an acquisition.surface.Surface, got {type(surface).__name__}")
-    bad = ~np.isfinite(surface.vertices).all(axis=1)
+    finite = np.isfinite(surface.vertices)
+    bad = ~rows_all(finite) if not finite.all() else np.zeros(surface.n_vertices, bool)
     if bad.any():
         raise FacescanError(f"the scan has {int(bad.sum())} of {surface.n_vertices} vertices with NaN or infinite "
                             "coordinates; drop invalid points before meshing (RangeGrid.to_surface does) and re-run")
@@ -502,7 +527,7 @@ def check_scan(surface: Surface, *, min_points: int = MIN_POINTS, min_faces: int
                             "lit and in focus?)")
     used = np.zeros(surface.n_vertices, bool)
     used[surface.faces.ravel()] = True
-    lo, hi = np.percentile(surface.vertices[used], [1, 99], axis=0)
+    lo, hi = np.array([np.percentile(surface.vertices[used, j], [1, 99]) for j in range(3)]).T
     extent = float((hi - lo).max())
     if METRES_EXTENT[0] <= extent <= METRES_EXTENT[1]:
         raise FacescanError(f"the scan spans only {extent:.3g} units across, as a face measured in metres would "
@@ -538,7 +563,8 @@ def remove_spikes(surface: Surface, *, min_mm: float = SPIKE_MIN_MM, sigmas: flo
         has = degree > 0
         mean = (A @ surface.vertices)[has] / degree[has, None]
         normal = vertex_normals(surface.vertices, surface.faces)[has]
-        residual = np.abs(((mean - surface.vertices[has]) * normal).sum(1))
+        along = (mean - surface.vertices[has]) * normal
+        residual = np.abs(along[:, 0] + along[:, 1] + along[:, 2])
         sigma = 1.4826 * np.median(np.abs(residual - np.median(residual)))
         spike = np.zeros(surface.n_vertices, bool)
         spike[np.flatnonzero(has)] = residual > max(min_mm, sigmas * sigma)
@@ -759,8 +785,8 @@ def _flip_to_delaunay(P: np.ndarray, F: np.ndarray, uv: np.ndarray, max_rounds: 
 
 
 @numba.njit(cache=True, nogil=True)
-def _corner_angle(P, at, p, q):
-    """Angle (radians) at vertex `at` between the edges to p and q (3-D)."""
+def _corner_cos(P, at, p, q):
+    """Cosine (clipped to [-1, 1]) of the angle at vertex `at` between the edges to p and q (3-D)."""
     x0 = P[p, 0] - P[at, 0]
     x1 = P[p, 1] - P[at, 1]
     x2 = P[p, 2] - P[at, 2]
@@ -769,7 +795,7 @@ def _corner_angle(P, at, p, q):
     y2 = P[q, 2] - P[at, 2]
     norm = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) * np.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
     cos = (x0 * y0 + x1 * y1 + x2 * y2) / max(norm, 1e-300)
-    return np.arccos(min(max(cos, -1.0), 1.0))
+    return min(max(cos, -1.0), 1.0)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -779,20 +805,29 @@ def _orient2(uv, p, q, r):
 
 @numba.njit(cache=True, nogil=True)
 def _flip_rounds(P, F, uv, max_rounds):
-    """`_flip_to_delaunay` in place on F (m, 3); returns F."""
+    """`_flip_to_delaunay` in place on F (m, 3); returns F.
+
+    Half-edge h = k * m + t is edge k of triangle t, running F[t, k] -> F[t, (k + 1) % 3]; half-edges are
+    visited in that order. Each per-vertex list stores the half-edge's triangle, corner and end vertex, so
+    the twin searches need no integer division (which dominated the kernel's time).
+    """
     n = P.shape[0]
     m = F.shape[0]
     start = np.zeros(n + 1, np.int64)
-    out_h = np.empty(3 * m, np.int64)       # half-edges grouped by their start vertex: h = k * m + t
+    out_t = np.empty(3 * m, np.int64)       # half-edges grouped by their start vertex: triangle,
+    out_k = np.empty(3 * m, np.int64)       # corner,
+    out_end = np.empty(3 * m, np.int64)     # and end vertex
     fill = np.empty(n, np.int64)
-    cand = np.empty(3 * m, np.int64)
-    twin_of = np.empty(3 * m, np.int64)
+    cand_t = np.empty(3 * m, np.int64)      # candidate flips: the half-edge a -> b (triangle, corner) ...
+    cand_k = np.empty(3 * m, np.int64)
+    twin_t = np.empty(3 * m, np.int64)      # ... and its twin b -> a
+    twin_k = np.empty(3 * m, np.int64)
     excess = np.empty(3 * m)
     fresh = np.empty(3 * m, np.bool_)
     best = np.empty(m)
     count = np.empty(m, np.int64)
     for _ in range(max_rounds):
-        # Outgoing half-edges per vertex (edge k of triangle t runs F[t, k] -> F[t, (k + 1) % 3]).
+        # Outgoing half-edges per vertex, in half-edge order.
         start[:] = 0
         for t in range(m):
             for k in range(3):
@@ -801,10 +836,14 @@ def _flip_rounds(P, F, uv, max_rounds):
             start[v + 1] += start[v]
         fill[:] = start[:n]
         for k in range(3):
+            k1 = 1 if k == 0 else (2 if k == 1 else 0)
             for t in range(m):
                 v = F[t, k]
-                out_h[fill[v]] = k * m + t
-                fill[v] += 1
+                q = fill[v]
+                out_t[q] = t
+                out_k[q] = k
+                out_end[q] = F[t, k1]
+                fill[v] = q + 1
         sign_sum = 0.0
         for t in range(m):
             sign_sum += _orient2(uv, F[t, 0], F[t, 1], F[t, 2])
@@ -813,64 +852,68 @@ def _flip_rounds(P, F, uv, max_rounds):
         n_cand = 0
         n_interior = 0
         n_ok = 0
-        for h in range(3 * m):
-            k = h // m
-            t = h - k * m
-            a = F[t, k]
-            b = F[t, (k + 1) % 3]
-            if a >= b:
-                continue
-            twin = -1
-            for q in range(start[b], start[b + 1]):
-                g = out_h[q]
-                kg = g // m
-                if F[g - kg * m, (kg + 1) % 3] == a:
-                    twin = g
-                    break
-            if twin < 0:
-                continue
-            n_interior += 1
-            c = F[t, (k + 2) % 3]
-            kt = twin // m
-            d = F[twin - kt * m, (kt + 2) % 3]
-            ex = _corner_angle(P, c, a, b) + _corner_angle(P, d, a, b) - np.pi
-            if not (ex > 1e-6 and sign * _orient2(uv, a, d, c) > 0 and sign * _orient2(uv, d, b, c) > 0):
-                continue
-            n_ok += 1
-            # The new edge c-d must not exist yet.
-            exists = False
-            for q in range(start[c], start[c + 1]):
-                g = out_h[q]
-                kg = g // m
-                if F[g - kg * m, (kg + 1) % 3] == d:
-                    exists = True
-                    break
-            if not exists:
-                for q in range(start[d], start[d + 1]):
-                    g = out_h[q]
-                    kg = g // m
-                    if F[g - kg * m, (kg + 1) % 3] == c:
+        for k in range(3):
+            k1 = 1 if k == 0 else (2 if k == 1 else 0)
+            k2 = 2 if k == 0 else (0 if k == 1 else 1)
+            for t in range(m):
+                a = F[t, k]
+                b = F[t, k1]
+                if a >= b:
+                    continue
+                tq = -1
+                for q in range(start[b], start[b + 1]):
+                    if out_end[q] == a:
+                        tq = q
+                        break
+                if tq < 0:
+                    continue
+                n_interior += 1
+                c = F[t, k2]
+                g_t = out_t[tq]
+                g_k = out_k[tq]
+                d = F[g_t, 2 if g_k == 0 else (0 if g_k == 1 else 1)]
+                cos_c = _corner_cos(P, c, a, b)
+                cos_d = _corner_cos(P, d, a, b)
+                # The angles at c and d sum past 180 degrees only if cos_c + cos_d < 0 (arccos decreases), so the
+                # arccos (the costly part) is needed only then; the excess compared is computed exactly as ever.
+                if cos_c + cos_d > 0.0:
+                    continue
+                ex = np.arccos(cos_c) + np.arccos(cos_d) - np.pi
+                if not (ex > 1e-6 and sign * _orient2(uv, a, d, c) > 0 and sign * _orient2(uv, d, b, c) > 0):
+                    continue
+                n_ok += 1
+                # The new edge c-d must not exist yet.
+                exists = False
+                for q in range(start[c], start[c + 1]):
+                    if out_end[q] == d:
                         exists = True
                         break
-            cand[n_cand] = h
-            twin_of[n_cand] = twin
-            excess[n_cand] = ex
-            fresh[n_cand] = not exists
-            n_cand += 1
+                if not exists:
+                    for q in range(start[d], start[d + 1]):
+                        if out_end[q] == c:
+                            exists = True
+                            break
+                cand_t[n_cand] = t
+                cand_k[n_cand] = k
+                twin_t[n_cand] = g_t
+                twin_k[n_cand] = g_k
+                excess[n_cand] = ex
+                fresh[n_cand] = not exists
+                n_cand += 1
         if n_interior == 0 or n_ok == 0:
             break
         # An independent set: each triangle takes the flip with the largest excess; ties keep neither.
         best[:] = -np.inf
         for i in range(n_cand):
             if fresh[i]:
-                f1 = cand[i] % m
-                f2 = twin_of[i] % m
+                f1 = cand_t[i]
+                f2 = twin_t[i]
                 best[f1] = max(best[f1], excess[i])
                 best[f2] = max(best[f2], excess[i])
         count[:] = 0
         for i in range(n_cand):
-            f1 = cand[i] % m
-            f2 = twin_of[i] % m
+            f1 = cand_t[i]
+            f2 = twin_t[i]
             take = fresh[i] and best[f1] == excess[i] and best[f2] == excess[i]
             fresh[i] = take
             if take:
@@ -880,9 +923,7 @@ def _flip_rounds(P, F, uv, max_rounds):
         for i in range(n_cand):
             if not fresh[i]:
                 continue
-            f1 = cand[i] % m
-            f2 = twin_of[i] % m
-            if count[f1] != 1 or count[f2] != 1:
+            if count[cand_t[i]] != 1 or count[twin_t[i]] != 1:
                 fresh[i] = False
                 continue
             flipped += 1
@@ -890,16 +931,14 @@ def _flip_rounds(P, F, uv, max_rounds):
             break
         for i in range(n_cand):
             if fresh[i]:
-                h = cand[i]
-                k = h // m
-                t = h - k * m
+                t = cand_t[i]
+                k = cand_k[i]
                 a = F[t, k]
-                b = F[t, (k + 1) % 3]
-                c = F[t, (k + 2) % 3]
-                g = twin_of[i]
-                kg = g // m
-                f2 = g - kg * m
-                d = F[f2, (kg + 2) % 3]
+                b = F[t, 1 if k == 0 else (2 if k == 1 else 0)]
+                c = F[t, 2 if k == 0 else (0 if k == 1 else 1)]
+                f2 = twin_t[i]
+                kg = twin_k[i]
+                d = F[f2, 2 if kg == 0 else (0 if kg == 1 else 1)]
                 # Read all four corners before writing (f1 and f2 differ, and no other flip touches them).
                 F[t, 0] = a
                 F[t, 1] = d
@@ -969,8 +1008,8 @@ def resample(hm: HeightMap, region: np.ndarray, spacing_mm: float, *, seeds: np.
         cand = np.vstack([seed_local, cand])
         order = np.r_[np.arange(len(seed_local)), order + len(seed_local)]
         n_forced = len(seed_local)
-    lo = cand[:, :2].min(0) - spacing_mm
-    n_cells = (np.ceil((cand[:, :2].max(0) + spacing_mm - lo) / spacing_mm)).astype(int) + 1
+    lo = column_min(cand[:, :2]) - spacing_mm
+    n_cells = (np.ceil((column_max(cand[:, :2]) + spacing_mm - lo) / spacing_mm)).astype(int) + 1
     chosen = _poisson_disk(cand, order, n_forced, float(spacing_mm), lo, int(n_cells[0]), int(n_cells[1]))
     chosen = np.r_[np.arange(n_forced), np.sort(chosen[n_forced:])]
     local, rc = cand[chosen].copy(), rc[chosen].copy()
@@ -990,8 +1029,8 @@ def resample(hm: HeightMap, region: np.ndarray, spacing_mm: float, *, seeds: np.
     for _ in range(relax_iterations):
         P, rc = _relax(hm, region, P, rc, F, fixed)
         F = _flip_to_delaunay(P, F, P[:, :2], max_rounds=10)
-    lengths = np.stack([np.linalg.norm(P[F[:, k]] - P[F[:, (k + 1) % 3]], axis=1) for k in range(3)], 1)
-    F = F[lengths.max(1) <= MAX_EDGE_SPACINGS * spacing_mm]
+    longest = np.maximum.reduce([row_norms(P[F[:, k]] - P[F[:, (k + 1) % 3]]) for k in range(3)])
+    F = F[longest <= MAX_EDGE_SPACINGS * spacing_mm]
     used = np.zeros(len(P), bool)
     used[F.ravel()] = True
     used[:n_forced] = True
