@@ -14,9 +14,26 @@ error left is the curvature and ordering error, not the O(h) front error of
 first-order FMM. When the ray misses the edge (obtuse corners), the update
 falls back to the edge paths d_p + |pr| and d_q + |qr|.
 
-The all-pairs matrix runs one march per source, in parallel over sources
-(numba, ``prange``), and is symmetrised, ``(D + D.T) / 2``, which halves the
+The all-pairs matrix (``method='full'``) runs one march per source, in parallel over
+sources (numba, ``prange``), and is symmetrised, ``(D + D.T) / 2``, which halves the
 remaining one-sided error.
+
+Fewer marches (``method='fast'``, the default)
+----------------------------------------------
+1. No march from an independent set I of vertices (no two adjacent; greedy, low degree
+   first: ~28 % of a face crop). Every neighbour of i in I is marched, so row i follows
+   for all targets j at once from its neighbours' rows by the march's own update at i
+   (point-source update over i's triangles (i, a, b) from D[a, j], D[b, j], or the edge
+   paths): what the march from j computes at i, vectorized over j.
+2. Each pair is needed once, so each marched vertex s is responsible only for its pairs
+   with the marched vertices ranked before it (rank: geodesic distance from a central
+   vertex), and its march stops once those are final: central marches stop early, ~24 %
+   of the pops saved. Those pairs keep the responsible march's value (one side, not the
+   mean of both).
+Measured on 6 db30 crops (n = 2409-2509) against exact MMP from 20 sources: mean relative
+error 0.355 / 0.339 / 0.310 % fast against 0.358 / 0.338 / 0.309 % full (99th percentile
+1.31-1.38 % against 1.25); fast differs from full by 0.05 % on average; 0.69 against 1.05
+CPU-seconds per crop.
 
 Measured (``benchmarks/bench_embeddings.py``) against pygeodesic's exact MMP
 geodesics on the same isotropically remeshed ICT face crops (90 mm around the
@@ -32,6 +49,7 @@ all pairs (0.5 ms per source; 2.0 before these changes) on a heavily shared 2-co
 
 from __future__ import annotations
 
+import math
 import os
 
 # numba's OpenMP worker threads spin between parallel regions by default; on a machine shared
@@ -45,7 +63,7 @@ import numpy as np  # noqa: E402
 
 from facescan.errors import FacescanError  # noqa: E402
 
-def all_pairs(surface) -> np.ndarray:
+def all_pairs(surface, *, method: str = "fast") -> np.ndarray:
     """Geodesic distances between all vertex pairs of a triangle mesh.
 
     Parameters
@@ -53,11 +71,18 @@ def all_pairs(surface) -> np.ndarray:
     surface : Surface
         A connected triangle mesh in mm (a cropped, isotropically remeshed face:
         the method's accuracy depends on well-shaped triangles).
+    method : {'fast', 'full'}
+        'full' marches from every vertex and symmetrises, (D + D.T) / 2. 'fast' (see the
+        module docstring) marches only from the vertices outside an independent set, stops
+        each march once the pairs it is responsible for are final, and fills the rest by the
+        march's own triangle update from neighbouring rows: about half the work, same
+        accuracy against exact geodesics.
 
     Returns
     -------
     (n, n) float64, mm
-        Symmetric, zero diagonal.
+        Symmetric, zero diagonal, finite (the checks `recognition.smacof.check_distance_matrix`
+        makes hold by construction).
 
     Raises
     ------
@@ -65,14 +90,18 @@ def all_pairs(surface) -> np.ndarray:
         If the mesh is empty, has unreferenced vertices, degenerate triangles,
         or is disconnected (some pairs have no path: a disconnected mask).
     """
+    if method not in ("fast", "full"):
+        raise FacescanError(f"unknown all-pairs geodesic method {method!r}; expected 'fast' or 'full'")
     vertices, faces = _checked_mesh(surface)
     n = len(vertices)
+    stencils = _stencils(vertices, faces)
+    _raise_if_disconnected_mesh(stencils[0], stencils[1])
     D = np.empty((n, n), dtype=np.float64)
-    _march_sources(vertices, faces, np.arange(n, dtype=np.int64), D)
-    # Symmetrise in place without a second (n, n) temporary; the same pass tells whether every
-    # pair was reached (an unreached one stays infinite).
-    if not _symmetrise(D):
-        _raise_if_disconnected(D, np.arange(n))
+    if method == "full":
+        _march_rows(stencils, np.arange(n, dtype=np.int64), D)
+        _symmetrise(D)
+        return D
+    _fast_all_pairs(vertices, faces, stencils, D)
     return D
 
 
@@ -102,7 +131,7 @@ def distances_from(surface, sources) -> np.ndarray:
         raise FacescanError(f"source vertex indices must lie in 0..{n - 1}, got {sources.min()}..{sources.max()}")
     sources = sources.astype(np.int64)
     D = np.empty((len(sources), n), dtype=np.float64)
-    _march_sources(vertices, faces, sources, D)
+    _march_rows(_stencils(vertices, faces), sources, D)
     _raise_if_disconnected(D, sources)
     return D
 
@@ -181,20 +210,107 @@ def _stencils(vertices, faces):
             np.ascontiguousarray(geometry))
 
 
-def _march_sources(vertices, faces, sources, out):
-    stencils = _stencils(vertices, faces)
-    n_chunks = max(1, min(len(sources), 4 * nb.get_num_threads()))
-    _march_all(*stencils, sources, out, n_chunks)
+def _march_rows(stencils, sources, out, *, needed=None, rows=None):
+    """Marches from `sources` (k,) into out[rows[i]] (default row i); `needed` (k,) stops march i early.
+
+    A march with needed[i] = m >= 0 stops once the m vertices of rank 0..m-1 (the
+    rank array is stencils' companion, see `_fast_all_pairs`) are final; -1 runs it to the end.
+    """
+    k = len(sources)
+    n = out.shape[1]
+    rank = np.full(n, -1, dtype=np.int64) if needed is None else needed[1]
+    needed = np.full(k, -1, dtype=np.int64) if needed is None else needed[0]
+    rows = np.arange(k, dtype=np.int64) if rows is None else rows
+    n_chunks = max(1, min(k, 4 * nb.get_num_threads()))
+    _march_all(*stencils, sources, rank, needed, rows, out, n_chunks)
+
+
+def _raise_if_disconnected_mesh(v_ptr, e_x):
+    """The disconnected-mask error of `_raise_if_disconnected`, from the edge graph alone (before any march)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(v_ptr) - 1
+    graph = csr_matrix((np.ones(len(e_x), dtype=np.int8), e_x, v_ptr), shape=(n, n))
+    count, label = connected_components(graph, directed=False)
+    if count > 1:
+        raise _disconnected_error(int((label != label[0]).sum()), n, 0)
+
+
+def _disconnected_error(unreached, n, source):
+    return FacescanError(
+        f"the mesh is disconnected (disconnected mask): {unreached} of {n} vertices cannot be "
+        f"reached from vertex {source}; keep only the connected component of the face "
+        "(e.g. the one holding the nose tip) before computing geodesics")
+
+
+def _fast_all_pairs(vertices, faces, stencils, D):
+    """Fill D (n, n) with the 'fast' method of `all_pairs` (module docstring, "Fewer marches")."""
+    n = len(vertices)
+    completed = _independent_set(stencils[0], stencils[1], np.argsort(np.diff(stencils[0]), kind="stable"))
+    marched = np.flatnonzero(~completed)
+    # Rank the marched vertices by geodesic distance from a central one: march k is responsible
+    # for the pairs it forms with the k vertices ranked before it (closer to the centre), so
+    # central marches stop early and peripheral ones, whose partners are everywhere, run long.
+    centre = int(np.argmin(((vertices - vertices.mean(axis=0)) ** 2).sum(axis=1)))
+    from_centre = np.empty((1, n))
+    _march_rows(stencils, np.array([centre], dtype=np.int64), from_centre)
+    marched = marched[np.argsort(from_centre[0, marched], kind="stable")]
+    rank = np.full(n, -1, dtype=np.int64)
+    rank[marched] = np.arange(len(marched))
+    # March 0 is responsible for no pair: its row comes entirely from the others.
+    _march_rows(stencils, marched[1:], D, needed=(np.arange(1, len(marched), dtype=np.int64), rank),
+                rows=marched[1:])
+    _merge_pairs(D, rank, 0)
+    rows = np.flatnonzero(completed)
+    triangles = _completion_triangles(vertices, faces, completed)
+    # Completed rows against marched columns (their completed columns are not known yet: the
+    # neighbours' rows hold march leftovers there), then the marched rows take those values...
+    _complete_rows(D, rows, rows, *triangles)
+    _merge_pairs(D, rank, 1)
+    # ... so the completed columns of every row are known, and the completed-completed pairs
+    # follow from them, on a compact copy of those columns (contiguous, unlike a gather).
+    columns = np.ascontiguousarray(D[:, rows])
+    _complete_rows(columns, rows, np.arange(len(rows)), *triangles)
+    D[np.ix_(rows, rows)] = columns[rows]
+    _merge_pairs(D, rank, 2)
+
+
+def _completion_triangles(vertices, faces, completed):
+    """Each completed vertex i's triangles (i, a, b) in the march's unfolded frame, CSR by rank in `completed`.
+
+    Returns
+    -------
+    t_ptr : (k + 1,) int64, offsets per completed vertex (in index order)
+    t_a, t_b : (t,) int64, the other two corners
+    t_geo : (t, 6) float64: c = |ab|, 1 / (2c), i's plane coordinates (rx, ry >= 0) with a at
+        (0, 0) and b at (c, 0), |ia|, |ib| (mm, 1/mm)
+    """
+    lengths = _face_edge_lengths(vertices, faces)
+    slot = np.cumsum(completed) - 1
+    parts = []
+    for k in range(3):
+        hit = np.flatnonzero(completed[faces[:, k]])
+        la = lengths[hit, (k + 2) % 3]     # |ia| is opposite corner b = k + 2
+        lb = lengths[hit, (k + 1) % 3]
+        c = lengths[hit, k]
+        rx = (la * la - lb * lb + c * c) / (2.0 * c)
+        ry = np.sqrt(np.maximum(la * la - rx * rx, 0.0))
+        parts.append((slot[faces[hit, k]], faces[hit, (k + 1) % 3], faces[hit, (k + 2) % 3],
+                      np.stack([c, 0.5 / c, rx, ry, la, lb], axis=1)))
+    owner = np.concatenate([p[0] for p in parts])
+    order = np.argsort(owner, kind="stable")
+    t_ptr = np.zeros(int(completed.sum()) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(owner, minlength=len(t_ptr) - 1), out=t_ptr[1:])
+    return (t_ptr, np.concatenate([p[1] for p in parts])[order].astype(np.int64),
+            np.concatenate([p[2] for p in parts])[order].astype(np.int64),
+            np.ascontiguousarray(np.concatenate([p[3] for p in parts])[order]))
 
 
 def _raise_if_disconnected(D, sources):
     if not np.isfinite(D).all():
         rows = np.flatnonzero(~np.isfinite(D).all(axis=1))
-        unreached = int((~np.isfinite(D[rows[0]])).sum())
-        raise FacescanError(
-            f"the mesh is disconnected (disconnected mask): {unreached} of {D.shape[1]} vertices cannot be "
-            f"reached from vertex {int(sources[rows[0]])}; keep only the connected component of the face "
-            "(e.g. the one holding the nose tip) before computing geodesics")
+        raise _disconnected_error(int((~np.isfinite(D[rows[0]])).sum()), D.shape[1], int(sources[rows[0]]))
 
 
 # ----------------------------------------------------------------------------- numba kernels
@@ -280,9 +396,14 @@ def _pop_root(keys, vals, pos, size):
 
 
 @nb.njit(cache=True, nogil=True)
-def _march(source, v_ptr, e_x, e_len, e_w, w_y, w_geo, dist, state, keys, vals, pos):
-    """One fast march from `source`; fills dist (n,) in mm. state: 0 far, 1 trial (in the heap), 2 final."""
+def _march(source, rank, needed, v_ptr, e_x, e_len, e_w, w_y, w_geo, dist, state, keys, vals, pos):
+    """One fast march from `source`; fills dist (n,) in mm. state: 0 far, 1 trial (in the heap), 2 final.
+
+    Stops once the `needed` vertices with 0 <= rank < needed are final (needed = -1: never;
+    the vertices left unfinished then hold upper bounds, which the caller overwrites).
+    """
     n = dist.shape[0]
+    found = 0
     for v in range(n):
         dist[v] = np.inf
         state[v] = 0
@@ -297,6 +418,10 @@ def _march(source, v_ptr, e_x, e_len, e_w, w_y, w_geo, dist, state, keys, vals, 
         v = vals[0]
         size = _pop_root(keys, vals, pos, size)
         state[v] = 2
+        if 0 <= rank[v] < needed:
+            found += 1
+            if found == needed:
+                break
         dd = d * d
         for e in range(v_ptr[v], v_ptr[v + 1]):
             x = e_x[e]
@@ -340,15 +465,117 @@ def _march(source, v_ptr, e_x, e_len, e_w, w_y, w_geo, dist, state, keys, vals, 
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _march_all(v_ptr, e_x, e_len, e_w, w_y, w_geo, sources, out, n_chunks):
+def _march_all(v_ptr, e_x, e_len, e_w, w_y, w_geo, sources, rank, needed, rows, out, n_chunks):
     n = out.shape[1]
     k = sources.shape[0]
-    step = (k + n_chunks - 1) // n_chunks
     for chunk in nb.prange(n_chunks):
         # Work buffers once per chunk, reused by every march in it.
         state = np.zeros(n, dtype=np.int8)
         keys = np.empty(n, dtype=np.float64)
         vals = np.empty(n, dtype=np.int32)
         pos = np.empty(n, dtype=np.int32)
-        for i in range(chunk * step, min(k, (chunk + 1) * step)):
-            _march(sources[i], v_ptr, e_x, e_len, e_w, w_y, w_geo, out[i], state, keys, vals, pos)
+        # Interleaved, not contiguous, so that chunks share marches of every length.
+        for i in range(chunk, k, n_chunks):
+            _march(sources[i], rank, needed[i], v_ptr, e_x, e_len, e_w, w_y, w_geo, out[rows[i]], state, keys, vals,
+                   pos)
+
+
+@nb.njit(cache=True, nogil=True)
+def _independent_set(v_ptr, e_x, order):
+    """(n,) bool: a maximal independent set of the edge graph (CSR v_ptr, e_x), greedy in `order`.
+
+    Taking low-degree vertices first (boundary ones) gives a larger set: about 28 % of a face crop.
+    """
+    n = v_ptr.shape[0] - 1
+    state = np.zeros(n, dtype=np.int8)  # 0 free, 1 in the set, 2 has a neighbour in the set
+    for v in order:
+        if state[v] == 0:
+            state[v] = 1
+            for e in range(v_ptr[v], v_ptr[v + 1]):
+                state[e_x[e]] = 2
+    return state == 1
+
+
+@nb.njit(cache=True, parallel=True, nogil=True, fastmath={"contract", "nsz"})
+def _complete_rows(D, rows, diagonal, t_ptr, t_a, t_b, t_geo):
+    """Row i = rows[k] of D from its neighbours' rows, for every column; D[i, diagonal[k]] = 0.
+
+    The value at i of the march from j is the march's own update at i: over i's triangles
+    (i, a, b), the point-source update from D[a, j] and D[b, j] (see `_march`) or the edge
+    paths D[a, j] + |ia|, D[b, j] + |ib|, whichever is least. Branch-free over contiguous
+    columns, so it vectorizes (an index-list version with gathers was 4x slower).
+    """
+    m = D.shape[1]
+    for k in nb.prange(rows.shape[0]):
+        out = D[rows[k]]
+        for j in range(m):
+            out[j] = np.inf
+        for t in range(t_ptr[k], t_ptr[k + 1]):
+            A = D[t_a[t]]
+            B = D[t_b[t]]
+            c = t_geo[t, 0]
+            half_inv_c = t_geo[t, 1]
+            rx = t_geo[t, 2]
+            ry = t_geo[t, 3]
+            la = t_geo[t, 4]
+            lb = t_geo[t, 5]
+            for j in range(m):
+                da = A[j]
+                db = B[j]
+                edge = min(da + la, db + lb)
+                sx = (da * da - db * db + c * c) * half_inv_c
+                h2 = da * da - sx * sx
+                sy = math.sqrt(max(h2, 0.0))
+                crossing = sx * ry + rx * sy
+                ex = rx - sx
+                ey = ry + sy
+                ray2 = ex * ex + ey * ey
+                through = h2 >= 0.0 and crossing >= 0.0 and crossing <= c * (ry + sy)
+                # Squared candidates: one square root per pair at the end, not one per triangle.
+                candidate = min(edge * edge, ray2) if through else edge * edge
+                out[j] = min(out[j], candidate)
+        for j in range(m):
+            out[j] = math.sqrt(out[j])
+        out[diagonal[k]] = 0.0
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _merge_pairs(D, rank, stage):
+    """Make the pairs of one kind symmetric in place, in 64 x 64 tiles (transposed reads stay in cache).
+
+    rank[v] >= 0 for marched vertices (their march order), -1 for completed ones.
+    stage 0: marched pairs take the value of the march responsible (the later-ranked one);
+    stage 1: marched-completed pairs take the completed row's value;
+    stage 2: completed pairs take the mean of both completed rows, and the diagonal is set to 0.
+    """
+    n = D.shape[0]
+    tile = 64
+    n_tiles = (n + tile - 1) // tile
+    for bi in nb.prange(n_tiles):
+        i0 = bi * tile
+        i1 = min(n, i0 + tile)
+        for bj in range(bi, n_tiles):
+            j0 = bj * tile
+            j1 = min(n, j0 + tile)
+            for i in range(i0, i1):
+                ri = rank[i]
+                for j in range(max(j0, i + 1), j1):
+                    rj = rank[j]
+                    if stage == 0:
+                        if ri >= 0 and rj >= 0:
+                            if ri > rj:
+                                D[j, i] = D[i, j]
+                            else:
+                                D[i, j] = D[j, i]
+                    elif stage == 1:
+                        if ri >= 0 and rj < 0:
+                            D[i, j] = D[j, i]
+                        elif ri < 0 and rj >= 0:
+                            D[j, i] = D[i, j]
+                    elif ri < 0 and rj < 0:
+                        m = 0.5 * (D[i, j] + D[j, i])
+                        D[i, j] = m
+                        D[j, i] = m
+            if stage == 2 and bi == bj:
+                for i in range(i0, i1):
+                    D[i, i] = 0.0

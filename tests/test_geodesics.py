@@ -57,9 +57,9 @@ def test_sphere_distances_are_great_circle_arcs():
     assert rel.mean() < 0.02, rel.mean()
 
 
-def test_face_crop_against_exact_mmp(face_model):
+def _face_crop(face_model):
+    """The ICT neutral face within 45 mm of the nose tip, isotropically remeshed (h = 5 mm): a Surface."""
     import gpytoolbox as gp
-    import pygeodesic.geodesic as pyg
 
     V = face_model.neutral.astype(np.float64)
     F = face_model.triangles
@@ -78,7 +78,14 @@ def test_face_crop_against_exact_mmp(face_model):
     remap[used] = np.arange(len(used))
     V, F = V[used], remap[F]
     U, G = gp.remesh_botsch(V, F.astype(np.int32), i=10, h=5.0)
-    surface = Surface(U, G)
+    return Surface(U, G.astype(np.int64))
+
+
+def test_face_crop_against_exact_mmp(face_model):
+    import pygeodesic.geodesic as pyg
+
+    surface = _face_crop(face_model)
+    U, G = surface.vertices, surface.faces
     D = geodesics.all_pairs(surface)
     exact = pyg.PyGeodesicAlgorithmExact(U, G.astype(np.int32))
     sources = np.arange(0, len(U), max(1, len(U) // 25))
@@ -120,3 +127,68 @@ def test_bad_sources_and_meshes():
         geodesics.all_pairs(Surface(bad, F))
     with pytest.raises(FacescanError, match="zero-length"):
         geodesics.all_pairs(Surface(V, np.vstack([F, [[0, 0, 1]]])))
+
+
+def test_fast_all_pairs_agrees_with_the_full_march(face_model):
+    surface = _face_crop(face_model)
+    fast = geodesics.all_pairs(surface, method="fast")
+    full = geodesics.all_pairs(surface, method="full")
+    n = len(full)
+    assert np.array_equal(fast, fast.T) and np.all(np.diagonal(fast) == 0) and np.isfinite(fast).all()
+    off = ~np.eye(n, dtype=bool)
+    rel = np.abs(fast - full)[off] / full[off]
+    # Measured 0.05 % mean on db30 crops (n ~ 2450): the fast method keeps one side of each
+    # marched pair instead of the mean of both, and completes ~28 % of the rows.
+    assert rel.mean() < 0.003, rel.mean()
+    assert np.percentile(rel, 99) < 0.02
+
+
+def test_completion_reproduces_the_march_at_independent_vertices(face_model):
+    """A completed row (no march from it) matches the full march's row at the same vertex."""
+    surface = _face_crop(face_model)
+    V, F = surface.vertices, surface.faces
+    stencils = geodesics._stencils(V, F)
+    completed = geodesics._independent_set(stencils[0], stencils[1], np.arange(len(V)))
+    rows = np.flatnonzero(completed)
+    # Independent: no edge joins two completed vertices; maximal: every other vertex has a completed neighbour.
+    v_ptr, e_x = stencils[0], stencils[1]
+    owner = np.repeat(np.arange(len(V)), np.diff(v_ptr))
+    assert not (completed[owner] & completed[e_x]).any()
+    assert np.all(np.bincount(owner[completed[e_x]], minlength=len(V))[~completed] > 0)
+    assert 0.2 < completed.mean() < 0.4
+    D = np.empty((len(V), len(V)))
+    geodesics._march_rows(stencils, np.arange(len(V), dtype=np.int64), D)
+    reference = D[rows].copy()
+    D[rows] = np.nan  # the completion must not read them
+    geodesics._complete_rows(D, rows, rows, *geodesics._completion_triangles(V, F, completed))
+    assert np.isfinite(D[rows]).all() and np.all(D[rows, rows] == 0)
+    mask = reference > 0
+    # The completed row is the march *to* i from each j (the march's transpose), so it differs
+    # from the march *from* i by the one-sided error (~0.5 %), not more.
+    rel = np.abs(D[rows] - reference)[mask] / reference[mask]
+    assert rel.mean() < 0.01, rel.mean()
+
+
+def test_stopped_march_is_exact_on_the_vertices_it_waited_for(face_model):
+    surface = _face_crop(face_model)
+    stencils = geodesics._stencils(surface.vertices, surface.faces)
+    n = surface.n_vertices
+    rng = np.random.default_rng(0)
+    rank = np.full(n, -1, dtype=np.int64)
+    targets = rng.choice(n, size=40, replace=False)
+    rank[targets] = np.arange(40)
+    full = np.empty((3, n))
+    stopped = np.full((3, n), -1.0)
+    sources = np.array([0, n // 2, n - 1], dtype=np.int64)
+    geodesics._march_rows(stencils, sources, full)
+    geodesics._march_rows(stencils, sources, stopped, needed=(np.array([10, 25, 40], dtype=np.int64), rank))
+    for k, m in enumerate([10, 25, 40]):
+        assert np.array_equal(stopped[k, targets[:m]], full[k, targets[:m]])
+    # The first, shortest march stopped before the end: some vertex is left with an upper bound or inf.
+    assert not np.array_equal(stopped[0], full[0])
+
+
+def test_unknown_all_pairs_method_is_refused():
+    V, F = _sheet(4)
+    with pytest.raises(FacescanError, match="'fast' or 'full'"):
+        geodesics.all_pairs(Surface(V, F), method="dijkstra")
