@@ -54,6 +54,7 @@ import queue
 import signal
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from multiprocessing import shared_memory
 from pathlib import Path
@@ -64,6 +65,13 @@ _END = object()  # marks the end of the stream in a queue
 SHARED_MIN_BYTES = 1 << 20  # arrays at least this big cross processes through shared memory
 WORKER_NICENESS = 5  # worker processes yield the CPU to the capture (see StageWorkers)
 WORKER_START_TIMEOUT_S = 120.0  # a worker imports numpy, scipy, numba caches... on a loaded 2-core machine
+# Environment of the stage worker processes. OpenBLAS and GNU OpenMP (numba's threading layer here) keep
+# idle threads spinning after every call (OpenBLAS for up to ~0.1 s), which is free on an idle core and
+# pure loss when five workers and the capture share two: measured streamed, surface, mask, geodesics
+# and embedding burned 1.6-2.1x the CPU they take run alone. So workers run BLAS on one thread (their
+# matrices are small) and let OpenMP threads sleep when idle; numba still runs its loops on every core.
+WORKER_ENVIRONMENT = {"OPENBLAS_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+_ENVIRONMENT_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -227,6 +235,25 @@ def _serve_stage(connection, func, niceness: int = 0) -> None:
         connection.send((status, out, seconds, cpu_s, transfer, message))
 
 
+@contextmanager
+def _worker_environment(extra: dict = WORKER_ENVIRONMENT):
+    """`extra` in os.environ while a worker process starts (a spawned child takes the environment at exec).
+
+    The variables must be set before the child imports numpy, and a spawned
+    child re-imports the parent's main module (with its numpy) before any of
+    our code runs there, so they are set here, in the parent, for the moment of
+    the start. Variables the user set stay as the user set them.
+    """
+    with _ENVIRONMENT_LOCK:
+        added = {k: v for k, v in extra.items() if k not in os.environ}
+        os.environ.update(added)
+        try:
+            yield
+        finally:
+            for key in added:
+                os.environ.pop(key, None)
+
+
 class StageProcess:
     """The worker process of one isolated stage, and the pipe to it (used by that stage's thread only)."""
 
@@ -240,7 +267,8 @@ class StageProcess:
         self._connection, child = self._context.Pipe()
         self.process = self._context.Process(target=_serve_stage, args=(child, self.stage.func, self.niceness),
                                              name=f"facescan-stage-{self.stage.name}", daemon=True)
-        self.process.start()
+        with _worker_environment():
+            self.process.start()
         child.close()
         self._ready = False
 

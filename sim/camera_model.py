@@ -198,12 +198,15 @@ class CameraModel:
         if not np.isfinite(radiance).all():
             raise FacescanError("the rendered radiance holds NaN or infinite values")
         mean_e = self.electrons(radiance)
+        read_variance = np.float32(self.read_noise_e ** 2)
         if self.exact_poisson:
             signal = rng.poisson(mean_e).astype(np.float32)
+            if self.read_noise_e:
+                signal += np.float32(self.read_noise_e) * rng.standard_normal(mean_e.shape, dtype=np.float32)
         else:
-            signal = mean_e + np.sqrt(mean_e) * rng.standard_normal(mean_e.shape, dtype=np.float32)
-        if self.read_noise_e:
-            signal += np.float32(self.read_noise_e) * rng.standard_normal(mean_e.shape, dtype=np.float32)
+            # Shot and read noise are independent Gaussians here, so their sum is one Gaussian of the summed
+            # variance: one draw per pixel instead of two (the draws are most of a frame's cost).
+            signal = mean_e + np.sqrt(mean_e + read_variance) * rng.standard_normal(mean_e.shape, dtype=np.float32)
         return self.quantize(signal)
 
     def quantize(self, electrons: np.ndarray) -> np.ndarray:

@@ -43,6 +43,7 @@ import math
 import os
 import warnings
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -303,7 +304,7 @@ class SimulatedRig:
         self._mi = load_mitsuba(variant)
         self._variant = self._mi.variant()
         self._scene = None
-        self._params = None
+        self._projector_scenes = {}  # texture layout -> (scene, parameters), built on first use per mesh
         self._ambient_scene = None
         self._labels = None
         self._label_names = ()
@@ -424,30 +425,65 @@ class SimulatedRig:
         subject = self._make_mesh(mesh, texture, uv)
         bsdf = mi.load_dict(self._bsdf_dict(self._albedo_texture(texture)))
         subject.set_bsdf(bsdf)
-        g = self.geometry
-        blank = np.zeros(self._bitmap_shape(), np.float32)
-        filter_type = "nearest" if self.projector_response.supersample == 1 else "bilinear"
-        projector = {
-            "type": "projector", "fov": float(g.projector_fov_deg), "fov_axis": "x",
-            # Irradiance falls as 1 / distance^2 (mm): full white gives radiance 1 on albedo 1 at the target.
-            "scale": float(np.sum((g.target - g.projector_center) ** 2)),
-            "to_world": mi.ScalarTransform4f().look_at(origin=g.projector_center.tolist(),
-                                                       target=g.target.tolist(), up=[0, -1, 0]),
-            "irradiance": {"type": "bitmap", "data": mi.TensorXf(blank), "raw": True,
-                           "filter_type": filter_type, "wrap_mode": "clamp"},
-        }
-        integrator = ({"type": "direct", "emitter_samples": 1, "bsdf_samples": 0} if self.max_depth == 2
-                      else {"type": "path", "max_depth": self.max_depth})
-        self._scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": self._sensor_dict(self.spp),
-                                    "projector": projector, "subject": subject})
-        self._params = mi.traverse(self._scene)
         self._subject = subject
+        self._projector_scenes = {}
+        self._scene = self._projector_scene("columns")[0]  # any scene holding the mesh serves the ray casts
         self._bsdf = bsdf
         self._ambient_scene = None
         self._labels = labels
         self._label_names = tuple(label_names)
         self._vertices64 = mesh.vertices.astype(np.float32).astype(np.float64)
         self._faces = mesh.faces
+
+    # Projector textures. Gray-code and phase patterns are constant along one axis, so for them the projector
+    # takes a texture two texels thin across that axis ("columns": (2, w, 3) for patterns that vary along
+    # the columns, "rows": (h, 2, 3)); bilinear lookups between two equal texels return the same values as
+    # the full (h, w, 3) bitmap does, without building, uploading and reading 38 MB per render (measured:
+    # ~105 -> ~70 CPU-ms per render at 640x480, spp 1, 2048x1536 texels).
+    TEXTURE_LAYOUTS = ("full", "columns", "rows")
+
+    def _texture_shape(self, layout: str) -> tuple:
+        h, w, c = self._bitmap_shape()
+        return {"full": (h, w, c), "columns": (2, w, c), "rows": (h, 2, c)}[layout]
+
+    def _projector_scene(self, layout: str):
+        """(scene, parameters) of the current mesh lit by a projector whose texture has `layout`, built once per mesh.
+
+        Mitsuba's projector fixes the aspect ratio of its image plane from its
+        texture's resolution when it is built (mitsuba3 src/emitters/projector.cpp:
+        ``perspective_projection(size, size, ...)``), so a thin texture would
+        squeeze the picture into a sliver. Stretching the projector's local y axis
+        by ``(w_tex / h_tex) / (w / h)`` restores the true field of view: a point
+        maps to the same (u, v) on the thin texture as on the full one. The scale
+        leaves the local z and the optical axis unchanged, so the 1 / z^2
+        irradiance fall-off is the same too (checked by a test against the full texture).
+        """
+        if layout in self._projector_scenes:
+            return self._projector_scenes[layout]
+        mi = self._use_variant()
+        g = self.geometry
+        h, w, _ = self._bitmap_shape()
+        th, tw, _ = self._texture_shape(layout)
+        stretch = (tw / th) / (w / h)
+        to_world = mi.ScalarTransform4f().look_at(origin=g.projector_center.tolist(), target=g.target.tolist(),
+                                                  up=[0, -1, 0])
+        if stretch != 1.0:
+            to_world = to_world @ mi.ScalarTransform4f().scale([1.0, stretch, 1.0])
+        filter_type = "nearest" if self.projector_response.supersample == 1 else "bilinear"
+        projector = {
+            "type": "projector", "fov": float(g.projector_fov_deg), "fov_axis": "x",
+            # Irradiance falls as 1 / distance^2 (mm): full white gives radiance 1 on albedo 1 at the target.
+            "scale": float(np.sum((g.target - g.projector_center) ** 2)),
+            "to_world": to_world,
+            "irradiance": {"type": "bitmap", "data": mi.TensorXf(np.zeros((th, tw, 3), np.float32)), "raw": True,
+                           "filter_type": filter_type, "wrap_mode": "clamp"},
+        }
+        integrator = ({"type": "direct", "emitter_samples": 1, "bsdf_samples": 0} if self.max_depth == 2
+                      else {"type": "path", "max_depth": self.max_depth})
+        scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": self._sensor_dict(self.spp),
+                              "projector": projector, "subject": self._subject})
+        self._projector_scenes[layout] = (scene, mi.traverse(scene))
+        return self._projector_scenes[layout]
 
     def _require_mesh(self):
         if self._scene is None:
@@ -466,13 +502,49 @@ class SimulatedRig:
             raise FacescanError("projector images hold NaN or infinite values")
         return images
 
-    def render_triplet(self, bitmap: np.ndarray, *, seed: int = 0, spp: int | None = None) -> np.ndarray:
-        """Render one (h, w, 3) projector bitmap already through the projector response; (H, W, 3) float32 radiance."""
+    def render_triplet(self, bitmap: np.ndarray, *, seed: int = 0, spp: int | None = None,
+                       layout: str = "full") -> np.ndarray:
+        """Render one projector texture already through the projector response; (H, W, 3) float32 radiance.
+
+        `bitmap` is (h, w, 3) for ``layout='full'``, or the thin texture of
+        ``'columns'`` (2, w, 3) / ``'rows'`` (h, 2, 3) (see `_projector_scene`).
+        """
         mi = self._use_variant()
-        self._params["projector.irradiance.data"] = mi.TensorXf(np.ascontiguousarray(bitmap, dtype=np.float32))
-        self._params.update()
-        image = mi.render(self._scene, seed=int(seed), spp=_check_spp(spp or self.spp))
+        scene, params = self._projector_scene(layout)
+        params["projector.irradiance.data"] = mi.TensorXf(np.ascontiguousarray(bitmap, dtype=np.float32))
+        params.update()
+        image = mi.render(scene, seed=int(seed), spp=_check_spp(spp or self.spp))
         return np.array(image, dtype=np.float32)
+
+    @staticmethod
+    def _layout_of(emitted: np.ndarray) -> str:
+        """'columns' or 'rows' for an emitted image that is a broadcast 1-D profile (see `ProjectorResponse.emit`), else 'full'."""
+        if emitted.strides[0] == 0:
+            return "columns"
+        if emitted.strides[1] == 0:
+            return "rows"
+        return "full"
+
+    def _render_chunk(self, emitted: list, *, seed: int, spp: int | None) -> np.ndarray:
+        """(len(emitted), H, W) radiance of up to three emitted images, rendered as the channels of one texture per layout.
+
+        Images of one layout share a render; a chunk mixing column and row
+        patterns takes one render per layout; any 2-D image sends the whole
+        chunk through the full texture.
+        """
+        layouts = [self._layout_of(e) for e in emitted]
+        groups = {"full": list(range(len(emitted)))} if "full" in layouts else \
+            {layout: [c for c, l in enumerate(layouts) if l == layout] for layout in dict.fromkeys(layouts)}
+        W, H = self.geometry.camera_size
+        out = np.empty((len(emitted), H, W), np.float32)
+        for layout, channels in groups.items():
+            shape = self._texture_shape(layout)
+            bitmap = np.zeros(shape, np.float32)
+            for c in channels:
+                bitmap[..., c] = emitted[c][:shape[0], :shape[1]]
+            rendered = self.render_triplet(bitmap, seed=seed, spp=spp, layout=layout)
+            out[channels] = np.moveaxis(rendered[..., channels], -1, 0)
+        return out
 
     def render(self, images: np.ndarray, *, seed: int = 0, spp: int | None = None, progress=None) -> np.ndarray:
         """Render projector images on the current mesh.
@@ -500,11 +572,8 @@ class SimulatedRig:
         response = self.projector_response
         for start in range(0, len(images), 3):
             chunk = images[start:start + 3]
-            channels = [response.emit(image) for image in chunk]
-            channels += [np.broadcast_to(np.float32(0), channels[0].shape)] * (3 - len(chunk))
-            bitmap = np.stack(channels, axis=-1)
-            rendered = self.render_triplet(bitmap, seed=seed, spp=spp)
-            out[start:start + len(chunk)] = np.moveaxis(rendered[..., :len(chunk)], -1, 0)
+            out[start:start + len(chunk)] = self._render_chunk([response.emit(image) for image in chunk],
+                                                               seed=seed, spp=spp)
             if progress is not None:
                 progress(start + len(chunk))
         return out
@@ -755,6 +824,23 @@ def resolve_expression(model, expression) -> tuple[str, dict]:
     raise FacescanError(f"expression must be None, a name or a dict of blendshape weights, got {type(expression).__name__}")
 
 
+@lru_cache(maxsize=64)
+def _skin_albedo(subject_seed: int, kind: str) -> np.ndarray:
+    """(V,) float32 albedo of a subject ('subject') or the shared one ('shared'), read-only.
+
+    A subject's skin is the same in every scan, and drawing it (distance fields to
+    the lips and brows, marks, noise) is most of placing a subject (measured
+    0.09 of 0.13 CPU-s), so a station scanning the same people again draws it once.
+    """
+    from sim.albedo import shared_albedo, subject_albedo
+    from sim.face_model import FaceModel
+
+    model = FaceModel.load()
+    values = subject_albedo(model, subject_seed) if kind == "subject" else shared_albedo(model)
+    values.setflags(write=False)
+    return values
+
+
 def subject_surface(subject_seed: int, *, expression=None, distance_mm: float = DEFAULT_DISTANCE_MM,
                     pose_deg=(0.0, 0.0, 0.0), shift_mm=(0.0, 0.0, 0.0), albedo: str = "subject"):
     """The subject's face mesh in the rig's camera frame.
@@ -766,7 +852,6 @@ def subject_surface(subject_seed: int, *, expression=None, distance_mm: float = 
     labels : (m,) int16, the face-model region of each triangle
     info : dict, JSON-ready (subject seed, expression name and weights, pose)
     """
-    from sim.albedo import shared_albedo, subject_albedo
     from sim.face_model import FaceModel
     from sim.range_scanner import ScannerConfig, make_pose
     from sim.subjects import draw_subject
@@ -780,7 +865,7 @@ def subject_surface(subject_seed: int, *, expression=None, distance_mm: float = 
         raise FacescanError(f"subject distance must be 150-5000 mm, got {distance_mm}")
     pose = make_pose(*pose_deg, shift_mm, config=ScannerConfig(distance_mm=float(distance_mm)))
     vertices = pose.apply(model.shape(subject.identity, weights))
-    reflectance = subject_albedo(model, subject.seed) if albedo == "subject" else shared_albedo(model)
+    reflectance = _skin_albedo(int(subject.seed), albedo)
     surface = Surface(vertices, model.triangles, reflectance, meta={"frame": "camera", "units": "mm"})
     # A triangle's region is its first corner's (regions meet along vertex loops).
     labels = model.region[model.triangles[:, 0]].astype(np.int16)

@@ -302,3 +302,33 @@ def test_ground_truth_saves_loadable_arrays(rig, tmp_path):
         assert z["points"].shape == (CAMERA[1], CAMERA[0], 3) and z["mask"].dtype == bool
         assert list(z["label_names"]) == ["a", "b", "c"] and set(np.unique(z["label"])) == {2}
     json.dumps(rig.describe())
+
+
+def test_thin_projector_textures_render_as_the_full_bitmap(rig):
+    """Column/row patterns go through 2-texel-thin textures: the same image as the full bitmap, mixed chunks too."""
+    from acquisition.patterns import PatternSpec, generate_patterns
+
+    rig.set_mesh(plane(650.0, tilt_deg=20.0))
+    spec = PatternSpec(*PROJECTOR, stripe=8, phase_steps=4)
+    patterns = generate_patterns(spec)
+    # Chunks of three: columns only, rows only, and one mixing both (the last column and first row patterns).
+    first_row = spec.to_dict()["order"].index("gray_row_00")
+    for start in (0, first_row, first_row - 1):
+        chunk = patterns[start:start + 3]
+        emitted = [rig.projector_response.emit(p) for p in chunk]
+        layouts = {rig._layout_of(e) for e in emitted}
+        assert layouts <= {"columns", "rows"}
+        full = rig.render_triplet(np.stack(emitted, axis=-1), layout="full")
+        thin = rig.render(chunk)
+        assert full.max() > 0.3  # the plane is lit
+        # Within an eighth of a 10-bit code step of the camera (radiance 1 = 1.2 x full well).
+        np.testing.assert_allclose(thin, np.moveaxis(full, -1, 0), atol=1e-4)
+    assert set(rig._projector_scenes) == {"columns", "rows", "full"}
+    # A 2-D pattern is neither: its chunk renders through the full bitmap.
+    checker = (np.indices(PROJECTOR[::-1]).sum(axis=0) // 16 % 2).astype(np.float32)
+    assert rig._layout_of(rig.projector_response.emit(checker)) == "full"
+    np.testing.assert_allclose(rig.render(np.stack([checker, patterns[0]])),
+                               np.moveaxis(rig.render_triplet(np.stack(
+                                   [rig.projector_response.emit(checker), rig.projector_response.emit(patterns[0]),
+                                    np.zeros(rig._bitmap_shape()[:2], np.float32)], axis=-1), layout="full")[..., :2],
+                                   -1, 0), atol=1e-6)

@@ -116,6 +116,11 @@ def niceness(value):
     return value + [os.nice(0)]
 
 
+def thread_environment(value):
+    import os
+    return value + [os.environ.get("OPENBLAS_NUM_THREADS"), os.environ.get("OMP_WAIT_POLICY")]
+
+
 def die_on_one(value):
     import os
     if value[0] == 1:
@@ -215,3 +220,18 @@ def test_latency_runs_from_the_start_of_the_capture_not_from_the_queue():
     for scan in (r for r in log.records if r["type"] == "scan"):
         assert scan["started_s"] == captures[scan["scan"]]["start_s"]
         assert scan["latency_s"] == pytest.approx(scan["finished_s"] - scan["started_s"])
+
+
+def test_workers_run_blas_on_one_thread_and_let_idle_openmp_threads_sleep(monkeypatch):
+    """Workers get WORKER_ENVIRONMENT (no spinning BLAS/OpenMP threads); a user's own setting wins; ours is not left behind."""
+    import os
+    from acquisition.pipeline import WORKER_ENVIRONMENT
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")  # the user asked for spinning: kept
+    stages = [Stage("capture", lambda v: v, 1.0), Stage("mask", thread_environment, 1.0, isolate=True)]
+    done = StreamingPipeline(stages).run([[0]])
+    assert WORKER_ENVIRONMENT["OPENBLAS_NUM_THREADS"] == "1"
+    assert done[0].value[1:] == ["1", "ACTIVE"]
+    assert "OPENBLAS_NUM_THREADS" not in os.environ  # set for the worker's start only
+    threads = StreamingPipeline(stages, processes=False).run([[0]])
+    assert threads[0].value[1:] == [None, "ACTIVE"]  # stages in this process run as they are
