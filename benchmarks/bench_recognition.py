@@ -58,6 +58,10 @@ SYSTEM_MATCHERS = {"rigid": "rigid-icp", "rigid-lts": "rigid-lts", "rigid-core":
 FUSIONS = {"fusion-rigid": ("rigid-upper", "rigid-lts"), "fusion-all": ("rigid-upper", "rigid-lts", "r3-best"),
            "fusion-core": ("rigid-core", "r3-best"), "fusion-upper": ("rigid-upper", "r3-upper"),
            "fusion-wide": ("rigid-upper", "rigid-lts", "rigid-core", "r3-best", "r3-upper")}
+# Re-ranking: a cheap first stage over the whole gallery, then only its `top` candidates matched again by the
+# sum of the `refine` systems' raw dissimilarities (all are RMS residuals in mm, so they add without weights).
+# Scored here from the full matrices' candidate entries (the same numbers a deployment computes for those pairs).
+RERANKS = {"rerank-rigid": dict(first="rigid-upper", refine=("rigid-lts", "rigid-upper"), top=3)}
 DEFAULT_SYSTEMS = "rigid,rigid-lts,rigid-core,rigid-upper,r3-moments,r3-moments-mesh,r3-best,fusion-rigid,fusion-all"
 # which canonical-form system extends which surface system (for `canonical_forms_help`)
 # (the same patch of skin both ways: the nose disc, the whole crop, the sellion disc; and the fusions)
@@ -74,6 +78,16 @@ def pick_scans(manifest: dict, args) -> list[dict]:
         wanted = {f"e{int(e.strip().lstrip('e')):02d}" for e in args.expressions.split(",")} | {"e00"}
         scans = [s for s in scans if Path(s["file"]).stem.split("_")[-1] in wanted or s.get("expression") == "neutral"]
     return scans
+
+
+def _is_rigid(system: str) -> bool:
+    """True if a system (single, fusion or re-ranking) matches cropped surfaces only."""
+    if system in FUSIONS:
+        return all(_is_rigid(p) for p in FUSIONS[system])
+    if system in RERANKS:
+        spec = RERANKS[system]
+        return all(_is_rigid(p) for p in (spec["first"], *spec["refine"]))
+    return system.startswith("rigid")
 
 
 def fused_system(parts: tuple, extras: dict, results: dict, scans: list[dict], forms: list) -> tuple[dict, dict]:
@@ -95,6 +109,30 @@ def fused_system(parts: tuple, extras: dict, results: dict, scans: list[dict], f
                    seconds_per_match=sum(results[s]["seconds_per_match"] for s in parts))
     return dict(method="fusion", matcher="+".join(results[s]["matcher"] for s in parts), **summary), \
         _curves(fused, probes, gallery, summary)
+
+
+def reranked_system(spec: dict, extras: dict, results: dict, scans: list[dict], forms: list) -> tuple[dict, dict]:
+    """A first-stage system whose `top` candidates per probe are re-ordered by finer matchers (`evaluation.rerank`)."""
+    labels = [evaluation.ScanLabel.from_manifest(s) for s in scans]
+    ok = [i for i, f in enumerate(forms) if f is not None]
+    gallery = [labels[i] for i in ok if labels[i].expression == "neutral"]
+    probes = [labels[i] for i in ok if labels[i].expression != "neutral"]
+    first = evaluation.normalize_rows(extras[spec["first"]]["scores"])
+    candidates = evaluation.top_candidates(first, spec["top"])
+    rows = np.arange(len(first))[:, None]
+    refined = sum(extras[s]["scores"][rows, candidates] for s in spec["refine"])
+    scores = evaluation.rerank(first, refined, candidates)
+    summary = evaluation.summarize(scores, probes, gallery)
+    g = len(gallery)
+    summary.update(failed_probes=results[spec["first"]]["failed_probes"], top=spec["top"],
+                   training="none (fixed: first stage per-probe normalized, refined = sum of raw RMS in mm)",
+                   seconds_per_face=results[spec["first"]]["seconds_per_face"],
+                   # per probe: the first stage against the whole gallery, the refiners on `top` pairs
+                   seconds_per_probe=g * results[spec["first"]]["seconds_per_match"]
+                   + spec["top"] * sum(results[s]["seconds_per_match"] for s in spec["refine"]),
+                   seconds_per_match=results[spec["first"]]["seconds_per_match"])
+    name = f"{spec['first']} -> top {spec['top']} by {'+'.join(spec['refine'])}"
+    return dict(method="rerank", matcher=name, **summary), _curves(scores, probes, gallery, summary)
 
 
 def _curves(scores: np.ndarray, probes: list, gallery: list, summary: dict) -> dict:
@@ -165,23 +203,29 @@ def main() -> int:
     parser.add_argument("--points", type=int, default=2500, help="points of the remeshed crop")
     parser.add_argument("--mds-max-scans", type=int, default=60, help="all-vs-all size for the MDS picture")
     parser.add_argument("--systems", default=DEFAULT_SYSTEMS,
-                        help=f"comma-separated, from {', '.join(list(SYSTEM_MATCHERS) + list(FUSIONS))}")
+                        help=f"comma-separated, from {', '.join(list(SYSTEM_MATCHERS) + list(FUSIONS) + list(RERANKS))}")
     parser.add_argument("--scores", help="also save every system's (P, G) score matrix to this .npz")
     parser.add_argument("--plot-systems", default="rigid,r3-moments,r3-best",
                         help="systems that also get their own ROC/CMC/MDS plots (MDS of ICP matchers is costly)")
     args = parser.parse_args()
     wanted = [s.strip() for s in args.systems.split(",") if s.strip()]
-    unknown = [s for s in wanted if s not in SYSTEM_MATCHERS and s not in FUSIONS]
+    unknown = [s for s in wanted if s not in SYSTEM_MATCHERS and s not in FUSIONS and s not in RERANKS]
     if unknown:
-        parser.error(f"unknown systems {unknown}; known: {', '.join(list(SYSTEM_MATCHERS) + list(FUSIONS))}")
+        parser.error(f"unknown systems {unknown}; known: {', '.join(list(SYSTEM_MATCHERS) + list(FUSIONS) + list(RERANKS))}")
     for system in [s for s in wanted if s in FUSIONS]:  # a fusion needs its parts
         wanted[:0] = [p for p in FUSIONS[system] if p not in wanted]
+    for system in [s for s in wanted if s in RERANKS]:  # so does a re-ranking
+        spec = RERANKS[system]
+        wanted[:0] = [p for p in (spec["first"], *spec["refine"]) if p not in wanted]
+    # rigid systems match the crops only: without a canonical-form system no geodesics or embedding are made
+    crops_only = all(_is_rigid(s) for s in wanted)
     manifest = evaluation.load_dataset_manifest(args.dataset)
     scans = pick_scans(manifest, args)
     start = time.perf_counter()
     if args.pinned_cache and args.cache:
         parser.error("give --cache or --pinned-cache, not both")
-    forms, failures = evaluation.canonize_dataset(args.dataset, scans, method="r3", radius=math.inf,
+    forms, failures = evaluation.canonize_dataset(args.dataset, scans, method="rigid" if crops_only else "r3",
+                                                  radius=math.inf,
                                                   n_points=args.points, cache_dir=args.pinned_cache or args.cache,
                                                   processes=args.processes, check_code_version=not args.pinned_cache)
     canonize_wall = time.perf_counter() - start
@@ -208,6 +252,8 @@ def main() -> int:
               f"({summary['matching_wall_s']:.0f} s)", file=sys.stderr, flush=True)
     for system in [s for s in FUSIONS if s in wanted]:
         results[system], extras[system] = fused_system(FUSIONS[system], extras, results, scans, forms)
+    for system in [s for s in RERANKS if s in wanted]:
+        results[system], extras[system] = reranked_system(RERANKS[system], extras, results, scans, forms)
     if args.scores:
         np.savez_compressed(args.scores, **{s.replace("-", "_"): e["scores"] for s, e in extras.items()})
     if args.plots:
@@ -226,6 +272,7 @@ def main() -> int:
         r["errors"] = r["errors"][:80]
     out = dict(dataset=args.dataset, expression_model=manifest.get("expression_model"), albedo=manifest.get("albedo"),
                texture_used=False, n_scans=len(scans), n_points=args.points,
+               forms="crops only (rigid systems)" if crops_only else "R^3 canonical forms (with their crops)",
                expressions=sorted({s.get("expression") for s in scans}), canonization_failures=failures,
                canonize_wall_s=canonize_wall, form_cache=form_cache, best_system=best,
                targets=dict(best_rank1_error=0.02, best_eer=0.03, eer_used="eer_probe_normalized",

@@ -27,7 +27,7 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 'rigid-upper'       rigid  'rigid-icp' on the geodesic disc of 45 mm around the sellion (nose bridge, eyes,
                            brows: away from cheeks and mouth, which puffing and smiling stretch)
 'disc-upper'        r3     'disc' on that sellion disc
-'rigid-lts'         rigid  'rigid-icp' on the whole crop, every point (up to 1500, not a 600-point subsample),
+'rigid-lts'         rigid  'rigid-icp' on the whole crop, every point (up to RIGID_POINTS = 4000, not a 600-point subsample),
                            fitted and scored on its best-matching 40 % (least trimmed squares): the part of the
                            face the expression moved least, wherever it is, so no fixed region has to be guessed
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
@@ -583,6 +583,11 @@ class FusionMatcher(Matcher):
 # ----------------------------------------------------------------------------------------------
 # registry
 # ----------------------------------------------------------------------------------------------
+# 'rigid-lts' and 'rigid-upper' use every point of the crop (resp. disc) up to this many: a denser target
+# separates twins better (db30 twin probes, rigid-lts: 10 of 156 taken for the twin on crops of N = 1500,
+# 6 on N = 2500; benchmarks/bench_recognition.py). At N <= 1500 nothing changes (the crop has fewer points).
+RIGID_POINTS = 4000
+
 MATCHERS: dict[str, Callable[..., Matcher]] = {
     "moments": lambda **o: MomentMatcher("moments", "r3", **{"mesh": False, **o}),
     "moments-mesh": lambda **o: MomentMatcher("moments-mesh", "r3", **{"mesh": True, **o}),
@@ -596,10 +601,11 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "disc-moments": lambda **o: _disc("disc-moments", "moments", reembed=True, **o),
     "disc-moments-mesh": lambda **o: _disc("disc-moments-mesh", "moments-mesh", reembed=True, **o),
     "rigid-core": lambda **o: _disc("rigid-core", "rigid-icp", reembed=False, **o),
-    "rigid-upper": lambda **o: _disc("rigid-upper", "rigid-icp", reembed=False, **{"centre": "sellion", "core_radius": 45.0, **o}),
+    "rigid-upper": lambda **o: _disc("rigid-upper", "rigid-icp", reembed=False,
+                                     **{"centre": "sellion", "core_radius": 45.0, "points": RIGID_POINTS, **o}),
     "disc-upper": lambda **o: _disc("disc-upper", "aligned", reembed=True, **{"centre": "sellion", "core_radius": 45.0, **o}),
     "rigid-lts": lambda **o: IcpMatcher("rigid-lts", "rigid", use_surface=True, reflections=False,
-                                        **{"trim": 0.4, "points": 1500, **o}),
+                                        **{"trim": 0.4, "points": RIGID_POINTS, **o}),
 }
 
 DEFAULTS = {"r3": "disc", "rigid": "rigid-lts", "s3": "s3-moments", "s2": "sh-alm"}

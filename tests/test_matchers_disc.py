@@ -110,3 +110,25 @@ def test_sellion_centred_disc(bumps):
     assert m.dissimilarity(a, m.signature(moved(form, 3, reflect=False))) < 0.05
     with pytest.raises(FacescanError, match="needs the form's upper lip landmark"):
         geodesic_disc(form, 30.0, centre="upper_lip")
+
+
+def test_rigid_matchers_use_every_point_of_a_dense_crop():
+    """'rigid-lts' and 'rigid-upper' keep all points of a crop denser than the old 1500 / 600 caps."""
+    ticks = np.arange(-90.0, 90.0 + 1e-9, 3.0)               # 61 x 61 = 3721 vertices; rigid matchers read
+    x, y = np.meshgrid(ticks, ticks)                         # the surface only, so no embedding is needed
+    vertices = np.stack([x.ravel(), y.ravel(), 20.0 * np.exp(-(x.ravel() ** 2 + y.ravel() ** 2) / 800.0)], 1)
+    w = len(ticks)
+    i, j = np.meshgrid(np.arange(w - 1), np.arange(w - 1))
+    a = (j * w + i).ravel()
+    faces = np.concatenate([np.stack([a, a + 1, a + w + 1], 1), np.stack([a, a + w + 1, a + w], 1)])
+    nose = int(np.argmin(x.ravel() ** 2 + y.ravel() ** 2))
+    sellion = int(np.argmin(x.ravel() ** 2 + (y.ravel() - 28.0) ** 2))
+    form = CanonicalForm(points=vertices, faces=faces, space="r3", radius=math.inf, surface_points=vertices,
+                         landmarks={"nose_tip": nose, "sellion": sellion})
+    assert len(form.surface_points) > 1500
+    lts = get_matcher("rigid-lts").signature(form)
+    assert lts.meta["n"] == len(form.surface_points)
+    upper = get_matcher("rigid-upper").signature(form)
+    assert upper.meta["n"] == len(geodesic_disc(form, 45.0, centre="sellion")) > 600
+    capped = get_matcher("rigid-lts", points=1500).signature(form)
+    assert capped.meta["n"] == 1500
