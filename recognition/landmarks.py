@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -96,17 +97,42 @@ class Landmarks:
 def _nearest_vertex(hm: HeightMap, surface: Surface, points: np.ndarray) -> np.ndarray:
     """(k,) vertex indices nearest the given points, looked up through the height map's vertex image."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    rc = np.rint(hm.to_pixel(points)).astype(int)
-    R, C = hm.valid.shape
+    rc = np.rint(hm.to_pixel(points)).astype(np.int64)
+    return _nearest_in_windows(hm.vertex, surface.vertices, points, rc, 4)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_in_windows(vertex_image, vertices, points, rc, half):
+    """Per point: of the vertices seen in the (2 half + 1)^2 pixels around its pixel `rc`, the nearest
+    (first in row-major pixel order among equals); all vertices if the window sees none."""
+    R, C = vertex_image.shape
     out = np.empty(len(points), np.int64)
-    for k, (r, c) in enumerate(rc):  # a few dozen landmarks: a small search window each
-        r0, r1, c0, c1 = max(r - 4, 0), min(r + 5, R), max(c - 4, 0), min(c + 5, C)
-        cand = hm.vertex[r0:r1, c0:c1].ravel()
-        cand = cand[cand >= 0]
-        if cand.size == 0:
-            cand = np.arange(surface.n_vertices)
-        out[k] = cand[np.argmin(np.linalg.norm(surface.vertices[cand] - points[k], axis=1))]
+    for k in range(len(points)):
+        r, c = rc[k, 0], rc[k, 1]
+        best, best_d = -1, np.inf
+        for rr in range(max(r - half, 0), min(r + half + 1, R)):
+            for cc in range(max(c - half, 0), min(c + half + 1, C)):
+                v = vertex_image[rr, cc]
+                if v < 0:
+                    continue
+                d = _distance(vertices, v, points, k)
+                if best < 0 or d < best_d:
+                    best, best_d = v, d
+        if best < 0:
+            for v in range(len(vertices)):
+                d = _distance(vertices, v, points, k)
+                if best < 0 or d < best_d:
+                    best, best_d = v, d
+        out[k] = best
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _distance(vertices, v, points, k):
+    d0 = vertices[v, 0] - points[k, 0]
+    d1 = vertices[v, 1] - points[k, 1]
+    d2 = vertices[v, 2] - points[k, 2]
+    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
 
 
 def nose_score(hm: HeightMap, *, high_sectors: int = NOSE_HIGH_SECTORS, min_sectors: int = 6) -> np.ndarray:

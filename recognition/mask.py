@@ -31,9 +31,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import cv2
+import numba
 import numpy as np
 import potpourri3d as pp3d
-from scipy.spatial import cKDTree
 
 from acquisition.surface import Surface
 from facescan.errors import FacescanError
@@ -45,12 +45,9 @@ from recognition.preprocess import (
     boundary_half_edges,
     fill_holes,
     boundary_loops,
-    column_max,
-    column_min,
     face_components,
     height_map,
     resample,
-    row_norms,
     spacing_for,
     surface_area,
     triangle_quality,
@@ -89,22 +86,28 @@ class FaceCrop:
 def within_reach(points: np.ndarray, centres: np.ndarray, radius_mm: float) -> np.ndarray:
     """(n,) bool: each of `points` (n, 3) mm lies within `radius_mm` of one of `centres` (k, 3) mm.
 
-    Only the points inside the centres' bounding box grown by the radius are measured (a k-d tree query
-    costs ~0.4 us a point whatever the tree: querying all of a 50 k-vertex scan took 20-30 ms); the
-    distances measured, and so the answer, are the k-d tree's.
+    One pass over the points, with the distance a k-d tree query gives (square root of the summed squared
+    differences, so the same answer bit for bit): a k-d tree query costs ~0.4 us a point whatever the tree,
+    and querying every vertex of a 50 k-vertex scan took 20-30 ms of the crop.
     """
-    lo, hi = column_min(centres) - radius_mm, column_max(centres) + radius_mm
-    box = ((points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0]) & (points[:, 1] >= lo[1]) & (points[:, 1] <= hi[1])
-           & (points[:, 2] >= lo[2]) & (points[:, 2] <= hi[2]))
-    inside = np.zeros(len(points), bool)
-    idx = np.flatnonzero(box)
-    if len(centres) <= 4:  # a few centres: direct distances (the tree's sums: same bits)
-        d = np.full(len(idx), np.inf)
-        for c in centres:
-            d = np.minimum(d, row_norms(points[idx] - c))
-    else:
-        d = cKDTree(centres).query(points[idx])[0]
-    inside[idx] = d <= radius_mm
+    return _within_reach(np.ascontiguousarray(points, dtype=np.float64),
+                         np.ascontiguousarray(np.reshape(centres, (-1, 3)), dtype=np.float64), float(radius_mm))
+
+
+@numba.njit(cache=True, nogil=True)
+def _within_reach(points, centres, radius):
+    n = points.shape[0]
+    inside = np.zeros(n, np.bool_)
+    loose = radius * radius * (1.0 + 1e-9)   # no square root for points clearly out of reach
+    for i in range(n):
+        for j in range(centres.shape[0]):
+            d0 = points[i, 0] - centres[j, 0]
+            d1 = points[i, 1] - centres[j, 1]
+            d2 = points[i, 2] - centres[j, 2]
+            s = d0 * d0 + d1 * d1 + d2 * d2
+            if s <= loose and np.sqrt(s) <= radius:
+                inside[i] = True
+                break
     return inside
 
 

@@ -102,12 +102,25 @@ def _edge_table(faces, n):
     for v in range(n):
         start[v + 1] += start[v]
     fill = start[:-1].copy()
-    corner = np.empty(3 * m, np.int64)      # incidences grouped by vertex: 3 * triangle + corner
+    # Incidences grouped by vertex, in triangle order: the corner after and the corner before it.
+    after = np.empty(3 * m, np.int64)
+    before = np.empty(3 * m, np.int64)
     for t in range(m):
-        for k in range(3):
-            v = faces[t, k]
-            corner[fill[v]] = 3 * t + k
-            fill[v] += 1
+        a = faces[t, 0]
+        b = faces[t, 1]
+        c = faces[t, 2]
+        q = fill[a]
+        after[q] = b
+        before[q] = c
+        fill[a] = q + 1
+        q = fill[b]
+        after[q] = c
+        before[q] = a
+        fill[b] = q + 1
+        q = fill[c]
+        after[q] = a
+        before[q] = b
+        fill[c] = q + 1
     ptr = np.zeros(n + 1, np.int64)
     nbr = np.empty(6 * m, np.int64)
     count = np.empty(6 * m, np.int32)
@@ -116,10 +129,8 @@ def _edge_table(faces, n):
     for v in range(n):
         first = e
         for q in range(start[v], start[v + 1]):
-            t = corner[q] // 3
-            k = corner[q] % 3
             for side in range(2):
-                x = faces[t, (k + 1) % 3] if side == 0 else faces[t, (k + 2) % 3]
+                x = after[q] if side == 0 else before[q]
                 found = -1
                 for r in range(first, e):
                     if nbr[r] == x:
@@ -146,7 +157,11 @@ def _edge_table(faces, n):
 
 
 def _mesh_edges(faces: np.ndarray, n_vertices: int | None = None):
-    """`_edge_table` of `faces` (m, 3), or None for meshes it does not handle (degenerate triangles)."""
+    """`_edge_table` of `faces` (m, 3), or None for meshes it does not handle (degenerate triangles).
+
+    The functions below that take ``edge_table=`` accept this (for the same faces, any n_vertices >= theirs)
+    so that steps which leave the mesh unchanged can share one table instead of each rebuilding it.
+    """
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     if len(faces) and ((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])).any():
         return None
@@ -181,9 +196,9 @@ def _unique_edges_sorting(faces: np.ndarray) -> np.ndarray:
     return np.stack([key // base, key % base], 1)
 
 
-def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sparse.csr_matrix:
-    """(n, n) symmetric 0/1 CSR matrix of mesh edges (sorted indices)."""
-    table = _mesh_edges(faces, n_vertices)
+def vertex_adjacency(faces: np.ndarray, n_vertices: int, *, edge_table=None) -> sparse.csr_matrix:
+    """(n, n) symmetric 0/1 CSR matrix of mesh edges (sorted indices); `edge_table`: `_mesh_edges(faces, n)`."""
+    table = _mesh_edges(faces, n_vertices) if edge_table is None else edge_table
     if table is None:
         half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
         rows, cols = np.r_[half[:, 0], half[:, 1]], np.r_[half[:, 1], half[:, 0]]
@@ -196,14 +211,14 @@ def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sparse.csr_matrix:
     return A
 
 
-def boundary_half_edges(faces: np.ndarray) -> np.ndarray:
+def boundary_half_edges(faces: np.ndarray, *, edge_table=None) -> np.ndarray:
     """(b, 2) int64 directed edges (a, b) whose triangle has no neighbour across them (mesh border).
 
-    Ordered by their undirected edge (min, max) ascending.
+    Ordered by their undirected edge (min, max) ascending. `edge_table`: `_mesh_edges(faces)`, if known.
     """
     if len(faces) == 0:
         return np.zeros((0, 2), np.int64)
-    table = _mesh_edges(faces)
+    table = _mesh_edges(faces) if edge_table is None else edge_table
     if table is None:
         return _boundary_half_edges_sorting(faces)
     ptr, nbr, count, outgoing = table
@@ -248,9 +263,10 @@ def _edge_components(edges: np.ndarray, n_vertices: int) -> np.ndarray:
     return (np.cumsum(present) - 1)[lab]   # dense 0..k-1 labels (np.unique is slow here)
 
 
-def face_components(surface: Surface) -> tuple[int, np.ndarray]:
+def face_components(surface: Surface, *, edge_table=None) -> tuple[int, np.ndarray]:
     """(count, (n,) int label per vertex) of the mesh's connected pieces; unused vertices get their own label."""
-    return connected_components(vertex_adjacency(surface.faces, surface.n_vertices), directed=False)
+    return connected_components(vertex_adjacency(surface.faces, surface.n_vertices, edge_table=edge_table),
+                                directed=False)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -556,12 +572,25 @@ def remove_spikes(surface: Surface, *, min_mm: float = SPIKE_MIN_MM, sigmas: flo
     `sigmas` robust standard deviations (1.4826 MAD) of all residuals. A second
     round catches neighbours a big spike had dragged along.
     """
+    surface, removed, _ = _remove_spikes(surface, min_mm=min_mm, sigmas=sigmas, rounds=rounds)
+    return surface, removed
+
+
+def _remove_spikes(surface: Surface, *, min_mm: float, sigmas: float, rounds: int):
+    """`remove_spikes`, also giving the `_mesh_edges` table of the returned surface (None if not built)."""
     removed = 0
     for _ in range(rounds):
-        A = vertex_adjacency(surface.faces, surface.n_vertices)
-        degree = np.asarray(A.sum(axis=1)).ravel()
+        table = _mesh_edges(surface.faces, surface.n_vertices)
+        if table is None:  # degenerate triangles: the sparse-matrix way
+            A = vertex_adjacency(surface.faces, surface.n_vertices)
+            degree = np.asarray(A.sum(axis=1)).ravel()
+            sums = A @ surface.vertices
+        else:
+            ptr, nbr, _, _ = table
+            degree = np.diff(ptr).astype(np.float64)
+            sums = _neighbour_sums(ptr, nbr, surface.vertices)
         has = degree > 0
-        mean = (A @ surface.vertices)[has] / degree[has, None]
+        mean = sums[has] / degree[has, None]
         normal = vertex_normals(surface.vertices, surface.faces)[has]
         along = (mean - surface.vertices[has]) * normal
         residual = np.abs(along[:, 0] + along[:, 1] + along[:, 2])
@@ -569,21 +598,43 @@ def remove_spikes(surface: Surface, *, min_mm: float = SPIKE_MIN_MM, sigmas: flo
         spike = np.zeros(surface.n_vertices, bool)
         spike[np.flatnonzero(has)] = residual > max(min_mm, sigmas * sigma)
         if not spike.any():
-            break
+            return surface, removed, table
         removed += int(spike.sum())
         surface = surface.submesh(~spike)
-    return surface, removed
+    return surface, removed, None
+
+
+@numba.njit(cache=True, nogil=True)
+def _neighbour_sums(ptr, nbr, vertices):
+    """(n, 3) sum of each vertex's neighbours' positions, added in ascending neighbour order from 0 (the bits of
+    the 0/1 adjacency matrix product ``A @ vertices``)."""
+    n = len(ptr) - 1
+    out = np.zeros((n, 3))
+    for i in range(n):
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for k in range(ptr[i], ptr[i + 1]):
+            j = nbr[k]
+            a0 += vertices[j, 0]
+            a1 += vertices[j, 1]
+            a2 += vertices[j, 2]
+        out[i, 0] = a0
+        out[i, 1] = a1
+        out[i, 2] = a2
+    return out
 
 
 def fill_holes(surface: Surface, *, max_perimeter_mm: float = MAX_HOLE_PERIMETER_MM,
-               keep_open: np.ndarray | None = None) -> tuple[Surface, int]:
+               keep_open: np.ndarray | None = None, edge_table=None) -> tuple[Surface, int]:
     """Close border loops shorter than `max_perimeter_mm` with a fan around their centroid: (surface, count).
 
     The longest loop (the scan's outer border) is never filled, and neither is
     any larger hole (an open mouth, an eye): those are real openings; nor a
     loop through a vertex in `keep_open` (vertex indices), e.g. the lip cut.
+    `edge_table`: `_mesh_edges` of the surface's faces, if the caller has it.
     """
-    edges = boundary_half_edges(surface.faces)
+    edges = boundary_half_edges(surface.faces, edge_table=edge_table)
     if len(edges) == 0:
         return surface, 0
     labels = _edge_components(edges, surface.n_vertices)
@@ -674,9 +725,12 @@ def _taubin(v, ptr, nbr, movable, iterations, lam, mu):
     return v
 
 
-def keep_main_pieces(surface: Surface, *, min_fraction: float = 0.05) -> tuple[Surface, int]:
-    """Drop connected pieces with fewer than `min_fraction` of the largest piece's vertices: (surface, dropped)."""
-    n, label = face_components(surface)
+def keep_main_pieces(surface: Surface, *, min_fraction: float = 0.05, edge_table=None) -> tuple[Surface, int]:
+    """Drop connected pieces with fewer than `min_fraction` of the largest piece's vertices: (surface, dropped).
+
+    The same `surface` object comes back when nothing is dropped. `edge_table`: `_mesh_edges` of its faces.
+    """
+    n, label = face_components(surface, edge_table=edge_table)
     used = np.zeros(surface.n_vertices, bool)
     used[surface.faces.ravel()] = True
     size = np.bincount(label[used], minlength=n)
@@ -718,9 +772,11 @@ def clean(surface: Surface, *, min_points: int = MIN_POINTS, spike_min_mm: float
         NaN/inf coordinates, too few points, metres instead of mm, no face in view.
     """
     check_scan(surface, min_points=min_points)
-    out, spikes = remove_spikes(surface, min_mm=spike_min_mm, sigmas=spike_sigmas)
-    out, pieces = keep_main_pieces(out, min_fraction=min_piece_fraction)
-    out, holes = fill_holes(out, max_perimeter_mm=max_hole_perimeter_mm)
+    # The edge table of the de-spiked mesh serves the next steps as long as they leave the mesh as it is.
+    out, spikes, table = _remove_spikes(surface, min_mm=spike_min_mm, sigmas=spike_sigmas, rounds=2)
+    kept, pieces = keep_main_pieces(out, min_fraction=min_piece_fraction, edge_table=table)
+    out, table = kept, (table if kept is out else None)
+    out, holes = fill_holes(out, max_perimeter_mm=max_hole_perimeter_mm, edge_table=table)
     out = smooth(out, iterations=smoothing_iterations)
     out.pixel = None
     out.meta = dict(surface.meta, clean={"spikes_removed": spikes, "holes_filled": holes, "pieces_dropped": pieces,
