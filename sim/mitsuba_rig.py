@@ -304,8 +304,9 @@ class SimulatedRig:
         self._mi = load_mitsuba(variant)
         self._variant = self._mi.variant()
         self._scene = None
-        self._projector_scenes = {}  # texture layout -> (scene, parameters), built on first use per mesh
-        self._ambient_scene = None
+        self._scenes = {}  # 'main' / 'full' -> (scene, parameters) of the current mesh (see `_light`)
+        self._lit_by = None  # the emitter of the main scene that has sampling weight 1 now
+        self._integrators = {}
         self._labels = None
         self._label_names = ()
 
@@ -426,10 +427,9 @@ class SimulatedRig:
         bsdf = mi.load_dict(self._bsdf_dict(self._albedo_texture(texture)))
         subject.set_bsdf(bsdf)
         self._subject = subject
-        self._projector_scenes = {}
-        self._scene = self._projector_scene("columns")[0]  # any scene holding the mesh serves the ray casts
+        self._scenes = {}
+        self._scene = self._main_scene()[0]  # the ray casts of the ground truth use it too
         self._bsdf = bsdf
-        self._ambient_scene = None
         self._labels = labels
         self._label_names = tuple(label_names)
         self._vertices64 = mesh.vertices.astype(np.float32).astype(np.float64)
@@ -446,8 +446,8 @@ class SimulatedRig:
         h, w, c = self._bitmap_shape()
         return {"full": (h, w, c), "columns": (2, w, c), "rows": (h, 2, c)}[layout]
 
-    def _projector_scene(self, layout: str):
-        """(scene, parameters) of the current mesh lit by a projector whose texture has `layout`, built once per mesh.
+    def _projector_dict(self, layout: str) -> dict:
+        """The projector emitter whose texture has `layout` ('full', 'columns' or 'rows').
 
         Mitsuba's projector fixes the aspect ratio of its image plane from its
         texture's resolution when it is built (mitsuba3 src/emitters/projector.cpp:
@@ -458,9 +458,7 @@ class SimulatedRig:
         leaves the local z and the optical axis unchanged, so the 1 / z^2
         irradiance fall-off is the same too (checked by a test against the full texture).
         """
-        if layout in self._projector_scenes:
-            return self._projector_scenes[layout]
-        mi = self._use_variant()
+        mi = self._mi
         g = self.geometry
         h, w, _ = self._bitmap_shape()
         th, tw, _ = self._texture_shape(layout)
@@ -470,7 +468,7 @@ class SimulatedRig:
         if stretch != 1.0:
             to_world = to_world @ mi.ScalarTransform4f().scale([1.0, stretch, 1.0])
         filter_type = "nearest" if self.projector_response.supersample == 1 else "bilinear"
-        projector = {
+        return {
             "type": "projector", "fov": float(g.projector_fov_deg), "fov_axis": "x",
             # Irradiance falls as 1 / distance^2 (mm): full white gives radiance 1 on albedo 1 at the target.
             "scale": float(np.sum((g.target - g.projector_center) ** 2)),
@@ -478,12 +476,63 @@ class SimulatedRig:
             "irradiance": {"type": "bitmap", "data": mi.TensorXf(np.zeros((th, tw, 3), np.float32)), "raw": True,
                            "filter_type": filter_type, "wrap_mode": "clamp"},
         }
-        integrator = ({"type": "direct", "emitter_samples": 1, "bsdf_samples": 0} if self.max_depth == 2
-                      else {"type": "path", "max_depth": self.max_depth})
-        scene = mi.load_dict({"type": "scene", "integrator": integrator, "sensor": self._sensor_dict(self.spp),
-                              "projector": projector, "subject": self._subject})
-        self._projector_scenes[layout] = (scene, mi.traverse(scene))
-        return self._projector_scenes[layout]
+
+    def _ambient_in_main_scene(self) -> bool:
+        # Direct light only, without BSDF sampling: a projector render never looks up the environment, so the
+        # environment can sit in the same scene with sampling weight 0. A path tracer would see it.
+        return self.max_depth == 2
+
+    def _main_scene(self):
+        """(scene, parameters): the mesh with the 'columns' and 'rows' projectors (and the ambient environment).
+
+        One scene per mesh: building one costs ~0.15 CPU-s, nearly all of it the
+        acceleration structure of the mesh, so the lights share it and `_light`
+        switches between them by their sampling weights (a weight of 0 is never
+        sampled; weight 1 alone gives the same image as a scene with that light alone).
+        """
+        if "main" not in self._scenes:
+            mi = self._use_variant()
+            emitters = {f"projector_{layout}": self._projector_dict(layout) for layout in ("columns", "rows")}
+            if self._ambient_in_main_scene():
+                emitters["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}
+            scene = mi.load_dict({"type": "scene", "sensor": self._sensor_dict(self.spp), **emitters,
+                                  "subject": self._subject})
+            self._scenes["main"] = (scene, mi.traverse(scene))
+            self._lit_by = None
+        return self._scenes["main"]
+
+    def _light(self, light: str):
+        """(scene, parameters, emitter name) rendering with `light` alone: a layout, or 'ambient'."""
+        mi = self._use_variant()
+        if light == "full" or (light == "ambient" and not self._ambient_in_main_scene()):
+            if light not in self._scenes:
+                emitter = (self._projector_dict("full") if light == "full" else
+                           {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}})
+                scene = mi.load_dict({"type": "scene", "sensor": self._sensor_dict(self.spp), light: emitter,
+                                      "subject": self._subject})
+                self._scenes[light] = (scene, mi.traverse(scene))
+            return (*self._scenes[light], light)
+        scene, params = self._main_scene()
+        name = light if light == "ambient" else f"projector_{light}"
+        if self._lit_by != name:
+            for key in [k for k in params.keys() if k.endswith(".sampling_weight") and not k.startswith("subject.")]:
+                params[key] = 1.0 if key == f"{name}.sampling_weight" else 0.0
+            params.update()
+            self._lit_by = name
+        return scene, params, name
+
+    def _integrator(self, light: str):
+        """The integrator of a projector render or of the ambient render (emitters never seen directly)."""
+        kind = "ambient" if light == "ambient" else "projector"
+        if kind not in self._integrators:
+            if kind == "ambient":
+                spec = {"type": "direct", "hide_emitters": True}
+            elif self.max_depth == 2:
+                spec = {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0, "hide_emitters": True}
+            else:
+                spec = {"type": "path", "max_depth": self.max_depth, "hide_emitters": True}
+            self._integrators[kind] = self._use_variant().load_dict(spec)
+        return self._integrators[kind]
 
     def _require_mesh(self):
         if self._scene is None:
@@ -507,13 +556,13 @@ class SimulatedRig:
         """Render one projector texture already through the projector response; (H, W, 3) float32 radiance.
 
         `bitmap` is (h, w, 3) for ``layout='full'``, or the thin texture of
-        ``'columns'`` (2, w, 3) / ``'rows'`` (h, 2, 3) (see `_projector_scene`).
+        ``'columns'`` (2, w, 3) / ``'rows'`` (h, 2, 3) (see `_projector_dict`).
         """
         mi = self._use_variant()
-        scene, params = self._projector_scene(layout)
-        params["projector.irradiance.data"] = mi.TensorXf(np.ascontiguousarray(bitmap, dtype=np.float32))
+        scene, params, name = self._light(layout)
+        params[f"{name}.irradiance.data"] = mi.TensorXf(np.ascontiguousarray(bitmap, dtype=np.float32))
         params.update()
-        image = mi.render(scene, seed=int(seed), spp=_check_spp(spp or self.spp))
+        image = mi.render(scene, integrator=self._integrator(layout), seed=int(seed), spp=_check_spp(spp or self.spp))
         return np.array(image, dtype=np.float32)
 
     @staticmethod
@@ -604,14 +653,9 @@ class SimulatedRig:
         """(H, W) float32 radiance of the mesh under a uniform environment of radiance 1 (no projector light)."""
         self._require_mesh()
         mi = self._use_variant()
-        if self._ambient_scene is None:
-            self._ambient_scene = mi.load_dict({
-                "type": "scene", "integrator": {"type": "direct", "hide_emitters": True},
-                "sensor": self._sensor_dict(self.spp),
-                "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
-                "subject": self._subject,
-            })
-        image = mi.render(self._ambient_scene, seed=int(seed), spp=_check_spp(spp or self.spp))
+        scene, _, _ = self._light("ambient")
+        image = mi.render(scene, integrator=self._integrator("ambient"), seed=int(seed),
+                          spp=_check_spp(spp or self.spp))
         return np.array(image, dtype=np.float32)[..., 0]
 
     # ------------------------------------------------------------------ ground truth

@@ -323,7 +323,7 @@ def test_thin_projector_textures_render_as_the_full_bitmap(rig):
         assert full.max() > 0.3  # the plane is lit
         # Within an eighth of a 10-bit code step of the camera (radiance 1 = 1.2 x full well).
         np.testing.assert_allclose(thin, np.moveaxis(full, -1, 0), atol=1e-4)
-    assert set(rig._projector_scenes) == {"columns", "rows", "full"}
+    assert set(rig._scenes) == {"main", "full"}  # columns and rows share the mesh's one scene
     # A 2-D pattern is neither: its chunk renders through the full bitmap.
     checker = (np.indices(PROJECTOR[::-1]).sum(axis=0) // 16 % 2).astype(np.float32)
     assert rig._layout_of(rig.projector_response.emit(checker)) == "full"
@@ -332,3 +332,26 @@ def test_thin_projector_textures_render_as_the_full_bitmap(rig):
                                    [rig.projector_response.emit(checker), rig.projector_response.emit(patterns[0]),
                                     np.zeros(rig._bitmap_shape()[:2], np.float32)], axis=-1), layout="full")[..., :2],
                                    -1, 0), atol=1e-6)
+
+
+def test_lights_sharing_one_scene_render_as_alone(rig):
+    """The main scene holds both thin projectors and the ambient light; each renders as in a scene of its own."""
+    import mitsuba as mi
+
+    rig.set_mesh(plane(650.0, tilt_deg=20.0))
+    ambient = rig.render_ambient(seed=2)
+    alone = mi.load_dict({"type": "scene", "integrator": {"type": "direct", "hide_emitters": True},
+                          "sensor": rig._sensor_dict(rig.spp),
+                          "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
+                          "subject": rig._subject})
+    reference = np.array(mi.render(alone, seed=2), dtype=np.float32)[..., 0]
+    assert reference.min() > 0.5  # the plane (albedo 0.8) fills the view
+    np.testing.assert_allclose(ambient, reference, atol=1e-6)
+    # A projector render right after the ambient one gets no ambient light, and vice versa.
+    white = np.ones(PROJECTOR[::-1], np.float32)
+    before = rig.render_pattern(white)
+    rig.render_ambient(seed=2)
+    np.testing.assert_array_equal(rig.render_pattern(white), before)
+    np.testing.assert_allclose(rig.render_ambient(seed=2), ambient, atol=1e-6)
+    dark = rig.render_pattern(np.zeros_like(white))
+    assert dark.max() == 0.0
