@@ -201,8 +201,11 @@ def cmd_verify(args) -> int:
             raise FacescanError(f"{args.name!r} is not enrolled in {args.gallery}")
         form = load_form(args.input, **_form_args(args))
         matcher = _matcher(args.matcher, form)
+        # a cohort-normalized matcher (fusion-rigid) scores the probe against the whole gallery
+        cohort = getattr(matcher, "cohort_normalized", False)
         result = gallery.verify(args.name, matcher.signature(form), threshold=args.threshold,
-                                dissimilarity=matcher.dissimilarity)
+                                dissimilarity=None if cohort else matcher.dissimilarity,
+                                matrix=_matrix_of(matcher) if cohort else None)
     if args.json:
         _print_json(dict(name=result.name, matcher=matcher.name, score=result.score, threshold=result.threshold,
                          accepted=result.accepted))

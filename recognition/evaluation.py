@@ -720,10 +720,12 @@ def parallel_dissimilarity_matrix(matcher, probes: list, gallery: list, *, proce
     The workers get `matcher` itself, so a matcher made with options (``get_matcher(name, trim=0.6)``)
     scores with those options there too.
 
-    Vectorized matchers (those with a ``matrix`` method) and small matrices run in this process.
+    Vectorized matchers (those with a ``matrix`` method) and small matrices run in this process, except
+    matchers marked ``parallel_rows`` (a costly matrix whose rows are independent, e.g. a cohort fusion of ICPs).
     """
     from recognition.matchers import dissimilarity_matrix
-    if processes <= 1 or hasattr(matcher, "matrix") or len(probes) * len(gallery) < 200 or len(probes) < 2:
+    vectorized = hasattr(matcher, "matrix") and not getattr(matcher, "parallel_rows", False)
+    if processes <= 1 or vectorized or len(probes) * len(gallery) < 200 or len(probes) < 2:
         return dissimilarity_matrix(matcher, probes, gallery)
     from multiprocessing import get_context
     chunks = [list(c) for c in np.array_split(np.arange(len(probes)), processes * 4) if len(c)]

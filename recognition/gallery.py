@@ -263,10 +263,13 @@ class Gallery:
         return ranked if top is None else ranked[: max(int(top), 0)]
 
     def verify(self, name: str, probe: Signature, *, threshold: float | None = None,
-               dissimilarity: Dissimilarity | None = None) -> Verification:
+               dissimilarity: Dissimilarity | None = None, matrix: Callable | None = None) -> Verification:
         """1:1: accept when the probe's dissimilarity to `name` is at most `threshold`.
 
         `threshold` defaults to the one stored for the probe's matcher (`set_threshold`).
+        `matrix(probes, gallery) -> (P, G)` scores the probe against every enrolled signature of its
+        matcher at once (the gallery as cohort), for matchers whose scores are normalized per probe over
+        the gallery (e.g. 'fusion-rigid'); the threshold is then on that normalized scale.
         """
         if threshold is None:
             threshold = self.threshold(probe.matcher)
@@ -278,8 +281,13 @@ class Gallery:
         if not candidates:
             raise FacescanError(f"{name!r} has no signature for matcher {probe.matcher!r}; "
                                 f"it has: {', '.join(enrollment.signatures) or 'none'}")
-        dissimilarity = dissimilarity or _matcher_dissimilarity(probe.matcher)
-        score = min(float(dissimilarity(probe, s)) for s in candidates)
+        if matrix is not None:
+            enrolled = self.signatures(probe.matcher)
+            row = np.asarray(matrix([probe], [s for _, s in enrolled]), dtype=np.float64).reshape(-1)
+            score = min(float(v) for (who, _), v in zip(enrolled, row) if who == name)
+        else:
+            dissimilarity = dissimilarity or _matcher_dissimilarity(probe.matcher)
+            score = min(float(dissimilarity(probe, s)) for s in candidates)
         return Verification(name=name, score=score, threshold=float(threshold), accepted=bool(score <= threshold))
 
     # ------------------------------------------------------------------ internals

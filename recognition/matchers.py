@@ -30,6 +30,9 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 'rigid-lts'         rigid  'rigid-icp' on the whole crop, every point (up to RIGID_POINTS = 4000, not a 600-point subsample),
                            fitted and scored on its best-matching 40 % (least trimmed squares): the part of the
                            face the expression moved least, wherever it is, so no fixed region has to be guessed
+'fusion-rigid'      rigid  'rigid-upper' + 'rigid-lts', each probe's scores normalized over the gallery (median,
+                           MAD), equal weights, normalized again (`CohortFusionMatcher`): the best system on db30;
+                           needs a gallery of >= 3 signatures (no pairwise score)
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
                            (Fisher LDA after PCA); 'pca:NAME' projects on the leading principal axes
                            (the paper's "weights found from a training set by PCA")
@@ -580,6 +583,41 @@ class FusionMatcher(Matcher):
         return total
 
 
+class CohortFusionMatcher(FusionMatcher):
+    """A fixed-weight fusion scored against a gallery as cohort: each component's probe row is normalized
+    over the gallery (median and MAD, `evaluation.normalize_rows`), summed with `weights`, and the sum
+    normalized again, exactly as `evaluation.cross_validated_fusion` scores its test rows. Nothing is
+    learned, so it needs no training split; but a score only means something against a gallery of
+    >= 3 signatures, so there is no pairwise `dissimilarity` (use `dissimilarity_matrix` or a gallery's
+    identify/verify with ``matrix=``). Verification thresholds are on this normalized scale.
+    """
+
+    trainable = False
+    cohort_normalized = True
+    parallel_rows = True   # each probe row is scored alone: evaluation may split rows over processes
+
+    def __init__(self, name: str, components: list[Matcher], weights: list[float]):
+        super().__init__(components, weights)
+        self.name = name
+
+    def fit(self, signatures, labels) -> None:
+        """Nothing to learn (the normalization is per probe); kept for the Matcher interface."""
+
+    def dissimilarity(self, a: Signature, b: Signature) -> float:
+        raise FacescanError(f"'{self.name}' normalizes a probe's scores over a gallery, so one pair has no score: "
+                            "score a probe against >= 3 gallery signatures (dissimilarity_matrix, "
+                            "Gallery.identify/verify with matrix=)")
+
+    def matrix(self, probes, gallery) -> np.ndarray:
+        from recognition.evaluation import normalize_rows
+        if len(gallery) < 3:
+            raise FacescanError(f"'{self.name}' normalizes each probe over the gallery, which needs >= 3 gallery "
+                                f"signatures (got {len(gallery)}); enroll more people or use one of its components "
+                                f"({', '.join(c.name for c in self.components)})")
+        mats = self.component_matrices(probes, gallery)
+        return normalize_rows(sum(w * normalize_rows(m) for m, w in zip(mats, self.weights)))
+
+
 # ----------------------------------------------------------------------------------------------
 # registry
 # ----------------------------------------------------------------------------------------------
@@ -606,6 +644,9 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "disc-upper": lambda **o: _disc("disc-upper", "aligned", reembed=True, **{"centre": "sellion", "core_radius": 45.0, **o}),
     "rigid-lts": lambda **o: IcpMatcher("rigid-lts", "rigid", use_surface=True, reflections=False,
                                         **{"trim": 0.4, "points": RIGID_POINTS, **o}),
+    # the best system measured (db30, all 780 probes): equal weights, the middle of the cross-validated ones
+    "fusion-rigid": lambda **o: CohortFusionMatcher("fusion-rigid", [MATCHERS["rigid-upper"](**o), MATCHERS["rigid-lts"](**o)],
+                                                    [1.0, 1.0]),
 }
 
 DEFAULTS = {"r3": "disc", "rigid": "rigid-lts", "s3": "s3-moments", "s2": "sh-alm"}

@@ -151,3 +151,21 @@ def test_missing_model_names_the_setting(tmp_path):
                              cwd=PROJECT, env=env, capture_output=True, text=True, timeout=120)
     assert process.returncode == 2
     assert "FACESCAN_DATA" in process.stderr and "Traceback" not in process.stderr
+
+
+def test_fusion_rigid_identify_and_verify_on_the_normalized_scale(evaluated, capsys, tmp_path):
+    """The best system by name: enrolled, identified and verified with the gallery as cohort (>= 3 signatures)."""
+    root, _, _ = evaluated
+    forms = {stem: sorted((root / "forms").glob(f"{stem}.*.npz"))[0] for stem in ("s000_e00", "s001_e00", "s000_e01", "s001_e01")}
+    gallery = tmp_path / "fusion.sqlite"
+    for name, stem in (("zero", "s000_e00"), ("one", "s001_e00"), ("decoy", "s000_e01")):
+        assert run(["enroll", "--gallery", gallery, "--name", name, forms[stem], "--matcher", "fusion-rigid"], capsys)[0] == 0
+    code, out, _ = run(["identify", "--gallery", gallery, forms["s001_e01"], "--matcher", "fusion-rigid", "--json"], capsys)
+    assert code == 0
+    ranked = json.loads(out)["matches"]
+    assert ranked[0]["name"] == "one" and ranked[0]["score"] < 0 < ranked[-1]["score"] + 1e-9
+    verify = ["verify", "--gallery", gallery, forms["s001_e01"], "--matcher", "fusion-rigid", "--threshold", "-0.5", "--json"]
+    code, out, _ = run(verify[:3] + ["--name", "one"] + verify[3:], capsys)
+    assert code == 0 and json.loads(out)["score"] == pytest.approx(ranked[0]["score"])
+    code, out, _ = run(verify[:3] + ["--name", "zero"] + verify[3:], capsys)
+    assert code == 1 and json.loads(out)["accepted"] is False

@@ -191,3 +191,22 @@ def test_missing_gallery_without_create(tmp_path):
     with pytest.raises(FacescanError, match="no gallery at"):
         Gallery.open(tmp_path / "none.sqlite")
     assert not (tmp_path / "none.sqlite").exists()
+
+
+def test_verify_against_the_gallery_as_cohort(gallery_path):
+    """With matrix=, the claimed person's score is their entry of the probe's row over every enrolled signature."""
+    from recognition.evaluation import normalize_rows
+    seen = []
+
+    def normalized(probes, gallery):
+        seen.append(len(gallery))
+        raw = np.array([[euclidean(p, g) for g in gallery] for p in probes])
+        return normalize_rows(raw)
+
+    with Gallery.open(gallery_path) as g:
+        near_bob = g.verify("bob", sig([5, 0.5, 0]), threshold=-0.5, matrix=normalized)
+        assert seen == [4]                                  # alice's two, bob's, carol's 'test' signatures
+        row = normalized([sig([5, 0.5, 0])], [s for _, s in g.signatures("test")])[0]
+        assert near_bob.accepted and near_bob.score == pytest.approx(row[2])
+        # alice's closer signature counts; a far claim is rejected on the same normalized scale
+        assert not g.verify("carol", sig([5, 0.5, 0]), threshold=-0.5, matrix=normalized).accepted

@@ -132,3 +132,23 @@ def test_rigid_matchers_use_every_point_of_a_dense_crop():
     assert upper.meta["n"] == len(geodesic_disc(form, 45.0, centre="sellion")) > 600
     capped = get_matcher("rigid-lts", points=1500).signature(form)
     assert capped.meta["n"] == 1500
+
+
+def test_fusion_rigid_normalizes_each_probe_over_the_gallery(bumps):
+    from recognition.evaluation import normalize_rows
+    from recognition.matchers import dissimilarity_matrix
+    forms = [bumps["small"], moved(bumps["small"], 5, reflect=False), bumps["other"], bumps["large"]]
+    fusion = get_matcher("fusion-rigid", points=300)
+    assert not fusion.trainable and fusion.name == "fusion-rigid"
+    sigs = [fusion.signature(f) for f in forms]
+    scores = dissimilarity_matrix(fusion, sigs[1:2], sigs[0:1] + sigs[2:])
+    parts = []
+    for name in ("rigid-upper", "rigid-lts"):
+        m = get_matcher(name, points=300)
+        parts.append(dissimilarity_matrix(m, [m.signature(forms[1])], [m.signature(forms[i]) for i in (0, 2, 3)]))
+    assert scores == pytest.approx(normalize_rows(normalize_rows(parts[0]) + normalize_rows(parts[1])))
+    assert int(np.argmin(scores[0])) == 0                  # the moved copy finds its original
+    with pytest.raises(FacescanError, match="no score"):
+        fusion.dissimilarity(sigs[0], sigs[1])
+    with pytest.raises(FacescanError, match=">= 3 gallery"):
+        dissimilarity_matrix(fusion, sigs[:1], sigs[1:3])
