@@ -14,8 +14,8 @@ from recognition.matchers import disc_form, geodesic_disc, get_matcher
 from recognition.smacof import embed_euclidean
 
 
-def bump_form(half_width=70.0, spacing=4.0, height=20.0, skew=0.0):
-    """A nose-like Gaussian bump on a square grid (mm), embedded by SMACOF: a small face stand-in."""
+def bump_surface(half_width=70.0, spacing=4.0, height=20.0, skew=0.0):
+    """A nose-like Gaussian bump on a square grid (mm): vertices, faces, nose-tip and sellion indices."""
     ticks = np.arange(-half_width, half_width + 1e-9, spacing)
     x, y = np.meshgrid(ticks, ticks)
     z = height * np.exp(-(x ** 2 + (1 + skew) * y ** 2) / 800.0) + 0.002 * x * y
@@ -26,6 +26,12 @@ def bump_form(half_width=70.0, spacing=4.0, height=20.0, skew=0.0):
     faces = np.concatenate([np.stack([a, a + 1, a + w + 1], 1), np.stack([a, a + w + 1, a + w], 1)])
     nose = int(np.argmin(x.ravel() ** 2 + y.ravel() ** 2))
     sellion = int(np.argmin(x.ravel() ** 2 + (y.ravel() - 28.0) ** 2))
+    return vertices, faces, nose, sellion
+
+
+def bump_form(half_width=70.0, spacing=4.0, height=20.0, skew=0.0):
+    """The bump embedded by SMACOF: a small face stand-in."""
+    vertices, faces, nose, sellion = bump_surface(half_width, spacing, height, skew)
     D = all_pairs(Surface(vertices=vertices, faces=faces))
     points = embed_euclidean(D, iterations=40).points
     return CanonicalForm(points=points, faces=faces, space="r3", radius=math.inf, surface_points=vertices,
@@ -114,15 +120,8 @@ def test_sellion_centred_disc(bumps):
 
 def test_rigid_matchers_use_every_point_of_a_dense_crop():
     """'rigid-lts' and 'rigid-upper' keep all points of a crop denser than the old 1500 / 600 caps."""
-    ticks = np.arange(-90.0, 90.0 + 1e-9, 3.0)               # 61 x 61 = 3721 vertices; rigid matchers read
-    x, y = np.meshgrid(ticks, ticks)                         # the surface only, so no embedding is needed
-    vertices = np.stack([x.ravel(), y.ravel(), 20.0 * np.exp(-(x.ravel() ** 2 + y.ravel() ** 2) / 800.0)], 1)
-    w = len(ticks)
-    i, j = np.meshgrid(np.arange(w - 1), np.arange(w - 1))
-    a = (j * w + i).ravel()
-    faces = np.concatenate([np.stack([a, a + 1, a + w + 1], 1), np.stack([a, a + w + 1, a + w], 1)])
-    nose = int(np.argmin(x.ravel() ** 2 + y.ravel() ** 2))
-    sellion = int(np.argmin(x.ravel() ** 2 + (y.ravel() - 28.0) ** 2))
+    # 61 x 61 = 3721 vertices; rigid matchers read the surface only, so no embedding is needed
+    vertices, faces, nose, sellion = bump_surface(half_width=90.0, spacing=3.0)
     form = CanonicalForm(points=vertices, faces=faces, space="r3", radius=math.inf, surface_points=vertices,
                          landmarks={"nose_tip": nose, "sellion": sellion})
     assert len(form.surface_points) > 1500
