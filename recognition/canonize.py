@@ -74,18 +74,21 @@ def geodesics_stage(crop_surface: Surface) -> np.ndarray:
 
 
 def embed_stage(distances: np.ndarray, *, space: str = "r3", radius: float = math.inf, iterations: int | None = None,
-                tol: float | None = None, anchor: int | None = None, init: np.ndarray | None = None):
+                tol: float | None = None, anchor: int | None = None, init: np.ndarray | None = None,
+                check: bool = True):
     """Embed geodesic distances (n, n) mm into `space`; returns the embedder's `Embedding`.
 
     `iterations` / `tol` left at None keep each embedder's own default (SMACOF: 40 iterations,
     the paper's budget; the sphere optimizers: run to their convergence tolerance).
+    `check=False` skips the Euclidean embedder's pass of distance-matrix checks: only for a
+    matrix straight from `geodesics_stage` (symmetric, finite, zero diagonal by construction).
     """
     options = {k: v for k, v in dict(iterations=iterations, tol=tol, init=init).items() if v is not None}
     if space in ("r3", "r2") or (space in ("s3", "s2") and math.isinf(radius)):
         # R -> inf is the Euclidean limit of the spheres (the sweep's right end).
         from recognition.smacof import embed_euclidean
         dim = 2 if space in ("r2", "s2") else 3
-        return embed_euclidean(distances, dim=dim, **options)
+        return embed_euclidean(distances, dim=dim, check=check, **options)
     if space == "s3":
         from recognition.spherical import embed_s3
         return embed_s3(distances, radius=radius, **options)
@@ -150,8 +153,9 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
     embedding = None
     if space != "rigid":
         distances = timer.run("geodesics", geodesics_stage, crop.surface)
+        # all_pairs just built the matrix: symmetric, finite and zero-diagonal by construction.
         embedding = timer.run("embed", embed_stage, distances, space=space, radius=radius, iterations=iterations,
-                              tol=tol, anchor=dict(crop.landmarks).get("nose_tip"))
+                              tol=tol, anchor=dict(crop.landmarks).get("nose_tip"), check=False)
     timer.timings["total"] = time.perf_counter() - start
     return assemble_form(crop, landmarks, embedding, space=space, radius=radius, timings=timer.timings,
                          source_meta=surface.meta)

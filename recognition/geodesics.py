@@ -258,9 +258,11 @@ def _fast_all_pairs(vertices, faces, stencils, D):
     marched = marched[np.argsort(from_centre[0, marched], kind="stable")]
     rank = np.full(n, -1, dtype=np.int64)
     rank[marched] = np.arange(len(marched))
-    # March 0 is responsible for no pair: its row comes entirely from the others.
+    # March 0 is responsible for no pair: its row comes entirely from the others (its diagonal
+    # is read by the completion before the last merge sets every diagonal).
     _march_rows(stencils, marched[1:], D, needed=(np.arange(1, len(marched), dtype=np.int64), rank),
                 rows=marched[1:])
+    D[marched[0], marched[0]] = 0.0
     _merge_pairs(D, rank, 0)
     rows = np.flatnonzero(completed)
     triangles = _completion_triangles(vertices, faces, completed)

@@ -12,7 +12,14 @@ fused numba pass per iteration that also returns the stress of the current X
 X <- V^+ B(X) X with V^+ computed once (an O(n^3) pseudo-inverse: a few seconds
 at n = 2500).
 
-Initialization is classical (Torgerson) MDS unless `init` is given.
+Unweighted in R^1..R^3 (canonical forms), the transform runs by default in single
+precision on a float32 copy of D's lower triangle (``precision='single'``: rsqrt, 8 lanes
+per AVX2 register, half the memory traffic); the final stress is recomputed in float64.
+Measured on db30 crops (n ~ 2450, 40 iterations): raw stress equal to the float64 path to
+2e-9 relative, points to 1e-4 mm, 6 against 10 CPU-ms per iteration.
+
+Initialization is classical (Torgerson) MDS unless `init` is given (Lanczos on the
+double-centred squared distances, matrix-free: ~18 products at n = 2500).
 
 `Embedding` is the result type of every embedding here and in
 `recognition.spherical`. Its stresses, so that spaces can be compared:
@@ -32,7 +39,6 @@ from dataclasses import dataclass, field
 
 import numba as nb
 import numpy as np
-import scipy.sparse.linalg as sla
 
 from facescan.errors import FacescanError
 
@@ -95,7 +101,7 @@ class Embedding:
 
 
 def embed_euclidean(D, *, dim: int = 3, iterations: int = 40, tol: float | None = None, init=None,
-                    weights=None) -> Embedding:
+                    weights=None, precision: str = "single", check: bool = True) -> Embedding:
     """SMACOF embedding of a distance matrix into R^dim.
 
     Parameters
@@ -113,20 +119,34 @@ def embed_euclidean(D, *, dim: int = 3, iterations: int = 40, tol: float | None 
         Starting points; default classical MDS.
     weights : (n, n) float or None
         Non-negative symmetric pair weights; None for all ones.
+    precision : {'single', 'double'}
+        Arithmetic of the unweighted transform in R^1..R^3 (the canonical-form path):
+        'single' iterates on float32 distances and coordinates (rsqrt, 8 lanes; 2x faster,
+        half the memory traffic) with float64 results, 'double' in float64 throughout (the
+        reference). Either way the final ``raw_stress`` is computed in float64 from `D`;
+        the history's earlier entries carry float32 rounding (~1e-7 relative). Weighted or
+        higher-dimensional embeddings always run in float64.
+    check : bool
+        Validate `D` (`check_distance_matrix`). Pass False only for a matrix that holds the
+        checks by construction (``recognition.geodesics.all_pairs``): it saves a pass over D.
 
     Returns
     -------
     Embedding
         ``points`` (n, dim) float64 mm centred at the origin.
     """
-    D = check_distance_matrix(D)
+    if precision not in ("single", "double"):
+        raise FacescanError(f"precision must be 'single' or 'double', got {precision!r}")
+    D = check_distance_matrix(D) if check else np.ascontiguousarray(D, dtype=np.float64)
     n = len(D)
     if not isinstance(dim, (int, np.integer)) or dim < 1 or dim >= n:
         raise FacescanError(f"dim must be an integer in 1..{n - 1}, got {dim!r}")
     iterations = _check_iterations(iterations)
     tol = _check_tol(tol)
+    # The float32 lower triangle the single-precision transform and the MDS start read (upper unset).
+    single, denom = _lower_single(D) if precision == "single" and weights is None and dim <= 3 else (None, None)
     if init is None:
-        X = classical_mds(D, dim=dim)
+        X = _classical_mds(D if single is None else single, dim)
     else:
         X = np.array(init, dtype=np.float64, copy=True)
         if X.shape != (n, dim) or not np.isfinite(X).all():
@@ -141,7 +161,7 @@ def embed_euclidean(D, *, dim: int = 3, iterations: int = 40, tol: float | None 
             raise FacescanError("weights must be symmetric (w_ij = w_ji)")
         W = W.copy()
         np.fill_diagonal(W, 0.0)
-    return _smacof(D, X, iterations, tol, W)
+    return _smacof(D, X, iterations, tol, W, single, denom)
 
 
 def check_distance_matrix(D) -> np.ndarray:
@@ -188,21 +208,60 @@ def classical_mds(D, *, dim: int) -> np.ndarray:
     memory traffic of a dense product (OpenBLAS's threaded gemv also spent more CPU waiting
     than working on a busy 2-core machine).
     """
+    return _classical_mds(np.ascontiguousarray(D, dtype=np.float64), dim)
+
+
+def _classical_mds(D, dim, *, tol=1e-8, max_steps=None):
+    """`classical_mds` of a checked D, float64 or float32 (only its lower triangle is read).
+
+    Lanczos with full reorthogonalization on B = -J (D * D) J / 2, stopped when the top `dim`
+    Ritz pairs have residual |B y - theta y| <= tol * theta (ARPACK's test; its implicit restarts
+    are not needed: ~20 steps at n = 2500, since lambda_4 / lambda_3 ~ 0.5 on faces). Written out
+    instead of calling ``scipy.sparse.linalg.eigsh``: its Ritz-vector step (``dseupd``) cost as
+    much CPU as the 21 products it needed, and far more wall time on a shared machine.
+    """
     n = len(D)
     bounds = _pair_balanced_bounds(n, 4 * nb.get_num_threads())
     sums = np.empty((len(bounds) - 1, n))
+    max_steps = min(n, max(4 * dim + 20, 60)) if max_steps is None else min(n, max_steps)
+    basis = np.zeros((max_steps + 1, n))
+    start = np.ones(n) / math.sqrt(n) + 1e-3 * np.cos(np.arange(n))
+    start -= start.mean()  # B annihilates constants: start in its range
+    basis[0] = start / np.linalg.norm(start)
+    alpha = np.zeros(max_steps)
+    beta = np.zeros(max_steps)
+    for k in range(max_steps):
+        w = _squared_matvec(D, basis[k] - basis[k].mean(), bounds, sums)
+        w = -0.5 * (w - w.mean())
+        alpha[k] = w @ basis[k]
+        _orthogonalize(w, basis, k + 1)
+        beta[k] = math.sqrt(w @ w)
+        steps = k + 1
+        if steps >= dim:
+            T = np.diag(alpha[:steps]) + np.diag(beta[:steps - 1], 1) + np.diag(beta[:steps - 1], -1)
+            theta, S = np.linalg.eigh(T)
+            top = np.argsort(theta)[::-1][:dim]
+            residual = beta[k] * np.abs(S[-1, top])
+            if steps == n or beta[k] <= 1e-300 or np.all(residual <= tol * np.abs(theta[top])):
+                break
+        basis[k + 1] = w / beta[k]
+    values = np.maximum(theta[top], 0.0)
+    vectors = basis[:steps].T @ S[:, top]
+    return np.ascontiguousarray(vectors * np.sqrt(values))
 
-    def matvec(v):
-        v = np.ascontiguousarray(v, dtype=np.float64).ravel()
-        w = _squared_matvec(D, v - v.mean(), bounds, sums)
-        return -0.5 * (w - w.mean())
 
-    operator = sla.LinearOperator((n, n), matvec=matvec, dtype=np.float64)
-    values, vectors = sla.eigsh(operator, k=dim, which="LA", tol=1e-8, v0=np.ones(n) / math.sqrt(n) + 1e-3 *
-                                np.cos(np.arange(n)))
-    order = np.argsort(values)[::-1]
-    values = np.maximum(values[order], 0.0)
-    return np.ascontiguousarray(vectors[:, order] * np.sqrt(values))
+@nb.njit(cache=True, nogil=True, fastmath=_FAST)
+def _orthogonalize(w, basis, k):
+    """w <- w minus its projections on basis[:k] (orthonormal rows), twice (classical Gram-Schmidt, repeated)."""
+    n = w.shape[0]
+    for _ in range(2):
+        for r in range(k):
+            row = basis[r]
+            c = 0.0
+            for j in range(n):
+                c += w[j] * row[j]
+            for j in range(n):
+                w[j] -= c * row[j]
 
 
 def stress_of(D, points) -> tuple[float, float, float]:
@@ -229,9 +288,13 @@ def _check_tol(tol):
     return float(tol)
 
 
-def _smacof(D, X, iterations, tol, W):
+def _smacof(D, X, iterations, tol, W, single=None, denom=None):
+    """The SMACOF loop from X; `single` is D's float32 lower triangle for the single-precision path, or None.
+
+    `denom` is sum_{i<j} D_ij^2 when the caller has it (`_lower_single`).
+    """
     n, dim = X.shape
-    denom = _half_sum_sq(D)
+    denom = _half_sum_sq(D) if denom is None else float(denom)
     Vplus = None
     if W is not None:
         V = -W.copy()
@@ -247,8 +310,11 @@ def _smacof(D, X, iterations, tol, W):
         Xc[:dim] = X.T
         Yc = np.zeros((3, n))
         bounds = _pair_balanced_bounds(n, 4 * nb.get_num_threads())
-        sums = np.empty((len(bounds) - 1, 4, n))
+        sums = np.empty((len(bounds) - 1, 4, n), dtype=np.float64 if single is None else np.float32)
         partial = np.empty(len(bounds) - 1)
+        if single is not None:
+            Xs = Xc.astype(np.float32)
+            Ys = np.empty_like(Xs)
     Y = np.empty_like(X)
     converged = False
     it = 0
@@ -258,6 +324,8 @@ def _smacof(D, X, iterations, tol, W):
         if columnar:
             if it == iterations:
                 raw, d2 = _stress_kernel(D, np.ascontiguousarray(Xc[:dim].T))
+            elif single is not None:
+                raw = _guttman3_single(single, Xs, Yc, Ys, bounds, sums, partial)
             else:
                 raw = _guttman3(D, Xc[0], Xc[1], Xc[2], Yc[0], Yc[1], Yc[2], bounds, sums, partial)
         elif it == iterations:
@@ -279,6 +347,8 @@ def _smacof(D, X, iterations, tol, W):
         if it < iterations:
             if columnar:
                 Xc, Yc = Yc, Xc
+                if single is not None:
+                    Xs, Ys = Ys, Xs
             else:
                 X, Y = Y, X
     done = it
@@ -294,7 +364,8 @@ def _smacof(D, X, iterations, tol, W):
     return Embedding(points=points, stress=raw / denom, raw_stress=raw, stress_d=raw / d2 if d2 > 0 else math.inf,
                      iterations=done, converged=converged, history=history, space=f"r{dim}", radius=math.inf,
                      meta={"objective": "raw stress (eq. 3)", "method": "SMACOF (Guttman transform)",
-                           "tol": tol, "weighted": W is not None})
+                           "tol": tol, "weighted": W is not None,
+                           "precision": "single" if columnar and single is not None else "double"})
 
 
 def _half_sum_sq(D):
@@ -482,6 +553,114 @@ def _guttman3(D, X0, X1, X2, Y0, Y1, Y2, bounds, sums, partial):
         Y0[i] = (rsum * X0[i] - ax) * inv_n
         Y1[i] = (rsum * X1[i] - ay) * inv_n
         Y2[i] = (rsum * X2[i] - az) * inv_n
+    return partial.sum()
+
+
+# Single precision: float32 lanes (8 per AVX2 register), 1 / sqrt by rsqrt and a Newton step ('afn').
+_FAST_SINGLE = _FAST | {"afn"}
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _lower_single(D):
+    """((n, n) float32 with D's strict lower triangle (upper unset), sum_{i>j} D_ij^2 in float64).
+
+    The single-precision transform and the MDS start read only that triangle; the sum (the
+    stress normalization) comes with the same pass over D.
+    """
+    n = D.shape[0]
+    out = np.empty((n, n), dtype=np.float32)
+    sq = np.zeros(n)
+    for i in nb.prange(n):
+        s = 0.0
+        for j in range(i):
+            v = D[i, j]
+            out[i, j] = v
+            s += v * v
+        sq[i] = s
+    return out, sq.sum()
+
+
+@nb.njit(cache=True, parallel=True, fastmath=_FAST_SINGLE, nogil=True)
+def _guttman3_single(D, X, Y, Xnext, bounds, sums, partial):
+    """`_guttman3` in float32: D (n, n) float32 lower triangle, X (3, n) float32 -> Y (3, n) float64, Xnext float32.
+
+    Same pair loop and chunking; the pair terms and the per-chunk column sums are float32
+    (`sums` (k, 4, n) float32), the sums over chunks and the result float64. Returns the raw
+    stress of X (float32 terms, float64 over rows).
+    """
+    n = X.shape[1]
+    n_chunks = bounds.shape[0] - 1
+    X0 = X[0]
+    X1 = X[1]
+    X2 = X[2]
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    for c in nb.prange(n_chunks):
+        col_r = sums[c, 0]
+        col_x = sums[c, 1]
+        col_y = sums[c, 2]
+        col_z = sums[c, 3]
+        for j in range(n):
+            col_r[j] = zero
+            col_x[j] = zero
+            col_y[j] = zero
+            col_z[j] = zero
+        s = 0.0
+        for i in range(bounds[c], bounds[c + 1]):
+            xi = X0[i]
+            yi = X1[i]
+            zi = X2[i]
+            rsum = zero
+            ax = zero
+            ay = zero
+            az = zero
+            si = zero
+            row = D[i]
+            for j in range(i):
+                dx = xi - X0[j]
+                dy = yi - X1[j]
+                dz = zi - X2[j]
+                d2 = dx * dx + dy * dy + dz * dz
+                # 1 / d, and 0 for coincident points (their ratio delta / d is taken as 0).
+                inv = one / math.sqrt(d2) if d2 > zero else zero
+                delta = row[j]
+                e = d2 * inv - delta
+                si += e * e
+                r = delta * inv
+                rsum += r
+                ax += r * X0[j]
+                ay += r * X1[j]
+                az += r * X2[j]
+                col_r[j] += r
+                col_x[j] += r * xi
+                col_y[j] += r * yi
+                col_z[j] += r * zi
+            col_r[i] += rsum
+            col_x[i] += ax
+            col_y[i] += ay
+            col_z[i] += az
+            s += si
+        partial[c] = s
+    inv_n = 1.0 / n
+    for i in nb.prange(n):
+        rsum = 0.0
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        for c in range(n_chunks):
+            rsum += sums[c, 0, i]
+            ax += sums[c, 1, i]
+            ay += sums[c, 2, i]
+            az += sums[c, 3, i]
+        y0 = (rsum * X0[i] - ax) * inv_n
+        y1 = (rsum * X1[i] - ay) * inv_n
+        y2 = (rsum * X2[i] - az) * inv_n
+        Y[0, i] = y0
+        Y[1, i] = y1
+        Y[2, i] = y2
+        Xnext[0, i] = y0
+        Xnext[1, i] = y1
+        Xnext[2, i] = y2
     return partial.sum()
 
 

@@ -141,6 +141,8 @@ def test_fast_all_pairs_agrees_with_the_full_march(face_model):
     # marched pair instead of the mean of both, and completes ~28 % of the rows.
     assert rel.mean() < 0.003, rel.mean()
     assert np.percentile(rel, 99) < 0.02
+    # No pair is far off (an unset entry read by the completion once spoilt one column).
+    assert np.abs(fast - full).max() < 0.05 * full.max(), np.abs(fast - full).max()
 
 
 def test_completion_reproduces_the_march_at_independent_vertices(face_model):

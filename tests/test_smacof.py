@@ -23,16 +23,19 @@ def test_recovers_a_euclidean_configuration(dim):
     assert e.space == f"r{dim}"
 
 
-def test_stress_never_increases_and_matches_definitions():
+@pytest.mark.parametrize("precision, slack", [("double", 1e-9), ("single", 1e-6)])
+def test_stress_never_increases_and_matches_definitions(precision, slack):
     rng = np.random.default_rng(1)
     P = rng.normal(size=(80, 3)) * 20
     D = _distances(P) * (1 + 0.1 * rng.random((80, 80)))
     D = 0.5 * (D + D.T)
     np.fill_diagonal(D, 0)
-    e = smacof.embed_euclidean(D, iterations=30, init=rng.normal(size=(80, 3)) * 20)
+    e = smacof.embed_euclidean(D, iterations=30, init=rng.normal(size=(80, 3)) * 20, precision=precision)
+    assert e.meta["precision"] == precision
     raw = e.history[:, 0]
     assert len(raw) == 31 and e.iterations == 30 and not e.converged
-    assert np.all(np.diff(raw) <= 1e-9 * raw[0])
+    # Single precision: the per-iteration stresses carry float32 rounding; the final one is float64.
+    assert np.all(np.diff(raw) <= slack * raw[0])
     d = _distances(e.points)
     iu = np.triu_indices(80, 1)
     expected_raw = ((d - D)[iu] ** 2).sum()
@@ -59,7 +62,7 @@ def test_unit_weights_equal_unweighted():
     D = _distances(rng.normal(size=(40, 3)) * 10) + 1.0
     np.fill_diagonal(D, 0)
     init = rng.normal(size=(40, 3))
-    a = smacof.embed_euclidean(D, iterations=15, init=init)
+    a = smacof.embed_euclidean(D, iterations=15, init=init, precision="double")
     b = smacof.embed_euclidean(D, iterations=15, init=init, weights=np.ones_like(D))
     assert np.allclose(a.points, b.points, atol=1e-8)
     assert b.raw_stress == pytest.approx(a.raw_stress, rel=1e-9)
@@ -93,6 +96,8 @@ def test_bad_options():
         smacof.embed_euclidean(D, tol=-1.0)
     with pytest.raises(FacescanError, match="weights"):
         smacof.embed_euclidean(D, weights=-np.ones_like(D))
+    with pytest.raises(FacescanError, match="precision"):
+        smacof.embed_euclidean(D, precision="half")
 
 
 def test_classical_mds_matches_a_dense_eigendecomposition():
@@ -130,3 +135,60 @@ def test_each_pair_once_transform_equals_the_full_one(n):
     assert np.isfinite(Yc).all()
     assert np.allclose(Yc.T, Y_full, rtol=1e-12, atol=1e-12 * np.abs(Y_full).max())
     assert raw == pytest.approx(raw_full, rel=1e-12)
+
+
+def _noisy_distances(n, seed):
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(n, 3)) * np.array([40.0, 30.0, 12.0])
+    D = _distances(P) * (1 + 0.05 * rng.random((n, n)))
+    D = 0.5 * (D + D.T)
+    np.fill_diagonal(D, 0.0)
+    return D
+
+
+def test_single_precision_transform_matches_the_double_one():
+    """One float32 Guttman transform against the float64 reference kernel, coincident points included."""
+    n = 500
+    D = _noisy_distances(n, 11)
+    rng = np.random.default_rng(12)
+    X = rng.normal(size=(n, 3)) * 30
+    X[1] = X[0]
+    bounds = smacof._pair_balanced_bounds(n, 6)
+    Xc = np.ascontiguousarray(X.T)
+    Y = np.empty_like(Xc)
+    raw = smacof._guttman3(D, Xc[0], Xc[1], Xc[2], Y[0], Y[1], Y[2], bounds, np.empty((len(bounds) - 1, 4, n)),
+                           np.empty(len(bounds) - 1))
+    lower, half_sum = smacof._lower_single(D)
+    assert lower.dtype == np.float32 and np.array_equal(np.tril(lower, -1), np.tril(D, -1).astype(np.float32))
+    assert half_sum == pytest.approx(0.5 * (D ** 2).sum(), rel=1e-12)
+    Ys = np.empty_like(Xc)
+    Xnext = np.empty((3, n), dtype=np.float32)
+    raw_s = smacof._guttman3_single(lower, Xc.astype(np.float32), Ys, Xnext, bounds,
+                                    np.empty((len(bounds) - 1, 4, n), dtype=np.float32), np.empty(len(bounds) - 1))
+    assert np.isfinite(Ys).all() and np.array_equal(Xnext, Ys.astype(np.float32))
+    assert np.abs(Ys - Y).max() < 1e-5 * np.abs(Y).max()
+    assert raw_s == pytest.approx(raw, rel=1e-5)
+
+
+def test_single_precision_embedding_matches_the_double_one():
+    D = _noisy_distances(400, 13)
+    a = smacof.embed_euclidean(D, precision="double")
+    b = smacof.embed_euclidean(D, precision="single")
+    assert b.meta["precision"] == "single" and a.meta["precision"] == "double"
+    # Measured on db30 crops (n ~ 2450): final raw stress equal to 2e-9, points to 1e-4 mm.
+    assert b.raw_stress == pytest.approx(a.raw_stress, rel=1e-6)
+    assert np.abs(b.points - a.points).max() < 1e-5 * np.abs(a.points).max()
+    assert np.allclose(b.history[:, 0], a.history[:, 0], rtol=1e-5)
+    # Unchecked: the same result on a valid matrix.
+    c = smacof.embed_euclidean(D, precision="single", check=False)
+    assert np.array_equal(c.points, b.points)
+
+
+def test_classical_mds_reads_only_the_lower_triangle():
+    D = _noisy_distances(200, 14)
+    lower, _ = smacof._lower_single(D)
+    lower[np.triu_indices(200)] = np.nan  # never read
+    X = smacof._classical_mds(lower, 3)
+    reference = smacof.classical_mds(D, dim=3)
+    signs = np.sign((X * reference).sum(0))
+    assert np.allclose(X * signs, reference, atol=1e-5 * np.abs(reference).max())
