@@ -709,16 +709,35 @@ _F32 = np.float32
 
 @nb.njit(cache=True, inline="always")
 def _asin_poly32(u):
+    """The float32 asin(z)/z polynomial in u = z^2, by Estrin's scheme.
+
+    Estrin rather than Horner: the degree-8 Horner chain (eight dependent FMAs, 5 cycles each
+    on this Zen 1 machine) was the longest latency in the pair loop, whose ~180 micro-ops per
+    8 pairs fill the reorder buffer, so a shorter chain runs more pairs at once (measured:
+    20.9 vs 23.9 ms per evaluation at N = 2418, one thread).
+    """
     c = _ASIN32_COEFFICIENTS
-    return c[0] + u * (c[1] + u * (c[2] + u * (c[3] + u * (c[4] + u * (c[5] + u * (c[6] + u * (c[7] + u * c[8])))))))
+    u2 = u * u
+    u4 = u2 * u2
+    low = (c[0] + c[1] * u) + (c[2] + c[3] * u) * u2
+    high = (c[4] + c[5] * u) + (c[6] + c[7] * u) * u2
+    return low + (high + c[8] * u4) * u4
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
 def _sphere_value_grad32(X, Dn, grad_a, grad_b):
-    """`_sphere_value_grad` in float32 (X (m, n) and Dn (n, n) float32), sums per point and totals in float64.
+    """`_sphere_value_grad` in float32 (X (m, n) and Dn (n, n) float32), one pass for values and gradients.
 
-    The same formulas; every constant is float32 so no lane is promoted to float64.
-    grad_a, grad_b : (m, n) float64 outputs. Returns (A, B) as float64.
+    The same arcs and directions, summed per point in float32 and over points in float64.
+    grad_a, grad_b : (m, n) float64 outputs (Riemannian, tangent at each x_i). Returns (A, B) as float64.
+    Every constant is float32 so no lane is promoted to float64. Differences from the float64
+    kernel, all measured on this machine (N = 2418, one thread: 29.3 -> 20.0 ms per evaluation):
+    no test for j == i (there r2 = 0, so d = 0 and, the diagonal of Dn being 0, e = 0: the pair
+    adds nothing; the test cost 8 integer-to-double conversions per 8 pairs); the sums along x_i
+    (`ha`, `hb` of the float64 kernel) are not accumulated per pair but removed once per point by
+    the tangent projection G - <G, x_i> x_i, which is the same thing because
+    <x_i - x_j, x_i> = rho^2 / 2; 1 / sin d = 1 / sqrt(rho^2 cos^2(d/2)) straight from the squared
+    chord (one reciprocal square root, no dependency on the other two roots); r2 summed as a tree.
     """
     m, n = X.shape
     P = np.zeros((4, n), dtype=np.float32)
@@ -753,15 +772,13 @@ def _sphere_value_grad32(X, Dn, grad_a, grad_b):
         vb1 = zero
         vb2 = zero
         vb3 = zero
-        ha = zero
-        hb = zero
         row = Dn[i]
         for j in range(n):
             d0 = a0 - X0[j]
             d1 = a1 - X1[j]
             d2 = a2 - X2[j]
             d3 = a3 - X3[j]
-            r2 = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3
+            r2 = (d0 * d0 + d1 * d1) + (d2 * d2 + d3 * d3)
             rho = np.sqrt(r2)
             u = quarter * r2
             c2 = max(one - u, tiny)
@@ -771,12 +788,10 @@ def _sphere_value_grad32(X, Dn, grad_a, grad_b):
             a = z * _asin_poly32(u if low else c2)
             d = two * a if low else pi - two * a
             e = d - row[j]
-            if j == i:
-                e = zero
             sa += e * e
             sb += d * d
-            sine = rho * s
-            inv = two / sine if (sine > zero and c2 > antipode) else zero
+            q = r2 * c2                                     # sin^2(d) / 4
+            inv = two / np.sqrt(q) if (q > zero and c2 > antipode) else zero
             ca = e * inv
             cb = d * inv
             va0 += ca * d0
@@ -787,20 +802,21 @@ def _sphere_value_grad32(X, Dn, grad_a, grad_b):
             vb1 += cb * d1
             vb2 += cb * d2
             vb3 += cb * d3
-            ha += ca * half * r2
-            hb += cb * half * r2
-        G[0, i] = va0 - ha * a0
-        G[1, i] = va1 - ha * a1
-        G[2, i] = va2 - ha * a2
-        G[3, i] = va3 - ha * a3
-        G[4, i] = vb0 - hb * a0
-        G[5, i] = vb1 - hb * a1
-        G[6, i] = vb2 - hb * a2
-        G[7, i] = vb3 - hb * a3
+        G[0, i] = va0
+        G[1, i] = va1
+        G[2, i] = va2
+        G[3, i] = va3
+        G[4, i] = vb0
+        G[5, i] = vb1
+        G[6, i] = vb2
+        G[7, i] = vb3
         pa[i] = sa
         pb[i] = sb
-    for k in range(m):
-        for i in range(n):
-            grad_a[k, i] = G[k, i]
-            grad_b[k, i] = G[4 + k, i]
+    for i in range(n):
+        # tangent projection at x_i (float64)
+        ha = G[0, i] * P[0, i] + G[1, i] * P[1, i] + G[2, i] * P[2, i] + G[3, i] * P[3, i]
+        hb = G[4, i] * P[0, i] + G[5, i] * P[1, i] + G[6, i] * P[2, i] + G[7, i] * P[3, i]
+        for k in range(m):
+            grad_a[k, i] = G[k, i] - ha * P[k, i]
+            grad_b[k, i] = G[4 + k, i] - hb * P[k, i]
     return 0.5 * pa.sum(), 0.5 * pb.sum()
