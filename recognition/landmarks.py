@@ -39,7 +39,8 @@ from scipy import ndimage
 
 from acquisition.surface import Surface
 from facescan.errors import FacescanError
-from recognition.preprocess import NOSE_PROTRUSION_MM, HeightMap, height_map, nose_protrusion, view_frame
+from recognition.preprocess import (NOSE_PROTRUSION_MM, HeightMap, fill_enclosed, height_map, nose_protrusion,
+                                    view_frame)
 
 PIXEL_MM = 0.5                  # height-map resolution for landmarks
 NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
@@ -371,7 +372,7 @@ def _fill_enclosed(h: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.nda
     """
     import cv2
 
-    holes = ndimage.binary_fill_holes(valid) & ~valid
+    holes = fill_enclosed(valid) & ~valid
     if not holes.any():
         return h, valid
     base = float(np.nanmin(h[valid]))

@@ -46,6 +46,7 @@ from recognition.preprocess import (
     fill_holes,
     boundary_loops,
     face_components,
+    fill_enclosed,
     height_map,
     resample,
     spacing_for,
@@ -133,7 +134,7 @@ def fill_interior_holes(hm: HeightMap, *, keep_open: np.ndarray, max_area_mm2: f
     """
     from scipy import ndimage
 
-    holes = ndimage.binary_fill_holes(hm.valid) & ~hm.valid
+    holes = fill_enclosed(hm.valid) & ~hm.valid
     labels, n = ndimage.label(holes)
     if n == 0:
         return 0
@@ -204,8 +205,23 @@ def _margin_image(hm: HeightMap, mesh: Surface, margin: np.ndarray) -> np.ndarra
     finite = np.isfinite(margin)
     faces = mesh.faces[finite[mesh.faces].all(1)]
     _, tri, bary = _rasterize_max(uv, local[:, 2], faces, hm.valid.shape[0], hm.valid.shape[1])
-    image = np.einsum("rck,rck->rc", bary, np.where(finite, margin, 0.0)[faces[np.maximum(tri, 0)]])
-    image[tri < 0] = np.nan
+    return _interpolate_corners(tri, bary, faces, np.where(finite, margin, 0.0))
+
+
+@numba.njit(cache=True, nogil=True)
+def _interpolate_corners(tri, bary, faces, values):
+    """(R, C) sum over the corners of each pixel's triangle of barycentric weight x corner value (NaN off the
+    mesh), added corner by corner as ``np.einsum`` did."""
+    R, C = tri.shape
+    image = np.full((R, C), np.nan)
+    for r in range(R):
+        for c in range(C):
+            t = tri[r, c]
+            if t >= 0:
+                total = 0.0
+                for k in range(3):
+                    total += bary[r, c, k] * values[faces[t, k]]
+                image[r, c] = total
     return image
 
 
@@ -276,7 +292,7 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     from scipy import ndimage
 
     # Holes of the mask mesh (a dropped triangle) must not become holes of the crop: fill them.
-    region2 = region & ndimage.binary_fill_holes(np.nan_to_num(grow, nan=-np.inf) >= 0.0)
+    region2 = region & fill_enclosed(np.nan_to_num(grow, nan=-np.inf) >= 0.0)
     mesh = resample(hm, region2, spacing, seeds=anchors, barrier=mouth, relax_iterations=3)
     crop = _crop(mesh, np.ones(mesh.n_vertices, bool))
     crop.surface = check_connected(remove_pinches(trim_border_slivers(drop_nonmanifold(crop.surface))))

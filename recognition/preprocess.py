@@ -51,6 +51,24 @@ MAX_HOLE_PERIMETER_MM = 20.0   # holes up to ~6 mm across are filled; the open m
 
 # ----------------------------------------------------------------------------- frames and mesh utilities
 
+def fill_enclosed(mask: np.ndarray) -> np.ndarray:
+    """(R, C) bool: `mask` with its holes filled (``ndimage.binary_fill_holes``, the same pixels).
+
+    A hole is a 4-connected piece of the complement that does not reach the image border; labelling the
+    complement once finds them, where binary_fill_holes dilates from the border pixel by pixel (5-10x slower).
+    """
+    from scipy import ndimage
+
+    labels, n = ndimage.label(~mask)
+    if n == 0:
+        return mask.copy()
+    outside = np.zeros(n + 1, bool)
+    for edge in (labels[0], labels[-1], labels[:, 0], labels[:, -1]):
+        outside[edge] = True
+    outside[0] = False   # label 0: the mask itself
+    return ~outside[labels]
+
+
 def view_frame(surface: Surface) -> np.ndarray:
     """(3, 3) float64 rotation whose rows are the view frame's right, up and out-of-the-face axes.
 
@@ -310,7 +328,8 @@ def triangle_angles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     angles = np.empty((len(faces), 3))
     for k in range(3):
         a, b = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
-        cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+        ab = a * b
+        cos = (ab[:, 0] + ab[:, 1] + ab[:, 2]) / np.maximum(row_norms(a) * row_norms(b), 1e-300)
         angles[:, k] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     return angles
 
@@ -423,15 +442,13 @@ def height_map(surface: Surface, *, pixel_mm: float = 1.0, frame: np.ndarray | N
     if len(faces) == 0:
         raise FacescanError("nothing to rasterize: the surface has no triangles in the requested region")
     local = surface.vertices @ frame.T
-    used = np.zeros(len(local), bool)
-    used[faces.ravel()] = True
-    corners = local[used, :2]
-    lo, hi = column_min(corners) - pixel_mm, column_max(corners) + pixel_mm
+    lo, hi = _used_extent(local, faces)
+    lo, hi = lo - pixel_mm, hi + pixel_mm
     cols, rows = (np.ceil((hi - lo) / pixel_mm).astype(int) + 1)
     if rows * cols > 40_000_000:
         raise FacescanError(f"a {rows}x{cols} height map at {pixel_mm} mm is too large: the surface spans "
                             f"{hi - lo} mm; is it in millimetres?")
-    uv_px = (local[:, :2] - lo) / pixel_mm
+    uv_px = _to_pixels(local, lo, float(pixel_mm))
     height, tri, bary = _rasterize_max(uv_px, local[:, 2], faces, int(rows), int(cols))
     valid = tri >= 0
     height[~valid] = np.nan
@@ -440,6 +457,33 @@ def height_map(surface: Surface, *, pixel_mm: float = 1.0, frame: np.ndarray | N
                                                                dtype=np.float64), has_albedo)
     return HeightMap(height, valid, vertex, albedo if has_albedo else None, frame, float(lo[0]), float(lo[1]),
                      float(pixel_mm))
+
+
+@numba.njit(cache=True, nogil=True)
+def _used_extent(local, faces):
+    """(2,) smallest and (2,) largest (u, v) of the vertices the triangles use (one pass, no mask)."""
+    lo = np.full(2, np.inf)
+    hi = np.full(2, -np.inf)
+    for t in range(faces.shape[0]):
+        for k in range(3):
+            v = faces[t, k]
+            for j in range(2):
+                x = local[v, j]
+                if x < lo[j]:
+                    lo[j] = x
+                if x > hi[j]:
+                    hi[j] = x
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True)
+def _to_pixels(local, lo, pixel_mm):
+    """(n, 2) pixel coordinates (local[:, :2] - lo) / pixel_mm."""
+    out = np.empty((local.shape[0], 2))
+    for i in range(local.shape[0]):
+        out[i, 0] = (local[i, 0] - lo[0]) / pixel_mm
+        out[i, 1] = (local[i, 1] - lo[1]) / pixel_mm
+    return out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1007,20 +1051,35 @@ def _flip_rounds(P, F, uv, max_rounds):
 
 def _edges_cross_region(rc: np.ndarray, F: np.ndarray, region: np.ndarray, steps: int = 8) -> np.ndarray:
     """(m,) bool: some point along an edge of the triangle lies outside `region` (R, C) bool (pixel coords rc)."""
-    bad = np.zeros(len(F), bool)
+    fractions = np.linspace(0.0, 1.0, steps + 1)[1:-1]
+    return _edges_cross_region_kernel(np.ascontiguousarray(rc, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64),
+                                      np.ascontiguousarray(region, dtype=np.bool_), fractions)
+
+
+@numba.njit(cache=True, nogil=True)
+def _edges_cross_region_kernel(rc, F, region, fractions):
+    """`_edges_cross_region`: the points p + s (q - p) of each edge rounded to pixels, then the centroid (the
+    centroid too: thin triangles around a narrow gap)."""
     R, C = region.shape
-    for k in range(3):
-        p, q = rc[F[:, k]], rc[F[:, (k + 1) % 3]]
-        for s in np.linspace(0.0, 1.0, steps + 1)[1:-1]:
-            x = p + s * (q - p)
-            r, c = np.rint(x[:, 0]).astype(int), np.rint(x[:, 1]).astype(int)
-            inside = (r >= 0) & (r < R) & (c >= 0) & (c < C)
-            bad |= ~inside
-            bad[inside] |= ~region[r[inside], c[inside]]
-    # The centroid too (thin triangles around a narrow gap).
-    x = rc[F].mean(1)
-    r, c = np.clip(np.rint(x[:, 0]).astype(int), 0, R - 1), np.clip(np.rint(x[:, 1]).astype(int), 0, C - 1)
-    return bad | ~region[r, c]
+    m = F.shape[0]
+    bad = np.zeros(m, np.bool_)
+    for t in range(m):
+        for k in range(3):
+            p = F[t, k]
+            q = F[t, (k + 1) % 3]
+            for s in fractions:
+                r = int(np.rint(rc[p, 0] + s * (rc[q, 0] - rc[p, 0])))
+                c = int(np.rint(rc[p, 1] + s * (rc[q, 1] - rc[p, 1])))
+                if r < 0 or r >= R or c < 0 or c >= C or not region[r, c]:
+                    bad[t] = True
+        a, b, c3 = F[t, 0], F[t, 1], F[t, 2]
+        r = int(np.rint((rc[a, 0] + rc[b, 0] + rc[c3, 0]) / 3.0))
+        c = int(np.rint((rc[a, 1] + rc[b, 1] + rc[c3, 1]) / 3.0))
+        r = min(max(r, 0), R - 1)
+        c = min(max(c, 0), C - 1)
+        if not region[r, c]:
+            bad[t] = True
+    return bad
 
 
 def resample(hm: HeightMap, region: np.ndarray, spacing_mm: float, *, seeds: np.ndarray | None = None,
@@ -1094,8 +1153,9 @@ def resample(hm: HeightMap, region: np.ndarray, spacing_mm: float, *, seeds: np.
     P, rc, F = P[used], rc[used], new[F]
     albedo = None
     if hm.albedo is not None:
-        albedo = hm.sample(np.nan_to_num(hm.albedo, nan=float(np.nanmean(hm.albedo))), rc)
-        albedo = np.clip(np.nan_to_num(albedo, nan=float(np.nanmean(hm.albedo))), 0, 1)
+        mean_albedo = float(np.nanmean(hm.albedo))
+        albedo = hm.sample(np.nan_to_num(hm.albedo, nan=mean_albedo), rc)
+        albedo = np.clip(np.nan_to_num(albedo, nan=mean_albedo), 0, 1)
     return Surface(P @ hm.frame, F, albedo, {"resampled_spacing_mm": float(spacing_mm)})
 
 
@@ -1115,15 +1175,16 @@ def _relax(hm, region, P, rc, F, fixed):
     if table is None:
         A = vertex_adjacency(F, n)
         border = boundary_half_edges(F).ravel()
-    else:  # one neighbour table gives both the adjacency and the border
+        degree = np.asarray(A.sum(axis=1)).ravel()
+        sums = A @ P
+    else:  # one neighbour table gives the neighbour sums (the adjacency product's bits), degrees and border
         ptr, nbr, count, _ = table
-        A = sparse.csr_matrix((np.ones(len(nbr)), nbr, ptr), shape=(n, n))
-        A.has_sorted_indices = True
         border = _row_of_entries(ptr)[count == 1]
-    degree = np.asarray(A.sum(axis=1)).ravel()
+        degree = np.diff(ptr).astype(np.float64)
+        sums = _neighbour_sums(ptr, nbr, np.ascontiguousarray(P, dtype=np.float64))
     movable = (degree > 0) & ~fixed
     movable[border] = False
-    target = (A @ P) / np.maximum(degree, 1)[:, None]
+    target = sums / np.maximum(degree, 1)[:, None]
     normal = vertex_normals(P, F)
     delta = target - P
     delta -= (delta * normal).sum(1, keepdims=True) * normal
