@@ -33,6 +33,9 @@ Names (`MATCHERS`, `get_matcher(name, **options)`):
 'fusion-rigid'      rigid  'rigid-upper' + 'rigid-lts', each probe's scores normalized over the gallery (median,
                            MAD), equal weights, normalized again (`CohortFusionMatcher`): the best system on db30;
                            needs a gallery of >= 3 signatures (no pairwise score)
+'rerank-rigid'      rigid  'rigid-upper' over the gallery, its best 3 re-ordered by 'rigid-lts' + 'rigid-upper' (mm)
+                           (`RerankMatcher`): G cheap pairs + 3 costly ones per probe; scores on the
+                           normalized 'rigid-upper' scale; needs a gallery of >= 3 signatures
 'lda:NAME'          any    NAME's signature, compared in the discriminant subspace learned by `fit`
                            (Fisher LDA after PCA); 'pca:NAME' projects on the leading principal axes
                            (the paper's "weights found from a training set by PCA")
@@ -618,6 +621,38 @@ class CohortFusionMatcher(FusionMatcher):
         return normalize_rows(sum(w * normalize_rows(m) for m, w in zip(mats, self.weights)))
 
 
+class RerankMatcher(CohortFusionMatcher):
+    """A cheap first matcher over the whole gallery, then its `top` candidates re-ordered by a costlier one.
+
+    components = [first, finer]. The probe's row of `first` is normalized over the gallery; only its
+    `top` candidates are matched by `finer`, and ordered by the sum of both raw dissimilarities (RMS
+    residuals in mm for the rigid matchers, so they add without weights); `evaluation.rerank` hands
+    the candidates' normalized first-stage scores out in that order, so scores stay on the first
+    stage's normalized scale (one verification threshold). Cost per probe: G first-stage pairs plus
+    `top` finer ones, instead of G of each.
+    """
+
+    def __init__(self, name: str, first: Matcher, finer: Matcher, *, top: int = 3):
+        super().__init__(name, [first, finer], [1.0, 1.0])
+        if int(top) < 1:
+            raise FacescanError(f"re-ranking needs top >= 1 candidates, got {top}")
+        self.top = int(top)
+
+    def matrix(self, probes, gallery) -> np.ndarray:
+        from recognition.evaluation import normalize_rows, rerank, top_candidates
+        if len(gallery) < 3:
+            raise FacescanError(f"'{self.name}' normalizes each probe over the gallery, which needs >= 3 gallery "
+                                f"signatures (got {len(gallery)}); enroll more people or use '{self.components[0].name}'")
+        first, finer = self.components
+        ps, gs = [self.split(s) for s in probes], [self.split(s) for s in gallery]
+        coarse = dissimilarity_matrix(first, [p[0] for p in ps], [g[0] for g in gs])
+        normalized = normalize_rows(coarse)
+        candidates = top_candidates(normalized, self.top)
+        refined = np.array([[finer.dissimilarity(ps[i][1], gs[j][1]) + coarse[i, j] for j in row]
+                            for i, row in enumerate(candidates)])
+        return rerank(normalized, refined, candidates)
+
+
 # ----------------------------------------------------------------------------------------------
 # registry
 # ----------------------------------------------------------------------------------------------
@@ -647,6 +682,9 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     # the best system measured (db30, all 780 probes): equal weights, the middle of the cross-validated ones
     "fusion-rigid": lambda **o: CohortFusionMatcher("fusion-rigid", [MATCHERS["rigid-upper"](**o), MATCHERS["rigid-lts"](**o)],
                                                     [1.0, 1.0]),
+    # the station's cheaper variant: rigid-upper over the gallery, its best 3 re-ordered by rigid-lts + rigid-upper
+    "rerank-rigid": lambda top=3, **o: RerankMatcher("rerank-rigid", MATCHERS["rigid-upper"](**o),
+                                                     MATCHERS["rigid-lts"](**o), top=top),
 }
 
 DEFAULTS = {"r3": "disc", "rigid": "rigid-lts", "s3": "s3-moments", "s2": "sh-alm"}

@@ -151,3 +151,23 @@ def test_fusion_rigid_normalizes_each_probe_over_the_gallery(bumps):
         fusion.dissimilarity(sigs[0], sigs[1])
     with pytest.raises(FacescanError, match=">= 3 gallery"):
         dissimilarity_matrix(fusion, sigs[:1], sigs[1:3])
+
+
+def test_rerank_rigid_reorders_the_first_stage_candidates(bumps):
+    from recognition.evaluation import normalize_rows, rerank, top_candidates
+    from recognition.matchers import dissimilarity_matrix
+    forms = [bumps["small"], moved(bumps["small"], 5, reflect=False), bumps["other"], bumps["large"]]
+    m = get_matcher("rerank-rigid", points=300, top=2)
+    sigs = [m.signature(f) for f in forms]
+    scores = dissimilarity_matrix(m, sigs[1:2], sigs[0:1] + sigs[2:])
+    upper, lts = get_matcher("rigid-upper", points=300), get_matcher("rigid-lts", points=300)
+    coarse = dissimilarity_matrix(upper, [upper.signature(forms[1])], [upper.signature(forms[i]) for i in (0, 2, 3)])
+    first = normalize_rows(coarse)
+    candidates = top_candidates(first, 2)
+    refined = np.array([[lts.dissimilarity(lts.signature(forms[1]), lts.signature(forms[(0, 2, 3)[j]])) + coarse[0, j]
+                         for j in candidates[0]]])
+    assert scores == pytest.approx(rerank(first, refined, candidates))
+    assert sorted(scores[0]) == pytest.approx(sorted(first[0]))       # the first stage's scale
+    assert int(np.argmin(scores[0])) == 0
+    with pytest.raises(FacescanError, match="top >= 1"):
+        get_matcher("rerank-rigid", top=0)
