@@ -50,6 +50,7 @@ from recognition.preprocess import (
     height_map,
     resample,
     spacing_for,
+    submesh,
     surface_area,
     triangle_quality,
 )
@@ -168,7 +169,7 @@ def _geodesic_margin(surface: Surface, n_forced: int, lip_vertices: np.ndarray, 
     n = surface.n_vertices
     _, label = face_components(surface)
     piece = label == label[0]
-    sub = surface.submesh(piece)
+    sub = submesh(surface, piece)
     index = np.full(n, -1)
     index[piece] = np.arange(int(piece.sum()))
     solver = pp3d.MeshHeatMethodDistanceSolver(sub.vertices, sub.faces)
@@ -211,17 +212,15 @@ def _margin_image(hm: HeightMap, mesh: Surface, margin: np.ndarray) -> np.ndarra
 @numba.njit(cache=True, nogil=True)
 def _interpolate_corners(tri, bary, faces, values):
     """(R, C) sum over the corners of each pixel's triangle of barycentric weight x corner value (NaN off the
-    mesh), added corner by corner as ``np.einsum`` did."""
+    mesh), added in the order ``np.einsum('rck,rck->rc')`` adds three terms: (first + third) + second."""
     R, C = tri.shape
     image = np.full((R, C), np.nan)
     for r in range(R):
         for c in range(C):
             t = tri[r, c]
             if t >= 0:
-                total = 0.0
-                for k in range(3):
-                    total += bary[r, c, k] * values[faces[t, k]]
-                image[r, c] = total
+                image[r, c] = ((bary[r, c, 0] * values[faces[t, 0]] + bary[r, c, 2] * values[faces[t, 2]])
+                               + bary[r, c, 1] * values[faces[t, 1]])
     return image
 
 
@@ -335,7 +334,7 @@ def check_connected(surface: Surface, *, anchors=(0, 1), speck_fraction: float =
     if others.max(initial=0) > speck_fraction * surface.n_vertices:
         raise FacescanError(f"the geodesic mask is disconnected: a second piece of {int(others.max())} vertices "
                             f"beside the face's {int(size[main])}; the lip cut or a hole splits the face")
-    return surface.submesh(label == main) if (label != main).any() else surface
+    return submesh(surface, label == main) if (label != main).any() else surface
 
 
 def trim_border_slivers(surface: Surface, *, min_angle_deg: float = SLIVER_DEG, rounds: int = 3) -> Surface:
@@ -391,18 +390,18 @@ def remove_pinches(surface: Surface, *, rounds: int = 5) -> Surface:
         pinch[:2] = False
         if not pinch.any():
             break
-        surface = surface.submesh(~pinch)
+        surface = submesh(surface, ~pinch)
     used = np.zeros(surface.n_vertices, bool)
     used[surface.faces.ravel()] = True
     used[:2] = True
-    return surface.submesh(used) if not used.all() else surface
+    return submesh(surface, used) if not used.all() else surface
 
 
 def _crop(mesh: Surface, inside: np.ndarray) -> FaceCrop:
     """Keep the vertices inside the mask, check the result is one piece containing nose and sellion."""
     if not (inside[0] and inside[1]):
         raise FacescanError("the geodesic mask does not contain the nose tip and the sellion")
-    sub = check_connected(mesh.submesh(inside))
+    sub = check_connected(submesh(mesh, inside))
     return FaceCrop(surface=sub, landmarks={"nose_tip": 0, "sellion": 1}, lip_cut=np.zeros(0, np.int64))
 
 

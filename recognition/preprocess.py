@@ -69,6 +69,21 @@ def fill_enclosed(mask: np.ndarray) -> np.ndarray:
     return ~outside[labels]
 
 
+def submesh(surface: Surface, keep: np.ndarray) -> Surface:
+    """``surface.submesh(keep)`` (vertices where `keep` (n,) bool, faces with all three kept), the same arrays,
+    with the faces' row test written per column (numpy's ``all(axis=1)`` on (m, 3) is ~5x slower)."""
+    keep = np.asarray(keep, dtype=bool)
+    if keep.shape != (surface.n_vertices,):
+        return surface.submesh(keep)   # its error message
+    new_index = np.full(surface.n_vertices, -1, dtype=np.int64)
+    new_index[keep] = np.arange(int(keep.sum()))
+    faces = new_index[surface.faces]
+    faces = faces[rows_all(faces >= 0)]
+    albedo = None if surface.albedo is None else surface.albedo[keep]
+    pixel = None if surface.pixel is None else surface.pixel[keep]
+    return Surface(surface.vertices[keep], faces, albedo, dict(surface.meta), pixel)
+
+
 def view_frame(surface: Surface) -> np.ndarray:
     """(3, 3) float64 rotation whose rows are the view frame's right, up and out-of-the-face axes.
 
@@ -644,7 +659,7 @@ def _remove_spikes(surface: Surface, *, min_mm: float, sigmas: float, rounds: in
         if not spike.any():
             return surface, removed, table
         removed += int(spike.sum())
-        surface = surface.submesh(~spike)
+        surface = submesh(surface, ~spike)
     return surface, removed, None
 
 
@@ -781,7 +796,7 @@ def keep_main_pieces(surface: Surface, *, min_fraction: float = 0.05, edge_table
     keep_piece = size >= min_fraction * size.max()
     keep = keep_piece[label] & used
     dropped = int((size[~keep_piece] > 0).sum())
-    return (surface.submesh(keep) if not keep.all() else surface), dropped
+    return (submesh(surface, keep) if not keep.all() else surface), dropped
 
 
 def clean(surface: Surface, *, min_points: int = MIN_POINTS, spike_min_mm: float = SPIKE_MIN_MM,
