@@ -1,7 +1,8 @@
 """Benchmark: per-stage canonization timings for one face at N = 2500, beside the paper's; prints JSON.
 
 Usage: python benchmarks/bench_canonize.py [--dataset out/datasets/db30] [--faces 6] [--repeats 3]
-       [--points 2500] [--space r3] [--baseline-rev REV] [--plot timings.png] [--profile-crop] > canonize.json
+       [--points 2500] [--space r3] [--baseline-rev REV] [--baseline-files F1,F2] [--plot timings.png]
+       [--profile-crop] [--accuracy K] > canonize.json
 
 Each of --faces scans (spread over subjects and expressions of --dataset) is canonized --repeats
 times after one warm-up canonization (numba compiles on first use; its cache makes later
@@ -14,16 +15,20 @@ above ~1 means other jobs took part of the cores and the wall times are inflated
 --baseline-rev REV runs the same measurement, in a subprocess, with the canonization stages
 owned by this benchmark (recognition/preprocess.py, geodesics.py, smacof.py, canonize.py) as
 they were at git revision REV and every other module as it is now (the landmarks and the mask
-are another owner's and change independently): the before/after table. --plot writes a
+are another owner's and change independently): the before/after table; --baseline-files narrows
+the modules taken from REV (e.g. only geodesics.py, smacof.py, canonize.py). --plot writes a
 timing-bar PNG (stages stacked, one bar per version, the paper's beside them). --profile-crop
 adds where the crop stage (``recognition.mask.crop_face``) spends its time on the first face
-(cProfile, cumulative seconds of its heaviest calls).
+(cProfile, cumulative seconds of its heaviest calls). --accuracy K checks, on the first K faces,
+the geodesics against exact MMP geodesics (pygeodesic, 20 sources) for both all-pairs methods and
+the 40-iteration SMACOF in single against double precision.
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import inspect
 import io
 import json
 import os
@@ -107,8 +112,11 @@ def stage_cpu_seconds(surface, *, points: int, space: str) -> dict:
     landmarks = timed("landmarks", cz.landmarks_stage, cleaned)
     crop = timed("crop", cz.crop_stage, cleaned, landmarks, n_points=points)
     distances = timed("geodesics", cz.geodesics_stage, crop.surface)
+    # As canonize calls it: the matrix just built by all_pairs is not re-checked (older revisions
+    # of the stage have no such option and always check).
+    unchecked = {"check": False} if "check" in inspect.signature(cz.embed_stage).parameters else {}
     timed("embed", cz.embed_stage, distances, space=space, radius=math.inf if space == "r3" else 75.0,
-          anchor=dict(crop.landmarks).get("nose_tip"))
+          anchor=dict(crop.landmarks).get("nose_tip"), **unchecked)
     out["total"] = sum(out.values())
     return out
 
@@ -136,6 +144,49 @@ def measure_matching(dataset: Path, files: list[str], *, points: int, space: str
     return out
 
 
+def measure_accuracy(dataset: Path, files: list[str], *, points: int, sources: int = 20) -> dict:
+    """Geodesic error of all_pairs ('fast' and 'full') against exact MMP, and SMACOF single vs double precision.
+
+    Per face: the crop of `points`, pygeodesic's exact distances from `sources` evenly spaced
+    vertices, the mean / 99th-percentile / max relative error of both methods over those rows
+    (pairs at distance 0 left out), the mean relative difference fast vs full over all pairs,
+    and the 40-iteration R^3 embedding's final raw stress and points in both precisions.
+    """
+    import numpy as np
+    import pygeodesic.geodesic as pyg
+
+    from acquisition.surface import read_ply
+    from recognition.canonize import crop_scan
+    from recognition.geodesics import all_pairs
+    from recognition.smacof import embed_euclidean
+
+    out = []
+    for name in files:
+        crop, _ = crop_scan(read_ply(dataset / name), n_points=points)
+        V, F = crop.surface.vertices, crop.surface.faces
+        fast, full = all_pairs(crop.surface, method="fast"), all_pairs(crop.surface, method="full")
+        rows = np.linspace(0, len(V) - 1, sources).astype(int)
+        exact = pyg.PyGeodesicAlgorithmExact(V, F.astype(np.int32))
+        E = np.array([exact.geodesicDistances(np.array([r]), None)[0] for r in rows])
+        keep = E > 0
+        face = dict(file=name, n_points=len(V))
+        for method, D in (("fast", fast), ("full", full)):
+            rel = np.abs(D[rows] - E)[keep] / E[keep]
+            face[f"geodesic_{method}_vs_exact"] = dict(mean=float(rel.mean()), p99=float(np.percentile(rel, 99)),
+                                                      max=float(rel.max()))
+        off = ~np.eye(len(V), dtype=bool)
+        face["geodesic_fast_vs_full_mean"] = float((np.abs(fast - full)[off] / full[off]).mean())
+        single, double = embed_euclidean(fast, precision="single"), embed_euclidean(fast, precision="double")
+        face["smacof_raw_stress"] = dict(single=single.raw_stress, double=double.raw_stress,
+                                         relative_difference=(single.raw_stress - double.raw_stress) / double.raw_stress,
+                                         max_point_difference_mm=float(np.abs(single.points - double.points).max()))
+        out.append(face)
+    return dict(faces=out, mean_fast_vs_exact=float(np.mean([f["geodesic_fast_vs_exact"]["mean"] for f in out])),
+                mean_full_vs_exact=float(np.mean([f["geodesic_full_vs_exact"]["mean"] for f in out])),
+                max_smacof_relative_difference=float(max(abs(f["smacof_raw_stress"]["relative_difference"])
+                                                         for f in out)))
+
+
 def profile_crop(dataset: Path, file: str, *, points: int, top: int = 14) -> dict:
     """Cumulative seconds of the heaviest calls inside one `crop_face` (cProfile; inflates small calls)."""
     from acquisition.surface import read_ply
@@ -161,12 +212,12 @@ def profile_crop(dataset: Path, file: str, *, points: int, top: int = 14) -> dic
                           for cum, own, c, w in rows[1:top + 1]])
 
 
-def baseline_tree(rev: str) -> Path:
-    """A temporary copy of the current packages with this benchmark's owned modules as at `rev`."""
+def baseline_tree(rev: str, files=OWNED) -> Path:
+    """A temporary copy of the current packages with `files` (default: the stage modules) as at `rev`."""
     folder = Path(tempfile.mkdtemp(prefix="bench_canonize_baseline_"))
     for package in PACKAGES:
         shutil.copytree(REPO / package, folder / package, ignore=shutil.ignore_patterns("__pycache__"))
-    for path in OWNED:
+    for path in files:
         text = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{path}"], check=True, capture_output=True,
                               text=True).stdout
         (folder / path).write_text(text)
@@ -175,7 +226,7 @@ def baseline_tree(rev: str) -> Path:
 
 def run_baseline(rev: str, args) -> dict:
     """`measure` in a subprocess whose imports resolve to `baseline_tree(rev)`."""
-    folder = baseline_tree(rev)
+    folder = baseline_tree(rev, [f for f in args.baseline_files.split(",") if f])
     try:
         env = dict(os.environ, PYTHONPATH=str(folder))
         command = [sys.executable, str(Path(__file__).resolve()), "--dataset", str(args.dataset), "--faces",
@@ -244,6 +295,11 @@ def main() -> int:
     parser.add_argument("--baseline-rev", default=None, help="git revision of the owned stage modules to compare")
     parser.add_argument("--plot", type=Path, default=None, help="timing-bar PNG to write")
     parser.add_argument("--profile-crop", action="store_true", help="cProfile breakdown of one crop_face")
+    parser.add_argument("--accuracy", type=int, default=0, metavar="K",
+                        help="on the first K faces: geodesic error vs exact MMP (fast and full), SMACOF single vs "
+                             "double precision")
+    parser.add_argument("--baseline-files", default=",".join(OWNED),
+                        help="comma-separated modules taken from --baseline-rev (default: all the stage modules)")
     parser.add_argument("--_measure-only", dest="measure_only", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--_root", dest="root", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -273,6 +329,8 @@ def main() -> int:
                                               names=args.matchers.split(","))
     if args.profile_crop:
         result["crop_profile"] = profile_crop(args.dataset, files[0], points=args.points)
+    if args.accuracy:
+        result["accuracy"] = measure_accuracy(args.dataset, files[:args.accuracy], points=args.points)
     if args.plot:
         bars = {label: v["median_seconds"] for label, v in versions.items()}
         bars["paper (2.0 GHz P4)"] = paper_stages()
@@ -299,6 +357,11 @@ def main() -> int:
     for name, m in result.get("matching", {}).items():
         print(f"match {name:<14} signature {m['signature_s'] * 1e3:.1f} ms, comparison {m['comparison_s'] * 1e3:.2f} ms "
               f"(paper matching < 5 ms)", file=sys.stderr)
+    if "accuracy" in result:
+        a = result["accuracy"]
+        print(f"geodesics vs exact MMP, mean relative error: fast {a['mean_fast_vs_exact']:.4%}, full "
+              f"{a['mean_full_vs_exact']:.4%}; SMACOF single vs double raw stress, worst relative difference "
+              f"{a['max_smacof_relative_difference']:.2e}", file=sys.stderr)
     json.dump(result, sys.stdout, indent=2)
     print()
     return 0

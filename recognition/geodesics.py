@@ -20,8 +20,8 @@ remaining one-sided error.
 
 Fewer marches (``method='fast'``, the default)
 ----------------------------------------------
-1. No march from an independent set I of vertices (no two adjacent; greedy, low degree
-   first: ~28 % of a face crop). Every neighbour of i in I is marched, so row i follows
+1. No march from an independent set I of vertices (no two adjacent; minimum-degree
+   greedy: ~30 % of a face crop). Every neighbour of i in I is marched, so row i follows
    for all targets j at once from its neighbours' rows by the march's own update at i
    (point-source update over i's triangles (i, a, b) from D[a, j], D[b, j], or the edge
    paths): what the march from j computes at i, vectorized over j.
@@ -247,7 +247,7 @@ def _disconnected_error(unreached, n, source):
 def _fast_all_pairs(vertices, faces, stencils, D):
     """Fill D (n, n) with the 'fast' method of `all_pairs` (module docstring, "Fewer marches")."""
     n = len(vertices)
-    completed = _independent_set(stencils[0], stencils[1], np.argsort(np.diff(stencils[0]), kind="stable"))
+    completed = _independent_set(stencils[0], stencils[1])
     marched = np.flatnonzero(~completed)
     # Rank the marched vertices by geodesic distance from a central one: march k is responsible
     # for the pairs it forms with the k vertices ranked before it (closer to the centre), so
@@ -272,9 +272,9 @@ def _fast_all_pairs(vertices, faces, stencils, D):
     _merge_pairs(D, rank, 1)
     # ... so the completed columns of every row are known, and the completed-completed pairs
     # follow from them, on a compact copy of those columns (contiguous, unlike a gather).
-    columns = np.ascontiguousarray(D[:, rows])
+    columns = _take_columns(D, rows)
     _complete_rows(columns, rows, np.arange(len(rows)), *triangles)
-    D[np.ix_(rows, rows)] = columns[rows]
+    _put_block(D, rows, columns)
     _merge_pairs(D, rank, 2)
 
 
@@ -483,18 +483,37 @@ def _march_all(v_ptr, e_x, e_len, e_w, w_y, w_geo, sources, rank, needed, rows, 
 
 
 @nb.njit(cache=True, nogil=True)
-def _independent_set(v_ptr, e_x, order):
-    """(n,) bool: a maximal independent set of the edge graph (CSR v_ptr, e_x), greedy in `order`.
+def _independent_set(v_ptr, e_x):
+    """(n,) bool: a maximal independent set of the edge graph (CSR v_ptr, e_x), minimum-degree greedy.
 
-    Taking low-degree vertices first (boundary ones) gives a larger set: about 28 % of a face crop.
+    Takes the free vertex with the fewest free neighbours next (a heap with decrease-key):
+    29.4-29.9 % of a db30 crop against 27.5-28.1 % for a static low-degree-first order. Each
+    vertex left out of the marches saves one march.
     """
     n = v_ptr.shape[0] - 1
     state = np.zeros(n, dtype=np.int8)  # 0 free, 1 in the set, 2 has a neighbour in the set
-    for v in order:
-        if state[v] == 0:
-            state[v] = 1
-            for e in range(v_ptr[v], v_ptr[v + 1]):
-                state[e_x[e]] = 2
+    keys = np.empty(n, dtype=np.float64)
+    vals = np.empty(n, dtype=np.int32)
+    pos = np.empty(n, dtype=np.int32)
+    size = 0
+    for v in range(n):
+        _sift_up(keys, vals, pos, size, float(v_ptr[v + 1] - v_ptr[v]), v)
+        size += 1
+    while size > 0:
+        v = vals[0]
+        size = _pop_root(keys, vals, pos, size)
+        if state[v] != 0:
+            continue
+        state[v] = 1
+        for e in range(v_ptr[v], v_ptr[v + 1]):
+            u = e_x[e]
+            if state[u] != 0:
+                continue
+            state[u] = 2
+            for f in range(v_ptr[u], v_ptr[u + 1]):
+                w = e_x[f]
+                if state[w] == 0:  # still in the heap: one free neighbour fewer
+                    _sift_up(keys, vals, pos, pos[w], keys[pos[w]] - 1.0, w)
     return state == 1
 
 
@@ -539,6 +558,29 @@ def _complete_rows(D, rows, diagonal, t_ptr, t_a, t_b, t_geo):
         for j in range(m):
             out[j] = math.sqrt(out[j])
         out[diagonal[k]] = 0.0
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _take_columns(D, columns):
+    """D[:, columns] as a new C-contiguous (n, k) array (numpy's fancy indexing took ~50 ms here)."""
+    n = D.shape[0]
+    k = columns.shape[0]
+    out = np.empty((n, k))
+    for i in nb.prange(n):
+        row = D[i]
+        for c in range(k):
+            out[i, c] = row[columns[c]]
+    return out
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _put_block(D, rows, columns):
+    """D[rows[a], rows[c]] = columns[rows[a], c]: the completed-completed block back into D."""
+    k = rows.shape[0]
+    for a in nb.prange(k):
+        i = rows[a]
+        for c in range(k):
+            D[i, rows[c]] = columns[i, c]
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)

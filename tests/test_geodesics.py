@@ -150,7 +150,7 @@ def test_completion_reproduces_the_march_at_independent_vertices(face_model):
     surface = _face_crop(face_model)
     V, F = surface.vertices, surface.faces
     stencils = geodesics._stencils(V, F)
-    completed = geodesics._independent_set(stencils[0], stencils[1], np.arange(len(V)))
+    completed = geodesics._independent_set(stencils[0], stencils[1])
     rows = np.flatnonzero(completed)
     # Independent: no edge joins two completed vertices; maximal: every other vertex has a completed neighbour.
     v_ptr, e_x = stencils[0], stencils[1]
