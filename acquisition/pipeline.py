@@ -65,11 +65,11 @@ _END = object()  # marks the end of the stream in a queue
 SHARED_MIN_BYTES = 1 << 20  # arrays at least this big cross processes through shared memory
 WORKER_NICENESS = 5  # worker processes yield the CPU to the capture (see StageWorkers)
 WORKER_START_TIMEOUT_S = 120.0  # a worker imports numpy, scipy, numba caches... on a loaded 2-core machine
-# Environment of the stage worker processes. OpenBLAS and GNU OpenMP (numba's threading layer here) keep
-# idle threads spinning after every call (OpenBLAS for up to ~0.1 s), which is free on an idle core and
-# pure loss when five workers and the capture share two: measured streamed, surface, mask, geodesics
-# and embedding burned 1.6-2.1x the CPU they take run alone. So workers run BLAS on one thread (their
-# matrices are small) and let OpenMP threads sleep when idle; numba still runs its loops on every core.
+# Environment of the stage worker processes. OpenBLAS and GNU OpenMP (numba's threading layer here) may keep
+# idle threads spinning after a call (OpenBLAS by default), free on an idle core and a loss when five
+# workers and the capture share two. So workers run BLAS on one thread (their matrices are small) and
+# OpenMP threads sleep when idle; numba still runs its loops on every core (geodesics: the same CPU
+# seconds on one thread or two, measured, so two only shorten the stage).
 WORKER_ENVIRONMENT = {"OPENBLAS_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
 _ENVIRONMENT_LOCK = threading.Lock()
 

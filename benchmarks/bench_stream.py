@@ -10,8 +10,10 @@ threads     the same pipeline with every stage in a thread of one process
             (the previous design, for comparison)
 sequential  one scan at a time through every stage, in one thread: the baseline
 
-Prints JSON: per mode the identification rate, throughput, latency and
-per-stage median/p95 (wall and CPU) against budget; the streaming/sequential
+Prints JSON: per mode the identification rate, throughput, latency,
+per-stage median/p95 (wall and CPU) against budget and the CPU seconds per
+scan of this process and of each stage worker process (all threads: the
+figure to compare on a loaded machine); the streaming/sequential
 throughput ratio; whether every processing stage (all but capture, i.e.
 excluding rendering) is within budget on the median; load averages before and
 after. Writes the run log and one timing report per mode to --out.
@@ -28,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -44,11 +47,32 @@ EXPRESSIONS = ["smile_mild", "jaw_open_half", "frown", "smile_open", "surprise",
 MODES = ("streaming", "threads", "sequential")
 
 
+def process_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a live process, all its threads (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def cpu_now(station) -> dict:
+    """CPU seconds so far of this process (capture, firmware, render, decode, match threads) and of each stage worker."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    workers = station._workers.processes if station._workers is not None else {}
+    return {"main": usage.ru_utime + usage.ru_stime,
+            **{name: process_cpu_seconds(worker.process.pid) for name, worker in workers.items()}}
+
+
 def run_mode(station, world, log, mode: str, *, runs: int, seeds: list[int]) -> dict:
     """Identify `runs` expressive scans in `mode`; returns counts and the mode's timing summary."""
     jobs = stream_jobs(world, runs=runs, action="identify", name=None, subject_seeds=seeds, expressions=EXPRESSIONS)
     load_before = os.getloadavg()
+    cpu_before = cpu_now(station)
     done = station.stream(jobs, log=log, streaming=mode != "sequential", processes=mode == "streaming", run_id=mode)
+    cpu_after = cpu_now(station)
+    # Process CPU per scan, every thread counted (a stage record's cpu_s counts only its own thread where it
+    # ran in this process): the figure that survives a loaded machine.
+    cpu = {name: (cpu_after[name] - cpu_before.get(name, 0.0)) / len(done) for name in cpu_after}
+    cpu_per_scan = {"main_process": cpu.pop("main"), "worker_processes": cpu}
+    cpu_per_scan["total"] = cpu_per_scan["main_process"] + sum(cpu.values())
     correct = sum((item.value.decision or {}).get("name") == f"subject-{item.value.label['subject_seed']}"
                   for item in done)
     summary = summarize(log.records, runs=[mode])
@@ -62,7 +86,7 @@ def run_mode(station, world, log, mode: str, *, runs: int, seeds: list[int]) -> 
             "latency_p95_s": run["latency_p95_s"], "processing_per_scan_median_s": summary["processing_per_scan_median_s"],
             "processing_stages_within_budget_on_median": all(
                 s["within_budget_on_median"] for name, s in stages.items() if name != "capture"),
-            "stages": stages, "load_average_before": [round(v, 2) for v in load_before],
+            "stages": stages, "cpu_per_scan_s": cpu_per_scan, "load_average_before": [round(v, 2) for v in load_before],
             "load_average_after": [round(v, 2) for v in os.getloadavg()]}
 
 

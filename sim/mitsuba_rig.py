@@ -307,6 +307,7 @@ class SimulatedRig:
         self._scenes = {}  # 'main' / 'full' -> (scene, parameters) of the current mesh (see `_light`)
         self._lit_by = None  # the emitter of the main scene that has sampling weight 1 now
         self._integrators = {}
+        self._shading = {}
         self._labels = None
         self._label_names = ()
 
@@ -428,6 +429,7 @@ class SimulatedRig:
         subject.set_bsdf(bsdf)
         self._subject = subject
         self._scenes = {}
+        self._shading = {}  # layout -> texture lookups of the lit pixels (see `_shading_of`)
         self._scene = self._main_scene()[0]  # the ray casts of the ground truth use it too
         self._bsdf = bsdf
         self._labels = labels
@@ -587,6 +589,10 @@ class SimulatedRig:
         W, H = self.geometry.camera_size
         out = np.empty((len(emitted), H, W), np.float32)
         for layout, channels in groups.items():
+            if layout != "full" and self._shades_by_lookup(spp):
+                for c in channels:
+                    out[c] = self._shade(layout, emitted[c])
+                continue
             shape = self._texture_shape(layout)
             bitmap = np.zeros(shape, np.float32)
             for c in channels:
@@ -594,6 +600,48 @@ class SimulatedRig:
             rendered = self.render_triplet(bitmap, seed=seed, spp=spp, layout=layout)
             out[channels] = np.moveaxis(rendered[..., channels], -1, 0)
         return out
+
+    # Deferred shading. With one sample per pixel (through its centre) and direct light only, a pixel's
+    # radiance is (its BSDF, cosine, 1 / z^2 and shadow factor) x (the projector texture at the one (u, v)
+    # its surface point maps to), both fixed by the mesh. So one Mitsuba render per thin layout, of a texture
+    # holding the texel coordinate in one channel and 1 in another, gives both per pixel, and every pattern
+    # of that layout is then a bilinear lookup of its 1-D profile: ~2 ms per frame instead of a ~70 ms
+    # render of three, the same radiance to float rounding (checked by a test against real renders).
+    def _shades_by_lookup(self, spp: int | None) -> bool:
+        return _check_spp(spp or self.spp) == 1 and self.max_depth == 2
+
+    def _shading_of(self, layout: str) -> tuple:
+        """(pixels, weight, i0, i1, f) of `layout` on the current mesh, rendered once per mesh.
+
+        pixels : (m,) int64 flat indices of the pixels the projector lights; weight : (m,) float32 their
+        radiance per unit texture value; i0, i1 : (m,) int64 the texels either side of the pixel's lookup
+        and f : (m,) float32 the bilinear weight of i1, as Mitsuba's clamped bilinear lookup takes them.
+        """
+        if layout not in self._shading:
+            th, tw, _ = self._texture_shape(layout)
+            n = tw if layout == "columns" else th
+            ramp = np.arange(n, dtype=np.float32)  # texel i holds i: bilinear lookups return the texel position
+            bitmap = np.zeros((th, tw, 3), np.float32)
+            bitmap[..., 0] = ramp[None, :] if layout == "columns" else ramp[:, None]
+            bitmap[..., 1] = 1.0
+            rendered = self.render_triplet(bitmap, spp=1, layout=layout).reshape(-1, 3)
+            weight = rendered[:, 1]
+            pixels = np.flatnonzero(weight > 0)
+            weight = weight[pixels]
+            position = np.clip(rendered[pixels, 0] / weight, 0.0, n - 1)
+            i0 = np.floor(position).astype(np.int64)
+            self._shading[layout] = (pixels, weight, i0, np.minimum(i0 + 1, n - 1), (position - i0).astype(np.float32))
+        return self._shading[layout]
+
+    def _shade(self, layout: str, emitted: np.ndarray) -> np.ndarray:
+        """(H, W) float32 radiance of one emitted thin-layout image, by lookup (see `_shading_of`)."""
+        pixels, weight, i0, i1, f = self._shading_of(layout)
+        profile = emitted[0] if layout == "columns" else emitted[:, 0]
+        W, H = self.geometry.camera_size
+        out = np.zeros(H * W, np.float32)
+        a = profile[i0]
+        out[pixels] = weight * (a + f * (profile[i1] - a))
+        return out.reshape(H, W)
 
     def render(self, images: np.ndarray, *, seed: int = 0, spp: int | None = None, progress=None) -> np.ndarray:
         """Render projector images on the current mesh.

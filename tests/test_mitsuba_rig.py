@@ -355,3 +355,30 @@ def test_lights_sharing_one_scene_render_as_alone(rig):
     np.testing.assert_allclose(rig.render_ambient(seed=2), ambient, atol=1e-6)
     dark = rig.render_pattern(np.zeros_like(white))
     assert dark.max() == 0.0
+
+
+def test_one_sample_direct_light_frames_are_lookups_equal_to_real_renders():
+    """At spp 1 with direct light, thin-layout frames come from one render per layout plus texture lookups."""
+    from acquisition.patterns import PatternSpec, generate_patterns
+
+    fast = SimulatedRig(RigGeometry(camera_size=CAMERA, projector_size=PROJECTOR), spp=1)
+    fast.set_mesh(plane(650.0, tilt_deg=25.0, half_mm=150.0))  # lit plane, unlit background
+    spec = PatternSpec(*PROJECTOR, stripe=8, phase_steps=4)
+    patterns = generate_patterns(spec)
+    frames = fast.render(patterns)
+    assert set(fast._shading) == {"columns", "rows"}
+    for k in range(len(patterns)):
+        emitted = fast.projector_response.emit(patterns[k])
+        layout = fast._layout_of(emitted)
+        th, tw, _ = fast._texture_shape(layout)
+        bitmap = np.zeros((th, tw, 3), np.float32)
+        bitmap[..., 0] = emitted[:th, :tw]
+        real = fast.render_triplet(bitmap, layout=layout, seed=k)[..., 0]
+        np.testing.assert_allclose(frames[k], real, atol=1e-4)
+    assert frames[spec.white_index].max() > 0.3 and (frames[spec.white_index] == 0).mean() > 0.2
+    # A new mesh gets new lookups; more samples per pixel, or interreflections, render every frame for real.
+    fast.set_mesh(plane(700.0, tilt_deg=-10.0, half_mm=150.0))
+    assert fast._shading == {}
+    assert not fast._shades_by_lookup(4)
+    bounce = SimulatedRig(fast.geometry, spp=1, max_depth=3)
+    assert not bounce._shades_by_lookup(None)
