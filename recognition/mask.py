@@ -28,7 +28,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numba
@@ -272,7 +272,9 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
 
     # Pass 1: the mask, measured once on a mesh of fixed spacing (MASK_SPACING_MM, whatever n_points is), so the
     # border does not move with the final resampling.
-    coarse = resample(hm, region, MASK_SPACING_MM, seeds=anchors, barrier=mouth, relax_iterations=1)
+    # (Its albedo is never used: resampled without it.)
+    coarse = resample(replace(hm, albedo=None), region, MASK_SPACING_MM, seeds=anchors, barrier=mouth,
+                      relax_iterations=1)
     lips_c = _lip_border(coarse, hm, mouth, MASK_SPACING_MM / pixel_mm)
     margin_c, _ = _geodesic_margin(coarse, 2, lips_c, radius_mm, lip_radius_mm)
     inside = margin_c >= 0
