@@ -156,7 +156,7 @@ class SerialScanRig:
         """Run the whole pattern sequence; abort the controller and raise on any failure."""
         self.calibration.check_projector_size(*spec.projector_size)
         n = spec.n_frames
-        frames = []
+        stack = None
         shown = -1
         try:
             self.device.load(n, spec.to_dict())
@@ -164,14 +164,19 @@ class SerialScanRig:
                 shown = k
                 self.device.show(k)
                 counter = self.device.trigger(self.exposure_us)
-                frames.append(self.camera.read(counter - 1))
+                frame = self.camera.read(counter - 1)
+                if stack is None:  # one (n, H, W) block filled in place: no list to stack and convert (2 x 46 MB)
+                    stack = np.empty((n, *frame.shape), np.float32)
+                elif frame.shape != stack.shape[1:]:
+                    raise RigError(f"the camera's frame {k} is {frame.shape[1]}x{frame.shape[0]} px, "
+                                   f"its first was {stack.shape[2]}x{stack.shape[1]}")
+                stack[k] = frame
                 if progress:
                     progress(k + 1, n)
             self.device.show(0xFFFF)
         except (RigError, FacescanError) as error:
             self._abort_quietly()
             raise RigError(f"scan aborted at pattern {shown + 1} of {n} on {self.name}; nothing was kept. {error}") from None
-        stack = np.stack(frames).astype(np.float32)
         return Capture(stack, spec, calibration=self.calibration,
                        meta={"rig": self.name, "firmware": self.info.get("firmware"), "stats": dict(self.device.stats)})
 

@@ -93,3 +93,25 @@ def test_camera_without_firmware_times_out_clearly(tmp_path):
 def test_missing_real_camera_is_a_clear_error():
     with pytest.raises(RigError, match="could not be opened"):
         OpenCVCamera("/dev/facescan-no-camera")
+
+
+class ShrinkingCamera(SimulatedCamera):
+    """The simulated camera, but from its fifth frame on it delivers a cropped image (a camera reconfigured mid-scan)."""
+
+    def read(self, frame_number):
+        frame = super().read(frame_number)
+        return frame[:-8] if frame_number >= 4 else frame
+
+
+def test_a_frame_of_another_size_mid_scan_aborts_clearly(world, tmp_path):
+    spool = FrameSpool(tmp_path / "spool")
+    state = FirmwareState(projector_width=PROJECTOR[0], projector_height=PROJECTOR[1],
+                          on_expose=FirmwareCamera(world, spool))
+    with FirmwareServer(state) as fw:
+        rig = SerialScanRig(fw.port, ShrinkingCamera(spool, timeout=20), world.calibration, reply_timeout=3.0)
+        try:
+            with pytest.raises(RigError, match=r"scan aborted at pattern 5 of .*frame 4 is 160x112 px, its first was 160x120"):
+                rig.capture(default_spec(*PROJECTOR))
+            assert state.log[-1][0] == "ABORT"
+        finally:
+            rig.close()
