@@ -19,8 +19,14 @@ what make it exact (each is checked by a test that renders a known point):
 
 Rendering is linear in the projected image and the camera is monochrome, so
 three patterns travel in one render as the R, G and B channels of the
-projector bitmap (the subject's albedo is gray, the same in every channel):
-the default 38-pattern set costs 13 renders. The sampler puts each pixel's
+projector bitmap (the subject's albedo is gray, the same in every channel).
+Gray-code and phase patterns are constant along one axis, so the projector
+takes them as a texture two texels thin across it (`SimulatedRig._projector_dict`),
+and with one sample per pixel and direct light, each pixel's radiance is a
+fixed factor times one texture lookup, so after one render per layout and
+mesh every frame is a lookup (`SimulatedRig._shading_of`). Both give the
+frames of the full render to within 1e-4 of white (tested); at spp 1 the
+default 38-pattern set costs 2 renders, otherwise 13 to 16. The sampler puts each pixel's
 samples on a fixed regular sub-pixel grid, so every frame integrates the same
 pixel area around the pixel centre, as a real pixel does; noise that differs
 from frame to frame is the camera model's job (`sim.camera_model`).
