@@ -263,19 +263,17 @@ def _fast_all_pairs(vertices, faces, stencils, D):
     _march_rows(stencils, marched[1:], D, needed=(np.arange(1, len(marched), dtype=np.int64), rank),
                 rows=marched[1:])
     D[marched[0], marched[0]] = 0.0
-    _merge_pairs(D, rank, 0)
+    _merge_marched_pairs(D, rank)
     rows = np.flatnonzero(completed)
     triangles = _completion_triangles(vertices, faces, completed)
     # Completed rows against marched columns (their completed columns are not known yet: the
     # neighbours' rows hold march leftovers there), then the marched rows take those values...
     _complete_rows(D, rows, rows, *triangles)
-    _merge_pairs(D, rank, 1)
+    columns = _transpose_completed(D, rows, rank)
     # ... so the completed columns of every row are known, and the completed-completed pairs
-    # follow from them, on a compact copy of those columns (contiguous, unlike a gather).
-    columns = _take_columns(D, rows)
+    # follow from them, on that compact copy of those columns (contiguous, unlike a gather).
     _complete_rows(columns, rows, np.arange(len(rows)), *triangles)
-    _put_block(D, rows, columns)
-    _merge_pairs(D, rank, 2)
+    _put_completed_block(D, rows, columns)
 
 
 def _completion_triangles(vertices, faces, completed):
@@ -561,36 +559,10 @@ def _complete_rows(D, rows, diagonal, t_ptr, t_a, t_b, t_geo):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _take_columns(D, columns):
-    """D[:, columns] as a new C-contiguous (n, k) array (numpy's fancy indexing took ~50 ms here)."""
-    n = D.shape[0]
-    k = columns.shape[0]
-    out = np.empty((n, k))
-    for i in nb.prange(n):
-        row = D[i]
-        for c in range(k):
-            out[i, c] = row[columns[c]]
-    return out
+def _merge_marched_pairs(D, rank):
+    """Marched pairs (rank >= 0 both) take the value of the march responsible (the later-ranked one), in place.
 
-
-@nb.njit(cache=True, parallel=True, nogil=True)
-def _put_block(D, rows, columns):
-    """D[rows[a], rows[c]] = columns[rows[a], c]: the completed-completed block back into D."""
-    k = rows.shape[0]
-    for a in nb.prange(k):
-        i = rows[a]
-        for c in range(k):
-            D[i, rows[c]] = columns[i, c]
-
-
-@nb.njit(cache=True, parallel=True, nogil=True)
-def _merge_pairs(D, rank, stage):
-    """Make the pairs of one kind symmetric in place, in 64 x 64 tiles (transposed reads stay in cache).
-
-    rank[v] >= 0 for marched vertices (their march order), -1 for completed ones.
-    stage 0: marched pairs take the value of the march responsible (the later-ranked one);
-    stage 1: marched-completed pairs take the completed row's value;
-    stage 2: completed pairs take the mean of both completed rows, and the diagonal is set to 0.
+    In 64 x 64 tiles so the transposed reads stay in cache; other pairs are left alone.
     """
     n = D.shape[0]
     tile = 64
@@ -603,23 +575,48 @@ def _merge_pairs(D, rank, stage):
             j1 = min(n, j0 + tile)
             for i in range(i0, i1):
                 ri = rank[i]
+                if ri < 0:
+                    continue
                 for j in range(max(j0, i + 1), j1):
                     rj = rank[j]
-                    if stage == 0:
-                        if ri >= 0 and rj >= 0:
-                            if ri > rj:
-                                D[j, i] = D[i, j]
-                            else:
-                                D[i, j] = D[j, i]
-                    elif stage == 1:
-                        if ri >= 0 and rj < 0:
-                            D[i, j] = D[j, i]
-                        elif ri < 0 and rj >= 0:
-                            D[j, i] = D[i, j]
-                    elif ri < 0 and rj < 0:
-                        m = 0.5 * (D[i, j] + D[j, i])
-                        D[i, j] = m
-                        D[j, i] = m
-            if stage == 2 and bi == bj:
-                for i in range(i0, i1):
-                    D[i, i] = 0.0
+                    if rj > ri:
+                        D[i, j] = D[j, i]
+                    elif rj >= 0:
+                        D[j, i] = D[i, j]
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _transpose_completed(D, rows, rank):
+    """Marched-completed pairs take the completed row's value: D[s, i] = D[i, s] for i in rows, s marched.
+
+    Returns those columns, D[:, rows] (n, k), as a contiguous copy for the second completion
+    pass. In blocks of 64 rows s, so each completed row is read 64 entries at a time.
+    """
+    n = D.shape[0]
+    k = rows.shape[0]
+    out = np.empty((n, k))
+    tile = 64
+    for b in nb.prange((n + tile - 1) // tile):
+        s0 = b * tile
+        s1 = min(n, s0 + tile)
+        for c in range(k):
+            source = D[rows[c]]
+            for s in range(s0, s1):
+                value = source[s]
+                out[s, c] = value
+                if rank[s] >= 0:
+                    D[s, rows[c]] = value
+    return out
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _put_completed_block(D, rows, columns):
+    """Completed pairs take the mean of both completed rows (columns[i, c] holds row i at rows[c]); diagonal 0."""
+    k = rows.shape[0]
+    n = D.shape[0]
+    for a in nb.prange(k):
+        i = rows[a]
+        for c in range(k):
+            D[i, rows[c]] = 0.5 * (columns[i, c] + columns[rows[c], a])
+    for i in nb.prange(n):
+        D[i, i] = 0.0
