@@ -32,10 +32,13 @@ Optimization:
    unconstrained y in R^(n x m) with x = y / |y|: the chain rule through the normalization
    is the tangent projection divided by |y|, so the Euclidean gradient in y is
    (I - x x^T) grad / |y|. The objective and gradient are one fused numba pass over all
-   pairs (two square roots, one division and a polynomial per pair), in float32 with
-   float64 sums per point (8 lanes per AVX2 vector instead of 4: 1.8x less CPU at N = 2500;
-   objective within 4e-8 relative and gradient within 1e-6 of the float64 kernel, far below
-   the stopping tolerance). The reported stresses are recomputed in float64. It stops
+   pairs (one square root, one reciprocal square root and an Estrin polynomial per pair), in
+   float32, per-point sums in float32 and totals in float64 (8 lanes per AVX2 vector instead
+   of 4; objective within 4e-8 relative and gradient within 1e-6 of the float64 kernel, far
+   below the stopping tolerance). The full square of pairs, not the half triangle: the
+   triangle needs the j-side sums written per pair, and numba's loops with several written
+   arrays do not vectorize (LLVM gives up on the runtime alias checks), measured 12.7 vs
+   3.4 ns per pair. The reported stresses are recomputed in float64. It stops
    when an iteration lowers the objective by less than `tol` relative to its start value
    (the objective is scaled to 1 at the start).
 
@@ -235,7 +238,7 @@ def sphere_stress(D, points, *, radius: float) -> tuple[float, float, float]:
     D = check_distance_matrix(D)
     radius = _check_radius(radius)
     X = np.ascontiguousarray(_unit_rows(points).T)
-    A, B = _sphere_value(X, D / radius)
+    A, B = _sphere_value(X, D, 1.0 / radius)
     return A * radius ** 2, A / _half_sum_sq(D / radius), A / B if B > 0 else math.inf
 
 
@@ -313,10 +316,10 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
         raise FacescanError(f"tol must be a positive number or None, got {tol!r}")
     started = time.perf_counter()
     n, m = X0.shape
-    Dn = np.ascontiguousarray(D / radius)
-    Dn32 = Dn.astype(np.float32)
+    # One pass over D: the float32 scaled copy the kernel reads, and the stress normalization
+    # sum delta^2 / 2 in float64 (a float64 D / R, its float32 copy and the sum took three).
+    Dn32, denom = _scaled_single(D, 1.0 / radius)
     columns32 = np.empty((m, n), dtype=np.float32)
-    denom = _half_sum_sq(Dn)
     columns = np.empty((m, n))
     grad_a = np.empty((m, n))
     grad_b = np.empty((m, n))
@@ -350,11 +353,11 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
 
     chord_iterations = 0
     if chord_budget > 0:
-        X0, chord_iterations = _chordal_stage(Dn, X0, anchor_value, chord_budget, chord_tol)
+        X0, chord_iterations = _chordal_stage(D / radius, X0, anchor_value, chord_budget, chord_tol)
     y0 = np.ascontiguousarray(X0.T).ravel()
     f0, grad0 = objective(y0)
     scale[0] = 1.0 / f0 if f0 > 0 else 1.0
-    history = [_history_row(f0, columns, Dn, normalized, radius, denom, A=last["A"])]
+    history = [_history_row(f0, radius, denom, last["A"])]
 
     def record(A, f):
         history.append((A * radius ** 2, f, A / denom))
@@ -368,7 +371,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
     U = (Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))).T.copy()
     if anchor is not None:
         U[anchor] = (0.0, 0.0, 1.0)
-    A, B = _sphere_value(np.ascontiguousarray(U.T), Dn)  # the reported stresses in float64
+    A, B = _sphere_value(np.ascontiguousarray(U.T), D, 1.0 / radius)  # the reported stresses in float64
     iterations_done = nit
     # The relative rule, checked on the history too.
     converged = False
@@ -452,10 +455,8 @@ def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memor
     return y, iterations, 1, "iteration budget used"
 
 
-def _history_row(f, columns, Dn, normalized, radius, denom, A=None):
-    """(raw mm^2, objective, stress normalized by sum delta^2)."""
-    if A is None:
-        A, _ = _sphere_value(np.ascontiguousarray(columns), Dn)
+def _history_row(f, radius, denom, A):
+    """(raw mm^2, objective, stress normalized by sum delta^2) from the kernel's A (unit sphere)."""
     return A * radius ** 2, f, A / denom
 
 
@@ -562,9 +563,16 @@ _ASIN_COEFFICIENTS = (
 # basis): relative error of asin below 3e-14 there.
 @nb.njit(cache=True, inline="always")
 def _asin_poly(u):
+    """The float64 asin(z)/z polynomial in u = z^2, by Estrin's scheme (a short dependency chain)."""
     c = _ASIN_COEFFICIENTS
-    return c[0] + u * (c[1] + u * (c[2] + u * (c[3] + u * (c[4] + u * (c[5] + u * (c[6] + u * (c[7] + u * (
-        c[8] + u * (c[9] + u * (c[10] + u * (c[11] + u * (c[12] + u * (c[13] + u * c[14])))))))))))))
+    u2 = u * u
+    u4 = u2 * u2
+    u8 = u4 * u4
+    p0 = (c[0] + c[1] * u) + (c[2] + c[3] * u) * u2
+    p1 = (c[4] + c[5] * u) + (c[6] + c[7] * u) * u2
+    p2 = (c[8] + c[9] * u) + (c[10] + c[11] * u) * u2
+    p3 = (c[12] + c[13] * u) + c[14] * u2
+    return (p0 + p1 * u4) + (p2 + p3 * u4) * u8
 
 
 @nb.njit(cache=True, inline="always")
@@ -666,8 +674,14 @@ def _sphere_value_grad(X, Dn, grad_a, grad_b):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
-def _sphere_value(X, Dn):
-    """(A, B) over i < j for unit vectors X (m, n) as columns, m <= 4."""
+def _sphere_value(X, D, scale):
+    """(A, B) over i < j for unit vectors X (m, n) as columns, m <= 4, and delta = D * scale; float64.
+
+    The reported stresses. One square root per pair: with u = rho^2 / 4 = sin^2(d/2), the arc is
+    2 asin(sqrt u) for u <= 1/2 and pi - 2 asin(sqrt(1 - u)) above, so one root of the
+    polynomial's own argument serves both (no rho, no cos(d/2)). The diagonal needs no test:
+    r2 = 0 there gives d = 0, and D's diagonal is 0.
+    """
     m, n = X.shape
     P = np.zeros((4, n))
     P[:m] = X
@@ -684,19 +698,39 @@ def _sphere_value(X, Dn):
         a3 = X3[i]
         sa = 0.0
         sb = 0.0
-        row = Dn[i]
+        row = D[i]
         for j in range(n):
             d0 = a0 - X0[j]
             d1 = a1 - X1[j]
             d2 = a2 - X2[j]
             d3 = a3 - X3[j]
-            d, _, _ = _arc_and_cos(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
-            e = d - row[j]
+            u = 0.25 * ((d0 * d0 + d1 * d1) + (d2 * d2 + d3 * d3))
+            low = u <= 0.5
+            w = u if low else max(1.0 - u, 0.0)
+            a = math.sqrt(w) * _asin_poly(w)
+            d = 2.0 * a if low else math.pi - 2.0 * a
+            e = d - row[j] * scale
             sa += e * e
             sb += d * d
         pa[i] = sa
         pb[i] = sb
     return 0.5 * pa.sum(), 0.5 * pb.sum()
+
+
+@nb.njit(cache=True, parallel=True, nogil=True)
+def _scaled_single(D, scale):
+    """(D * scale as (n, n) float32, sum of (D * scale)^2 / 2 in float64): one pass over D."""
+    n = D.shape[0]
+    out = np.empty((n, n), dtype=np.float32)
+    sq = np.zeros(n)
+    for i in nb.prange(n):
+        s = 0.0
+        for j in range(n):
+            v = D[i, j] * scale
+            out[i, j] = v
+            s += v * v
+        sq[i] = s
+    return out, 0.5 * sq.sum()
 
 
 # asin(z) / z as a polynomial in u = z^2 on [0, 1/2] for the float32 kernel (Chebyshev fit, degree 8,
@@ -779,13 +813,11 @@ def _sphere_value_grad32(X, Dn, grad_a, grad_b):
             d2 = a2 - X2[j]
             d3 = a3 - X3[j]
             r2 = (d0 * d0 + d1 * d1) + (d2 * d2 + d3 * d3)
-            rho = np.sqrt(r2)
-            u = quarter * r2
-            c2 = max(one - u, tiny)
-            s = np.sqrt(c2)                                 # cos(d / 2)
+            u = quarter * r2                                # sin^2(d / 2)
+            c2 = max(one - u, tiny)                         # cos^2(d / 2)
             low = u <= half
-            z = half * rho if low else s
-            a = z * _asin_poly32(u if low else c2)
+            w = u if low else c2
+            a = np.sqrt(w) * _asin_poly32(w)                # asin(sqrt w): d / 2, or pi / 2 - d / 2
             d = two * a if low else pi - two * a
             e = d - row[j]
             sa += e * e
