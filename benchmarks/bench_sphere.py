@@ -61,6 +61,35 @@ def _timed(function, repeat: int):
     return best
 
 
+def _split(D, radius: float, space: str, embedding, repeat: int) -> dict:
+    """Where one embedding's time goes: matrix checks, default start, one kernel evaluation, the rest.
+
+    Each part is timed alone (best wall of `repeat`, with its CPU time); 'kernel_ns_per_pair_thread'
+    is one objective+gradient evaluation's CPU time per ordered pair (the kernel runs over the full
+    n x n square), i.e. the cost of a pair on one thread.
+    """
+    import numba as nb
+
+    from recognition import spherical
+    from recognition.smacof import check_distance_matrix
+    n = len(D)
+    dim = 3 if space == "s3" else 2
+    check = _timed(lambda: check_distance_matrix(D), repeat)
+    init = _timed(lambda: spherical.default_init(D, dim=dim), repeat)
+    prep = _timed(lambda: spherical._scaled_single(D, 1.0 / radius), repeat)
+    Dn32 = prep[2][0]
+    X = np.ascontiguousarray(embedding.points.T / radius, dtype=np.float32)
+    grad_a, grad_b = np.empty(X.shape), np.empty(X.shape)
+    kernel = _timed(lambda: spherical._sphere_value_grad32(X, Dn32, grad_a, grad_b), max(repeat, 5))
+    final = _timed(lambda: spherical._sphere_value(np.ascontiguousarray(embedding.points.T / radius), D, 1.0 / radius),
+                   repeat)
+    return dict(split=dict(check_wall_s=check[0], check_cpu_s=check[1], init_wall_s=init[0], init_cpu_s=init[1],
+                           prep_wall_s=prep[0], prep_cpu_s=prep[1], kernel_wall_s=kernel[0], kernel_cpu_s=kernel[1],
+                           kernel_ns_per_pair_thread=kernel[1] / n ** 2 * 1e9, final_stress_wall_s=final[0],
+                           final_stress_cpu_s=final[1], threads=nb.get_num_threads(),
+                           evaluations_cpu_s=embedding.meta["evaluations"] * kernel[1]))
+
+
 def timing(args) -> dict:
     """Embedding speed and convergence on real crops (see the module docstring)."""
     import numba as nb
@@ -86,7 +115,8 @@ def timing(args) -> dict:
                     wall, cpu, e = _timed(run, args.repeat)
                     rows.append(dict(scan=name, n=n, space=space, radius=radius, budget=budget, wall_s=wall, cpu_s=cpu,
                                      iterations=e.iterations, evaluations=e.meta["evaluations"], converged=e.converged,
-                                     stress=e.stress, stress_d=e.stress_d, message=e.meta["optimizer_message"]))
+                                     stress=e.stress, stress_d=e.stress_d, message=e.meta["optimizer_message"],
+                                     **(_split(D, radius, space, e, args.repeat) if budget == "converged" else {})))
                     print(f"{name} n={n} {space} R={radius:g} {budget}: {wall:.2f} s wall, {cpu:.2f} s CPU, "
                           f"{e.iterations} it, stress {e.stress:.6f}", file=sys.stderr, flush=True)
         for budget, its, tol in (("converged", 2000, 1e-6), ("40 iterations", 40, None)):
