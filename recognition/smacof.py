@@ -47,6 +47,8 @@ from facescan.errors import FacescanError
 SYMMETRY_RTOL = 1e-6
 # Reassociation and contraction only (no 'nnan'/'ninf': the kernels rely on exact guards).
 _FAST = {"reassoc", "contract", "arcp", "nsz"}
+# For float32 lanes (8 per AVX2 register): 1 / sqrt by rsqrt and a Newton step ('afn'); float64 keeps sqrt.
+_FAST_SINGLE = _FAST | {"afn"}
 
 # numba's OpenMP worker threads spin between parallel regions by default; on a machine shared
 # with other jobs (as here: 2 cores, many processes) the spinning steals this process's own time
@@ -312,9 +314,8 @@ def _smacof(D, X, iterations, tol, W, single=None, denom=None):
         bounds = _pair_balanced_bounds(n, 4 * nb.get_num_threads())
         sums = np.empty((len(bounds) - 1, 4, n), dtype=np.float64 if single is None else np.float32)
         partial = np.empty(len(bounds) - 1)
-        if single is not None:
-            Xs = Xc.astype(np.float32)
-            Ys = np.empty_like(Xs)
+        # The kernel's input and next input: float32 copies, or (double) the float64 arrays themselves.
+        Xs, Ys = (Xc, Yc) if single is None else (Xc.astype(np.float32), np.empty((3, n), dtype=np.float32))
     Y = np.empty_like(X)
     converged = False
     it = 0
@@ -324,10 +325,8 @@ def _smacof(D, X, iterations, tol, W, single=None, denom=None):
         if columnar:
             if it == iterations:
                 raw, d2 = _stress_kernel(D, np.ascontiguousarray(Xc[:dim].T))
-            elif single is not None:
-                raw = _guttman3_single(single, Xs, Yc, Ys, bounds, sums, partial)
             else:
-                raw = _guttman3(D, Xc[0], Xc[1], Xc[2], Yc[0], Yc[1], Yc[2], bounds, sums, partial)
+                raw = _guttman3(D if single is None else single, Xs, Yc, Ys, bounds, sums, partial)
         elif it == iterations:
             if W is None:
                 raw, d2 = _stress_kernel(D, X)
@@ -347,8 +346,7 @@ def _smacof(D, X, iterations, tol, W, single=None, denom=None):
         if it < iterations:
             if columnar:
                 Xc, Yc = Yc, Xc
-                if single is not None:
-                    Xs, Ys = Ys, Xs
+                Xs, Ys = (Xc, Yc) if single is None else (Ys, Xs)
             else:
                 X, Y = Y, X
     done = it
@@ -482,84 +480,6 @@ def _pair_balanced_bounds(n: int, chunks: int) -> np.ndarray:
     return np.unique(np.r_[0, cuts, n]).astype(np.int64)
 
 
-@nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
-def _guttman3(D, X0, X1, X2, Y0, Y1, Y2, bounds, sums, partial):
-    """Y = (1/n) B(X) X for points in (at most) 3 coordinates held as columns; returns the raw stress of X.
-
-    B is symmetric, so each pair i > j is visited once (the lower triangle: half the
-    square roots and divisions, half the reads of D) and its ratio delta / d goes to
-    both rows: row i's sums in registers, row j's into the chunk's own column sums
-    ``sums[chunk]`` (4, n), added up over chunks at the end (no write is shared
-    between threads). `bounds` (k + 1,) splits the rows into k chunks of equal pair
-    counts (`_pair_balanced_bounds`); `partial` (k,) is scratch. The inner loop starts
-    at j = 0 (aligned) and is branch-free, so it vectorizes.
-    """
-    n = X0.shape[0]
-    n_chunks = bounds.shape[0] - 1
-    for c in nb.prange(n_chunks):
-        col_r = sums[c, 0]
-        col_x = sums[c, 1]
-        col_y = sums[c, 2]
-        col_z = sums[c, 3]
-        for j in range(n):
-            col_r[j] = 0.0
-            col_x[j] = 0.0
-            col_y[j] = 0.0
-            col_z[j] = 0.0
-        s = 0.0
-        for i in range(bounds[c], bounds[c + 1]):
-            xi = X0[i]
-            yi = X1[i]
-            zi = X2[i]
-            rsum = 0.0
-            ax = 0.0
-            ay = 0.0
-            az = 0.0
-            row = D[i]
-            for j in range(i):
-                dx = xi - X0[j]
-                dy = yi - X1[j]
-                dz = zi - X2[j]
-                d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                delta = row[j]
-                e = d - delta
-                s += e * e
-                # delta / d, and 0 for coincident points.
-                r = delta / d if d > 0.0 else 0.0
-                rsum += r
-                ax += r * X0[j]
-                ay += r * X1[j]
-                az += r * X2[j]
-                col_r[j] += r
-                col_x[j] += r * xi
-                col_y[j] += r * yi
-                col_z[j] += r * zi
-            col_r[i] += rsum
-            col_x[i] += ax
-            col_y[i] += ay
-            col_z[i] += az
-        partial[c] = s
-    inv_n = 1.0 / n
-    for i in nb.prange(n):
-        rsum = 0.0
-        ax = 0.0
-        ay = 0.0
-        az = 0.0
-        for c in range(n_chunks):
-            rsum += sums[c, 0, i]
-            ax += sums[c, 1, i]
-            ay += sums[c, 2, i]
-            az += sums[c, 3, i]
-        Y0[i] = (rsum * X0[i] - ax) * inv_n
-        Y1[i] = (rsum * X1[i] - ay) * inv_n
-        Y2[i] = (rsum * X2[i] - az) * inv_n
-    return partial.sum()
-
-
-# Single precision: float32 lanes (8 per AVX2 register), 1 / sqrt by rsqrt and a Newton step ('afn').
-_FAST_SINGLE = _FAST | {"afn"}
-
-
 @nb.njit(cache=True, parallel=True, nogil=True)
 def _lower_single(D):
     """((n, n) float32 with D's strict lower triangle (upper unset), sum_{i>j} D_ij^2 in float64).
@@ -581,20 +501,29 @@ def _lower_single(D):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST_SINGLE, nogil=True)
-def _guttman3_single(D, X, Y, Xnext, bounds, sums, partial):
-    """`_guttman3` in float32: D (n, n) float32 lower triangle, X (3, n) float32 -> Y (3, n) float64, Xnext float32.
+def _guttman3(D, X, Y, Xnext, bounds, sums, partial):
+    """Y = (1/n) B(X) X for points in (at most) 3 coordinates held as rows of X (3, n); returns the raw stress of X.
 
-    Same pair loop and chunking; the pair terms and the per-chunk column sums are float32
-    (`sums` (k, 4, n) float32), the sums over chunks and the result float64. Returns the raw
-    stress of X (float32 terms, float64 over rows).
+    B is symmetric, so each pair i > j is visited once (the lower triangle of D: half the
+    square roots, half the reads of D) and its ratio delta / d goes to both rows: row i's
+    sums in registers, row j's into the chunk's own column sums ``sums[chunk]`` (4, n),
+    added up over chunks at the end (no write is shared between threads). `bounds` (k + 1,)
+    splits the rows into k chunks of equal pair counts (`_pair_balanced_bounds`); `partial`
+    (k,) is scratch. The inner loop starts at j = 0 (aligned) and is branch-free, so it
+    vectorizes.
+
+    One kernel, two precisions, by the dtype of X, Xnext and `sums` (D float32 or float64):
+    float32 runs 8 lanes with 1 / d by rsqrt and a Newton step ('afn'); float64 is the
+    reference (Xnext may then be Y itself). The sums over chunks, Y and the stress over rows
+    are float64; Xnext receives Y in X's dtype, the next iteration's input.
     """
     n = X.shape[1]
     n_chunks = bounds.shape[0] - 1
     X0 = X[0]
     X1 = X[1]
     X2 = X[2]
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
+    zero = np.zeros(1, dtype=X.dtype)[0]
+    one = np.ones(1, dtype=X.dtype)[0]
     for c in nb.prange(n_chunks):
         col_r = sums[c, 0]
         col_x = sums[c, 1]

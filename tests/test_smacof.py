@@ -130,8 +130,7 @@ def test_each_pair_once_transform_equals_the_full_one(n):
     assert bounds[0] == 0 and bounds[-1] == n and (np.diff(bounds) > 0).all()
     Xc = np.ascontiguousarray(X.T)
     Yc = np.empty_like(Xc)
-    raw = smacof._guttman3(D, Xc[0], Xc[1], Xc[2], Yc[0], Yc[1], Yc[2], bounds, np.empty((len(bounds) - 1, 4, n)),
-                           np.empty(len(bounds) - 1))
+    raw = smacof._guttman3(D, Xc, Yc, Yc, bounds, np.empty((len(bounds) - 1, 4, n)), np.empty(len(bounds) - 1))
     assert np.isfinite(Yc).all()
     assert np.allclose(Yc.T, Y_full, rtol=1e-12, atol=1e-12 * np.abs(Y_full).max())
     assert raw == pytest.approx(raw_full, rel=1e-12)
@@ -156,14 +155,13 @@ def test_single_precision_transform_matches_the_double_one():
     bounds = smacof._pair_balanced_bounds(n, 6)
     Xc = np.ascontiguousarray(X.T)
     Y = np.empty_like(Xc)
-    raw = smacof._guttman3(D, Xc[0], Xc[1], Xc[2], Y[0], Y[1], Y[2], bounds, np.empty((len(bounds) - 1, 4, n)),
-                           np.empty(len(bounds) - 1))
+    raw = smacof._guttman3(D, Xc, Y, Y, bounds, np.empty((len(bounds) - 1, 4, n)), np.empty(len(bounds) - 1))
     lower, half_sum = smacof._lower_single(D)
     assert lower.dtype == np.float32 and np.array_equal(np.tril(lower, -1), np.tril(D, -1).astype(np.float32))
     assert half_sum == pytest.approx(0.5 * (D ** 2).sum(), rel=1e-12)
     Ys = np.empty_like(Xc)
     Xnext = np.empty((3, n), dtype=np.float32)
-    raw_s = smacof._guttman3_single(lower, Xc.astype(np.float32), Ys, Xnext, bounds,
+    raw_s = smacof._guttman3(lower, Xc.astype(np.float32), Ys, Xnext, bounds,
                                     np.empty((len(bounds) - 1, 4, n), dtype=np.float32), np.empty(len(bounds) - 1))
     assert np.isfinite(Ys).all() and np.array_equal(Xnext, Ys.astype(np.float32))
     assert np.abs(Ys - Y).max() < 1e-5 * np.abs(Y).max()
