@@ -25,6 +25,10 @@ def _arcs(U):
     return d
 
 
+def _normalized(X):
+    return X / np.linalg.norm(X, axis=1, keepdims=True)
+
+
 def _objective_slow(U, Dn, normalized):
     """Stress from the definitions with arccos (the slow, obvious reference)."""
     d = _arcs(U)
@@ -153,7 +157,7 @@ def test_scaled_single_copy_and_normalization():
     D = rng.random((130, 130)) * 150.0
     out, half_sum = spherical._scaled_single(D, 1.0 / 75.0)
     assert out.dtype == np.float32 and out.shape == D.shape
-    assert np.array_equal(out, (D / 75.0).astype(np.float32)) or np.abs(out - D / 75.0).max() < 1e-6
+    assert np.abs(out - D / 75.0).max() <= 2.5e-7                    # float32 rounding of values < 2
     assert half_sum == pytest.approx(0.5 * ((D / 75.0) ** 2).sum(), rel=1e-12)
 
 
@@ -170,9 +174,6 @@ def test_reported_stress_is_float64_and_consistent_with_sphere_stress():
     assert e.raw_stress == pytest.approx(A_ref * 100.0 ** 2, rel=1e-9)
     assert e.converged
 
-
-def _normalized(X):
-    return X / np.linalg.norm(X, axis=1, keepdims=True)
 
 
 def _cap_on_sphere(rng, n, m, radius, spread):
