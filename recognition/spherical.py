@@ -406,24 +406,18 @@ def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memor
     # on a busy 2-core machine, its waiting threads cost more CPU than the objective.
     y = y0.copy()
     f, g = f0, g0.copy()
-    s_list, t_list, rho_list = [], [], []
+    # The newest `count` (step, gradient change) pairs in ring buffers, slot `head` next to fill;
+    # the two-loop recursion over them is one compiled call (as Python loops over lists of
+    # arrays it cost ~0.4 ms of single-threaded time per iteration).
+    steps_mem, changes_mem = np.empty((memory, y.size)), np.empty((memory, y.size))
+    rho_mem = np.empty(memory)
+    count = head = 0
     step = 1.0 / max(float(np.sqrt(_dot(g, g))), 1e-300)     # first step: unit length along -g
     for it in range(1, iterations + 1):
-        # Two-loop recursion: p = -H g.
-        q = g.copy()
-        alphas = []
-        for s_k, t_k, r_k in zip(reversed(s_list), reversed(t_list), reversed(rho_list)):
-            a_k = r_k * _dot(s_k, q)
-            alphas.append(a_k)
-            q -= a_k * t_k
-        if s_list:
-            q *= _dot(s_list[-1], t_list[-1]) / _dot(t_list[-1], t_list[-1])
-        for (s_k, t_k, r_k), a_k in zip(zip(s_list, t_list, rho_list), reversed(alphas)):
-            q += (a_k - r_k * _dot(t_k, q)) * s_k
-        p = -q
+        p = _two_loop(g, steps_mem, changes_mem, rho_mem, count, head)   # p = -H g
         slope = _dot(g, p)
         if not slope < 0:                                # lost descent: restart from steepest descent
-            s_list.clear(), t_list.clear(), rho_list.clear()
+            count = 0
             p = -g
             slope = _dot(g, p)
             step = 1.0 / max(float(np.sqrt(-slope)), 1e-300)
@@ -443,9 +437,9 @@ def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memor
         t_k = g_new - g
         curvature = _dot(s_k, t_k)
         if curvature > 1e-12 * float(np.sqrt(_dot(s_k, s_k) * _dot(t_k, t_k))):
-            s_list.append(s_k), t_list.append(t_k), rho_list.append(1.0 / curvature)
-            if len(s_list) > memory:
-                s_list.pop(0), t_list.pop(0), rho_list.pop(0)
+            steps_mem[head], changes_mem[head], rho_mem[head] = s_k, t_k, 1.0 / curvature
+            head = (head + 1) % memory
+            count = min(count + 1, memory)
         decrease = f - f_new
         y, f, g = y_new, f_new, g_new
         record(last["A"], last["f"])
@@ -458,6 +452,40 @@ def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memor
 def _history_row(f, radius, denom, A):
     """(raw mm^2, objective, stress normalized by sum delta^2) from the kernel's A (unit sphere)."""
     return A * radius ** 2, f, A / denom
+
+
+@nb.njit(cache=True, fastmath=_FAST, nogil=True)
+def _two_loop(g, steps, changes, rho, count, head):
+    """p = -H g, H the L-BFGS inverse-Hessian estimate from the `count` newest pairs (1-D float64 out).
+
+    steps, changes : (memory, N) ring buffers of s_k = y_k+1 - y_k and t_k = g_k+1 - g_k, the
+    newest in slot head - 1; rho : (memory,) 1 / <s_k, t_k>. The initial H is <s, t> / <t, t>
+    of the newest pair (Nocedal & Wright, eq. 7.20).
+    """
+    memory, size = steps.shape
+    q = g.copy()
+    alphas = np.empty(max(count, 1))
+    for k in range(count):                               # newest first
+        slot = (head - 1 - k + memory) % memory
+        a = rho[slot] * _dot(steps[slot], q)
+        alphas[k] = a
+        t = changes[slot]
+        for i in range(size):
+            q[i] -= a * t[i]
+    if count > 0:
+        newest = (head - 1 + memory) % memory
+        gamma = _dot(steps[newest], changes[newest]) / _dot(changes[newest], changes[newest])
+        for i in range(size):
+            q[i] *= gamma
+    for k in range(count - 1, -1, -1):                   # oldest first
+        slot = (head - 1 - k + memory) % memory
+        b = alphas[k] - rho[slot] * _dot(changes[slot], q)
+        s = steps[slot]
+        for i in range(size):
+            q[i] += b * s[i]
+    for i in range(size):
+        q[i] = -q[i]
+    return q
 
 
 @nb.njit(cache=True, fastmath=_FAST, nogil=True)
