@@ -290,8 +290,6 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     # mesh is the crop, no per-vertex threshold on a re-triangulated mesh.
     spacing = spacing_for(area, n_points) * POISSON_DENSITY
     grow = _margin_image(hm, coarse, margin_c)
-    from scipy import ndimage
-
     # Holes of the mask mesh (a dropped triangle) must not become holes of the crop: fill them.
     region2 = region & fill_enclosed(np.nan_to_num(grow, nan=-np.inf) >= 0.0)
     mesh = resample(hm, region2, spacing, seeds=anchors, barrier=mouth, relax_iterations=3)

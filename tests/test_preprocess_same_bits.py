@@ -3,88 +3,44 @@
 Each rewrite (numba kernels, per-column reductions, labelling instead of hole
 filling, windowed searches) is checked against the previous implementation or
 the numpy / scipy call it stands for, with exact equality: canonization
-results must not move when only the speed changes. The previous kernels are
-kept below as plain Python (verbatim but not compiled: the references run on small meshes) as references.
+results must not move when only the speed changes. The previous flip and
+edge-crossing code is kept below as the reference, verbatim but not compiled
+(plain Python on small meshes); the edge table is checked against half-edge
+counting in numpy.
 """
 
 import numpy as np
 import pytest
-from scipy import ndimage, sparse
+from scipy import ndimage
 from scipy.spatial import Delaunay, cKDTree
 
 from acquisition.surface import Surface
 from recognition import landmarks as lm
 from recognition import mask as mk
 from recognition import preprocess as pp
+from test_preprocess_kernels import _bumpy_patch
 
 
-def _patch(n=16, seed=0, steep=1.0, holes=True):
-    """A jittered grid patch, Delaunay in the plane, a bump as height (mm), optionally two holes."""
-    rng = np.random.default_rng(seed)
-    u, v = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
-    uv = np.c_[u.ravel(), v.ravel()] * 2.0 + rng.uniform(-0.6, 0.6, (n * n, 2))
-    F = Delaunay(uv).simplices.astype(np.int64)
-    if holes:
-        for c in ((10.0, 10.0), (20.0, 18.0)):
-            F = F[np.linalg.norm(uv[F].mean(1) - c, axis=1) > 3.0]
-    z = steep * 8.0 * np.exp(-((uv - uv.mean(0)) ** 2).sum(1) / 120.0) + rng.normal(scale=0.05, size=len(uv))
-    return np.c_[uv, z], F
+def _patch(seed=0, steep=1.0, holes=True):
+    """`test_preprocess_kernels._bumpy_patch` (mm) with the bump `steep` times higher and 0.05 mm noise."""
+    V, F = _bumpy_patch(n=16, seed=seed, holes=holes)
+    V[:, 2] = steep * V[:, 2] + np.random.default_rng(seed).normal(scale=0.05, size=len(V))
+    return V, F
 
 
 # ----------------------------------------------------------------------------- previous kernels (references)
 
 def _ref_edge_table(faces, n):
-    """The previous edge-table kernel (corner ids decoded by division)."""
-    m = faces.shape[0]
-    start = np.zeros(n + 1, np.int64)
-    for t in range(m):
-        for k in range(3):
-            start[faces[t, k] + 1] += 1
-    for v in range(n):
-        start[v + 1] += start[v]
-    fill = start[:-1].copy()
-    corner = np.empty(3 * m, np.int64)      # incidences grouped by vertex: 3 * triangle + corner
-    for t in range(m):
-        for k in range(3):
-            v = faces[t, k]
-            corner[fill[v]] = 3 * t + k
-            fill[v] += 1
-    ptr = np.zeros(n + 1, np.int64)
-    nbr = np.empty(6 * m, np.int64)
-    count = np.empty(6 * m, np.int32)
-    outgoing = np.empty(6 * m, np.bool_)
-    e = 0
-    for v in range(n):
-        first = e
-        for q in range(start[v], start[v + 1]):
-            t = corner[q] // 3
-            k = corner[q] % 3
-            for side in range(2):
-                x = faces[t, (k + 1) % 3] if side == 0 else faces[t, (k + 2) % 3]
-                found = -1
-                for r in range(first, e):
-                    if nbr[r] == x:
-                        found = r
-                        break
-                if found < 0:
-                    # insertion keeps the row sorted
-                    r = e
-                    while r > first and nbr[r - 1] > x:
-                        nbr[r] = nbr[r - 1]
-                        count[r] = count[r - 1]
-                        outgoing[r] = outgoing[r - 1]
-                        r -= 1
-                    nbr[r] = x
-                    count[r] = 0
-                    outgoing[r] = False
-                    found = r
-                    e += 1
-                count[found] += 1
-                if side == 0:
-                    outgoing[found] = True
-        ptr[v + 1] = e
-    return ptr, nbr[:e], count[:e], outgoing[:e]
-
+    """The edge table from half-edge counts (numpy): per vertex its sorted neighbours, how many triangles
+    hold each edge and whether one runs v -> x."""
+    half = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    both = np.concatenate([half, half[:, ::-1]])
+    pairs, count = np.unique(both, axis=0, return_counts=True)
+    directed = {tuple(e) for e in half}
+    outgoing = np.array([tuple(e) in directed for e in pairs])
+    ptr = np.r_[0, np.cumsum(np.bincount(pairs[:, 0], minlength=n))]
+    # An edge's triangles each give it once in each direction (one half-edge, one reversed): count = triangles.
+    return ptr, pairs[:, 1], count, outgoing
 
 
 def _ref_corner_angle(P, at, p, q):
@@ -102,6 +58,16 @@ def _ref_corner_angle(P, at, p, q):
 
 def _ref_orient2(uv, p, q, r):
     return (uv[q, 0] - uv[p, 0]) * (uv[r, 1] - uv[p, 1]) - (uv[q, 1] - uv[p, 1]) * (uv[r, 0] - uv[p, 0])
+
+
+def _ref_half_edge(F, m, start, out_h, u, w):
+    """The first half-edge u -> w in u's list (h = k * m + t), or -1 (the previous kernel's search)."""
+    for q in range(start[u], start[u + 1]):
+        g = out_h[q]
+        kg = g // m
+        if F[g - kg * m, (kg + 1) % 3] == w:
+            return g
+    return -1
 
 
 def _ref_flip_rounds(P, F, uv, max_rounds):
@@ -146,13 +112,7 @@ def _ref_flip_rounds(P, F, uv, max_rounds):
             b = F[t, (k + 1) % 3]
             if a >= b:
                 continue
-            twin = -1
-            for q in range(start[b], start[b + 1]):
-                g = out_h[q]
-                kg = g // m
-                if F[g - kg * m, (kg + 1) % 3] == a:
-                    twin = g
-                    break
+            twin = _ref_half_edge(F, m, start, out_h, b, a)
             if twin < 0:
                 continue
             n_interior += 1
@@ -164,20 +124,7 @@ def _ref_flip_rounds(P, F, uv, max_rounds):
                 continue
             n_ok += 1
             # The new edge c-d must not exist yet.
-            exists = False
-            for q in range(start[c], start[c + 1]):
-                g = out_h[q]
-                kg = g // m
-                if F[g - kg * m, (kg + 1) % 3] == d:
-                    exists = True
-                    break
-            if not exists:
-                for q in range(start[d], start[d + 1]):
-                    g = out_h[q]
-                    kg = g // m
-                    if F[g - kg * m, (kg + 1) % 3] == c:
-                        exists = True
-                        break
+            exists = _ref_half_edge(F, m, start, out_h, c, d) >= 0 or _ref_half_edge(F, m, start, out_h, d, c) >= 0
             cand[n_cand] = h
             twin_of[n_cand] = twin
             excess[n_cand] = ex
@@ -260,7 +207,7 @@ def _ref_edges_cross_region(rc: np.ndarray, F: np.ndarray, region: np.ndarray, s
 # ----------------------------------------------------------------------------- tests
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_edge_table_kernel_matches_the_previous_one(seed):
+def test_edge_table_kernel_matches_half_edge_counting(seed):
     V, F = _patch(seed=seed)
     for new, ref in zip(pp._edge_table(F, len(V)), _ref_edge_table(F, len(V))):
         assert np.array_equal(new, ref)
