@@ -81,12 +81,15 @@ class Stage:
     ``isolate=True`` runs it in a worker process of its own when the pipeline
     uses processes; `func` must then be picklable (a module-level function or a
     `functools.partial` of one) and so must the values it takes and gives.
+    ``yield_steps`` lowers that worker's priority further, for a stage with time
+    to spare under its budget, so stages close to theirs get the CPU first.
     """
 
     name: str
     func: Callable[[Any], Any]
     budget_s: float
     isolate: bool = False
+    yield_steps: int = 0  # an isolated stage's worker runs this many nice steps below the other workers
 
 
 @dataclass
@@ -314,12 +317,15 @@ class StageWorkers:
     capture is a chain of short waits (a serial reply, a camera frame, about 200
     per scan), light on CPU but delayed by every wake-up that has to wait for a
     busy core; processing is throughput work. So the rig never waits for
-    processing, and processing takes whatever CPU the capture leaves.
+    processing, and processing takes whatever CPU the capture leaves. A stage's
+    ``yield_steps`` put its worker further below, behind the stages with less
+    time to spare under their budgets.
     """
 
     def __init__(self, stages: Iterable[Stage], *, niceness: int = WORKER_NICENESS):
         context = multiprocessing.get_context("spawn")  # fork would copy the rig's threads and locks
-        self.processes = {s.name: StageProcess(s, context, niceness=niceness) for s in stages if s.isolate}
+        self.processes = {s.name: StageProcess(s, context, niceness=niceness + max(0, int(s.yield_steps)))
+                          for s in stages if s.isolate}
 
     def get(self, name: str) -> StageProcess | None:
         return self.processes.get(name)

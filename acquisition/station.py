@@ -78,6 +78,11 @@ PER_SCAN_TARGET_S = 5.0  # the paper's end-to-end processing; the processing bud
 
 # Stages that run in worker processes when streaming (see the module docstring).
 ISOLATED_STAGES = ("surface", "mask", "geodesics", "embedding", "signature")
+# Isolated stages with most time to spare under their budget yield the CPU to the others: streamed, the
+# CPU is nearly saturated and a stage that waits for a core waits in wall time. Measured CPU per scan
+# (bench_stream, 640x480): geodesics 0.77 s of 1.6, embedding 0.38 of 2.08, against surface 0.18 of 0.33
+# and mask 0.28 of 0.36, so a queueing delay of a few hundred ms breaks the latter, not the former.
+YIELDING_STAGES = {"geodesics": 3, "embedding": 3}
 
 
 # ------------------------------------------------------------------ the stages
@@ -286,7 +291,8 @@ class ScanStation:
                  "embedding": partial(embedding_stage, space=self.space, radius=self.radius),
                  "signature": partial(signature_stage, matcher=self.matcher_name, form_matcher=self.form_matcher_name),
                  "match": self._match}
-        return [Stage(name, funcs[name], self.budgets[name], isolate=name in ISOLATED_STAGES) for name in STAGES]
+        return [Stage(name, funcs[name], self.budgets[name], isolate=name in ISOLATED_STAGES,
+                      yield_steps=YIELDING_STAGES.get(name, 0)) for name in STAGES]
 
     # ------------------------------------------------------------------ decisions
     def decide(self, action: str, signature, *, name: str | None = None, form=None, extra=()) -> dict | None:

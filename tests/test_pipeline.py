@@ -212,6 +212,17 @@ def test_workers_yield_the_cpu_to_the_capture():
     assert WORKER_NICENESS > 0 and done[0].value[1] == min(os.nice(0) + WORKER_NICENESS, 19)
 
 
+def test_a_stage_with_time_to_spare_yields_to_the_other_workers():
+    import os
+    from acquisition.pipeline import StageWorkers
+    stages = [Stage("capture", lambda v: v, 1.0), Stage("mask", niceness, 1.0, isolate=True),
+              Stage("geodesics", niceness, 1.0, isolate=True, yield_steps=3)]
+    with StageWorkers(stages, niceness=2) as workers:
+        done = StreamingPipeline(stages, workers=workers).run([[0]])
+    base = os.nice(0)
+    assert done[0].value[1:] == [min(base + 2, 19), min(base + 5, 19)]
+
+
 def test_latency_runs_from_the_start_of_the_capture_not_from_the_queue():
     log = TimingLog(None)
     StreamingPipeline([Stage("capture", sleeper(0.05, "c"), 1.0), Stage("match", sleeper(0.0, "m"), 1.0)],

@@ -104,3 +104,15 @@ def test_default_budgets_add_up_to_the_per_scan_target():
     processing = sum(v for k, v in DEFAULT_BUDGETS.items() if k != "capture")
     assert processing == pytest.approx(PER_SCAN_TARGET_S)
     assert set(DEFAULT_BUDGETS) == set(STAGES)
+
+
+def test_stages_far_inside_their_budgets_yield_to_those_near_theirs(world, tmp_path):
+    from acquisition.rig import SimRig
+    from acquisition.station import DEFAULT_BUDGETS, YIELDING_STAGES
+    stages = {s.name: s for s in ScanStation(SimRig(world), tmp_path / "g.sqlite").stages()}
+    assert set(YIELDING_STAGES) <= set(ISOLATED_STAGES)
+    yielding = [n for n in ISOLATED_STAGES if stages[n].yield_steps > 0]
+    others = [n for n in ISOLATED_STAGES if stages[n].yield_steps == 0]
+    assert yielding and others
+    # Every yielding stage has a larger budget than every stage it yields to.
+    assert min(DEFAULT_BUDGETS[n] for n in yielding) > max(DEFAULT_BUDGETS[n] for n in others)
