@@ -69,6 +69,15 @@ costs the twins most: 12 of 66 twin probes went to the twin with 600 points, 4-6
 So `default_matcher('rigid')` is 'rigid-lts'. Fused with 'rigid-upper' (per-probe normalized scores,
 cross-validated weights, `evaluation.cross_validated_fusion`) the errors left are nearly all twins.
 
+Twins (session 3, db30 crops of N = 1500, landmark frame, 6 mm bins): the twin's neutral differs from
+the subject's by 0.37 mm RMS on the forehead and brows, 0.56 on the eyes and nose bridge, 0.67 on nose
+and cheeks, 0.98 around the mouth and 0.73 on the chin, while expressions leave median residuals after
+rigid-lts alignment of 0.12, 0.19, 0.30, 0.60 and 1.68 mm there: the upper face separates twins
+(signal/noise about 3) and the lower face, where they differ most, is swamped by the expression (0.4
+on the chin). What helped was density: on the 156 twin probes rigid-lts took 10 for the twin on crops
+of N = 1500 and 6 on N = 2500 (trim 0.3: 9, 0.5: 10; a common-frame differential test against both
+candidates: 7-17 by its selection rule, not better). Hence `RIGID_POINTS`.
+
 `dissimilarity_matrix(matcher, probes, gallery)` fills a (P, G) matrix, vectorized for vector
 signatures. Signatures carry the options they were made with in ``meta``; comparing signatures of
 different matchers or options raises `FacescanError`.
