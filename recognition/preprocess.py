@@ -789,6 +789,16 @@ def keep_main_pieces(surface: Surface, *, min_fraction: float = 0.05, edge_table
 
     The same `surface` object comes back when nothing is dropped. `edge_table`: `_mesh_edges` of its faces.
     """
+    out, dropped, _ = _keep_main_pieces(surface, min_fraction=min_fraction, edge_table=edge_table)
+    return out, dropped
+
+
+def _keep_main_pieces(surface: Surface, *, min_fraction: float, edge_table=None):
+    """`keep_main_pieces`, also giving the edge table of the result when `edge_table` is given (else None).
+
+    Whole pieces (and unused vertices) go, so every kept vertex keeps all its neighbours: the result's table
+    is the kept rows of `edge_table` with the neighbours renumbered (the same arrays `_mesh_edges` gives).
+    """
     n, label = face_components(surface, edge_table=edge_table)
     used = np.zeros(surface.n_vertices, bool)
     used[surface.faces.ravel()] = True
@@ -796,7 +806,17 @@ def keep_main_pieces(surface: Surface, *, min_fraction: float = 0.05, edge_table
     keep_piece = size >= min_fraction * size.max()
     keep = keep_piece[label] & used
     dropped = int((size[~keep_piece] > 0).sum())
-    return (submesh(surface, keep) if not keep.all() else surface), dropped
+    if keep.all():
+        return surface, dropped, edge_table
+    table = None
+    if edge_table is not None:
+        ptr, nbr, count, outgoing = edge_table
+        degree = np.diff(ptr)
+        entries = np.repeat(keep, degree)
+        renumber = np.cumsum(keep) - 1
+        table = (np.r_[0, np.cumsum(degree[keep])].astype(ptr.dtype), renumber[nbr[entries]],
+                 count[entries], outgoing[entries])
+    return submesh(surface, keep), dropped, table
 
 
 def clean(surface: Surface, *, min_points: int = MIN_POINTS, spike_min_mm: float = SPIKE_MIN_MM,
@@ -833,8 +853,7 @@ def clean(surface: Surface, *, min_points: int = MIN_POINTS, spike_min_mm: float
     check_scan(surface, min_points=min_points)
     # The edge table of the de-spiked mesh serves the next steps as long as they leave the mesh as it is.
     out, spikes, table = _remove_spikes(surface, min_mm=spike_min_mm, sigmas=spike_sigmas, rounds=2)
-    kept, pieces = keep_main_pieces(out, min_fraction=min_piece_fraction, edge_table=table)
-    out, table = kept, (table if kept is out else None)
+    out, pieces, table = _keep_main_pieces(out, min_fraction=min_piece_fraction, edge_table=table)
     out, holes = fill_holes(out, max_perimeter_mm=max_hole_perimeter_mm, edge_table=table)
     out = smooth(out, iterations=smoothing_iterations)
     out.pixel = None

@@ -283,6 +283,10 @@ def test_shared_edge_table_gives_the_same_pieces_and_holes():
     kept, dropped = pp.keep_main_pieces(s, edge_table=table)
     ref_kept, ref_dropped = pp.keep_main_pieces(s)
     assert dropped == ref_dropped == 1 and np.array_equal(kept.faces, ref_kept.faces)
+    # The kept mesh's table, carried over from the one given, is the table built afresh.
+    _, _, carried = pp._keep_main_pieces(s, min_fraction=0.05, edge_table=table)
+    for a, b in zip(carried, pp._mesh_edges(kept.faces, kept.n_vertices)):
+        assert np.array_equal(a, b) and a.dtype == b.dtype
     filled, n = pp.fill_holes(ref_kept, max_perimeter_mm=40.0, edge_table=pp._mesh_edges(ref_kept.faces))
     ref_filled, ref_n = pp.fill_holes(ref_kept, max_perimeter_mm=40.0)
     assert n == ref_n == 2 and np.array_equal(filled.faces, ref_filled.faces)
