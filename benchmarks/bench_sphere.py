@@ -23,9 +23,12 @@ rigid 24.29 / 19.52 %, rigid-upper 4.29 / 0.66 %, r3-moments-mesh 82.38 / 38.83 
 s3-moments 79.05 / 35.71 %, s3-aligned 78.10 / 38.92 %, s3-disc 26.67 / 15.24 %, s2-alm 80.00 / 35.71 %,
 s2-band 84.76 / 39.05 %, s2-pca-alm 79.52 / 33.99 %; with the shared albedo s2-alm 83.81 / 40.20 %,
 s2-band 90.00 / 42.92 %, s2-pca-alm 83.33 / 38.10 %; CV fusion rigid-upper + s3-disc 1.90 / 1.90 %,
-rigid-upper + r3-best + s2-alm 2.38 / 2.45 %. Timing (N ~ 2450-2480, 3 db30 crops, 2 threads, load average
-~11 on 2 cores): S^3 to convergence 1.0-1.7 CPU-s (24-45 L-BFGS iterations), 2.4-3.6 s wall; at 40 iterations
-the same stress to 4 digits; R^3 SMACOF converged 1.2-1.9 CPU-s (98-164 iterations), at 40 iterations within 0.3 %.
+rigid-upper + r3-best + s2-alm 2.38 / 2.45 %. Timing (`--timing --timing-radii 100`, N = 2418-2436, the 3 default
+db30 crops, 2 numba threads, load average ~10 on the 2 cores, so compare CPU): S^3 to convergence 0.50-0.88 CPU-s
+(18-34 L-BFGS iterations, 19-37 evaluations; session start: 0.71-1.34 CPU-s with the same iterations and stresses);
+one evaluation 20 ms CPU = 3.4 ns per ordered pair per thread; around it, matrix checks 0.03, classical-MDS start
+0.05, float32 scaled copy 0.007 and the float64 reported stress 0.025 CPU-s. S^2 0.23-0.25 CPU-s (6-7 iterations).
+R^3 SMACOF converged 0.7-1.7 CPU-s (98-269 iterations), at 40 iterations within 0.5 %.
 
 Usage: nice -n 5 python benchmarks/bench_sphere.py --timing [--timing-scans s000_e06,s007_e13] > timing.json
        nice -n 5 python benchmarks/bench_sphere.py --systems --dataset DIR --cache DIR --points 1500
