@@ -25,7 +25,8 @@ s2-band 84.76 / 39.05 %, s2-pca-alm 79.52 / 33.99 %; with the shared albedo s2-a
 s2-band 90.00 / 42.92 %, s2-pca-alm 83.33 / 38.10 %; CV fusion rigid-upper + s3-disc 1.90 / 1.90 %,
 rigid-upper + r3-best + s2-alm 2.38 / 2.45 %. Timing (`--timing --timing-radii 100`, N = 2418-2436, the 3 default
 db30 crops, 2 numba threads, load average ~10 on the 2 cores, so compare CPU): S^3 to convergence 0.50-0.88 CPU-s
-(18-34 L-BFGS iterations, 19-37 evaluations; session start: 0.71-1.34 CPU-s with the same iterations and stresses);
+(18-34 L-BFGS iterations, 19-37 evaluations; the session-start code on the same distance matrices: 0.71-1.34 CPU-s,
+the same iterations and stresses);
 one evaluation 20 ms CPU = 3.4 ns per ordered pair per thread; around it, matrix checks 0.03, classical-MDS start
 0.05, float32 scaled copy 0.007 and the float64 reported stress 0.025 CPU-s. S^2 0.23-0.25 CPU-s (6-7 iterations).
 R^3 SMACOF converged 0.7-1.7 CPU-s (98-269 iterations), at 40 iterations within 0.5 %.
