@@ -919,6 +919,13 @@ def _flip_to_delaunay(P: np.ndarray, F: np.ndarray, uv: np.ndarray, max_rounds: 
 
 
 @numba.njit(cache=True, nogil=True)
+def _corner_dot(P, at, p, q):
+    """Dot product of the edges from vertex `at` to p and to q (3-D), as `_corner_cos` computes it."""
+    return ((P[p, 0] - P[at, 0]) * (P[q, 0] - P[at, 0]) + (P[p, 1] - P[at, 1]) * (P[q, 1] - P[at, 1])
+            + (P[p, 2] - P[at, 2]) * (P[q, 2] - P[at, 2]))
+
+
+@numba.njit(cache=True, nogil=True)
 def _corner_cos(P, at, p, q):
     """Cosine (clipped to [-1, 1]) of the angle at vertex `at` between the edges to p and q (3-D)."""
     x0 = P[p, 0] - P[at, 0]
@@ -1006,10 +1013,14 @@ def _flip_rounds(P, F, uv, max_rounds):
                 g_t = out_t[tq]
                 g_k = out_k[tq]
                 d = F[g_t, 2 if g_k == 0 else (0 if g_k == 1 else 1)]
+                # The angles at c and d sum past 180 degrees only if cos_c + cos_d < 0 (arccos decreases), so the
+                # arccos (the costly part) is needed only then, and not at all when both angles are acute (both
+                # dot products > 0, the usual case: no square roots either); the excess compared is computed
+                # exactly as ever.
+                if _corner_dot(P, c, a, b) > 0.0 and _corner_dot(P, d, a, b) > 0.0:
+                    continue
                 cos_c = _corner_cos(P, c, a, b)
                 cos_d = _corner_cos(P, d, a, b)
-                # The angles at c and d sum past 180 degrees only if cos_c + cos_d < 0 (arccos decreases), so the
-                # arccos (the costly part) is needed only then; the excess compared is computed exactly as ever.
                 if cos_c + cos_d > 0.0:
                     continue
                 ex = np.arccos(cos_c) + np.arccos(cos_d) - np.pi
