@@ -52,21 +52,19 @@ CROP_RADIUS_MM = 90.0
 def make_crop(model, row, expression, target_n):
     """(vertices (n, 3) mm, faces (m, 3), nose-tip index) of an isotropically remeshed face crop."""
     import gpytoolbox as gp
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+
+    from recognition.preprocess import face_components
 
     w = np.random.default_rng(0).normal(size=(3, 20))[row]
     V = model.shape(w, expression)
     F = model.triangles[(model.triangles <= model.narrow_face_last_vertex).all(axis=1)]
     nose = V[model.nose_tip_vertex]
     F = F[(np.linalg.norm(V - nose, axis=1) < CROP_RADIUS_MM)[F].all(axis=1)]
-    graph = coo_matrix((np.ones(F.size), (F.ravel(), np.roll(F, 1, axis=1).ravel())), shape=(len(V), len(V)))
-    _, label = connected_components(graph, directed=False)
-    F = F[label[F[:, 0]] == np.bincount(label[F.ravel()]).argmax()]
-    used = np.unique(F)
-    remap = np.full(len(V), -1)
-    remap[used] = np.arange(len(used))
-    V, F = V[used], remap[F]
+    # The largest connected piece (the ball also catches bits of the eyelids), compacted.
+    piece = Surface(V, F)
+    _, label = face_components(piece)
+    piece = piece.submesh(label == np.bincount(label[F.ravel()]).argmax())
+    V, F = piece.vertices, piece.faces
     area = 0.5 * gp.doublearea(V, F).sum()
     h = math.sqrt(4 * area / math.sqrt(3) / (2 * target_n))
     for _ in range(3):
