@@ -16,6 +16,8 @@ Systems (one canonization per scan, cached; geometry only: no texture is used by
   r3-upper         the same for the sellion disc                                           'disc-upper'
   fusion-rigid     rigid-upper + rigid-lts                       score fusion (below), surfaces only
   fusion-all       rigid-upper + rigid-lts + r3-best             the same with the canonical form
+  rerank-rigid     rigid-upper over the gallery, its top 3 re-ordered by rigid-lts + rigid-upper (raw mm): the
+                   cheaper deployment of fusion-rigid (matcher 'rerank-rigid'; G + 3 pairs per probe, not 2 G)
   (fusion-core, fusion-upper, fusion-wide: other mixtures, see FUSIONS)
 Fusion: every score matrix normalized per probe (median and MAD over the gallery), weights learned by
 subject-disjoint 3-fold cross-validation (evaluation.cross_validated_fusion): no test subject is ever trained on.
@@ -30,6 +32,18 @@ the code of commit eec95a1; `--points 1500 --expressions 1,3,5,7,9,11,13,15,17,1
 rigid 15.4 / 13.7 / 6.0 %, rigid-lts 2.6 / 2.1 / 2.2 %, rigid-core 14.9 / 12.3 / 7.4 %, rigid-upper 4.6 / 5.4 / 3.1 %,
 r3-moments 81.8 / 35.6 / 31.3 %, r3-moments-mesh 73.6 / 32.4 / 30.8 %, r3-best ('disc') 32.6 / 15.9 / 13.5 %,
 fusion-rigid 1.8 / 1.8 % (7 errors, all twins), fusion-all 2.1 / 2.2 % (8, all twins).
+
+When every system asked for is rigid, only the crops are made (no geodesics, no embedding).
+--pinned-cache DIR uses the forms in DIR whatever canonization code made them (recorded in the JSON's form_cache
+with the code versions used), so matchers can be compared on one fixed set of crops while that code changes.
+
+Measured (session 3, 08:19 UTC; all 780 probes of db30, crops of N = 2500 made by the code of commit 172c7a4
+(canonization code version d596063bb0f7, pinned: `--pinned-cache`), rigid systems only, load 6-11 on 2 cores,
+46.6 min wall, 1248 CPU-s; `--points 2500 --systems rigid-lts,rigid-upper,fusion-rigid,rerank-rigid`),
+rank-1 / EER / EER-pn, twin errors of all errors:
+rigid-lts 1.03 / 1.92 / 2.05 % (6 of 8), rigid-upper 2.69 / 4.09 / 2.82 % (11 of 21),
+fusion-rigid 0.77 / 1.50 / 1.50 % (6 of 6; the matcher 'fusion-rigid', fixed equal weights, 0.64 / 1.50 %, 4 of 5),
+rerank-rigid 0.77 / 2.85 % (6 of 6). Same systems on N = 1500 crops (session 2): fusion-rigid 1.15 / 1.54 %.
 
 Usage: python benchmarks/bench_recognition.py --dataset DIR [--plots DIR] [--cache DIR] [--points N]
        [--limit-subjects N] [--limit-expressions K | --expressions e01,e05,...] [--systems rigid,...]
@@ -275,8 +289,9 @@ def main() -> int:
                forms="crops only (rigid systems)" if crops_only else "R^3 canonical forms (with their crops)",
                expressions=sorted({s.get("expression") for s in scans}), canonization_failures=failures,
                canonize_wall_s=canonize_wall, form_cache=form_cache, best_system=best,
-               targets=dict(best_rank1_error=0.02, best_eer=0.03, eer_used="eer_probe_normalized",
-                            met=bool(results[best]["rank1_error"] <= 0.02 and results[best]["eer_probe_normalized"] <= 0.03)),
+               targets={issue: dict(best_rank1_error=r1, best_eer=e, eer_used="eer_probe_normalized",
+                                    met=bool(results[best]["rank1_error"] <= r1 and results[best]["eer_probe_normalized"] <= e))
+                        for issue, r1, e in (("issue 2", 0.02, 0.03), ("issue 5", 0.01, 0.02))},
                paper=dict(s3_rank1_error=0.0548, s3_eer=0.0709), systems=results, canonical_forms_help=helps,
                plots=args.plots)
     json.dump(out, sys.stdout, indent=2)
