@@ -30,10 +30,10 @@ Fewer marches (``method='fast'``, the default)
    vertex), and its march stops once those are final: central marches stop early, ~24 %
    of the pops saved. Those pairs keep the responsible march's value (one side, not the
    mean of both).
-Measured on 6 db30 crops (n = 2409-2509) against exact MMP from 20 sources: mean relative
-error 0.355 / 0.339 / 0.310 % fast against 0.358 / 0.338 / 0.309 % full (99th percentile
-1.31-1.38 % against 1.25); fast differs from full by 0.05 % on average; 0.69 against 1.05
-CPU-seconds per crop.
+Measured on 6 db30 crops (n = 2409-2509; ``benchmarks/bench_canonize.py --accuracy 6``)
+against exact MMP from 20 sources each: mean relative error 0.30-0.43 % fast (mean 0.385 %)
+against 0.30-0.44 % full (0.381 %), 99th percentile 1.2-1.8 % against 1.2-2.2 %; fast differs
+from full by 0.05-0.07 % on average; 0.68 against 1.11 CPU-seconds per crop.
 
 Measured (``benchmarks/bench_embeddings.py``) against pygeodesic's exact MMP
 geodesics on the same isotropically remeshed ICT face crops (90 mm around the

@@ -16,7 +16,8 @@ Unweighted in R^1..R^3 (canonical forms), the transform runs by default in singl
 precision on a float32 copy of D's lower triangle (``precision='single'``: rsqrt, 8 lanes
 per AVX2 register, half the memory traffic); the final stress is recomputed in float64.
 Measured on db30 crops (n ~ 2450, 40 iterations): raw stress equal to the float64 path to
-2e-9 relative, points to 1e-4 mm, 6 against 10 CPU-ms per iteration.
+2e-9 relative, points to 1e-4 mm; 4.8 CPU-ms per iteration against 10 for the float64
+one-row kernel of before (rows are also taken in pairs, see `_guttman3`).
 
 Initialization is classical (Torgerson) MDS unless `init` is given (Lanczos on the
 double-centred squared distances, matrix-free: ~18 products at n = 2500).
