@@ -506,6 +506,14 @@ def _lower_single(D):
     return out, sq.sum()
 
 
+@nb.njit(cache=True, inline="always", fastmath=_FAST_SINGLE)
+def _pair_terms(dx, dy, dz, delta, zero, one):
+    """(delta / d, d - delta) of one pair from its coordinate differences; the ratio is 0 for coincident points."""
+    d2 = dx * dx + dy * dy + dz * dz
+    inv = one / math.sqrt(d2) if d2 > zero else zero
+    return delta * inv, d2 * inv - delta
+
+
 @nb.njit(cache=True, parallel=True, fastmath=_FAST_SINGLE, nogil=True)
 def _guttman3(D, X, Y, Xnext, bounds, sums, partial):
     """Y = (1/n) B(X) X for points in (at most) 3 coordinates held as rows of X (3, n); returns the raw stress of X.
@@ -568,24 +576,9 @@ def _guttman3(D, X, Y, Xnext, bounds, sums, partial):
                 xj = X0[j]
                 yj = X1[j]
                 zj = X2[j]
-                dx = xa - xj
-                dy = ya - yj
-                dz = za - zj
-                d2 = dx * dx + dy * dy + dz * dz
-                # 1 / d, and 0 for coincident points (their ratio delta / d is taken as 0).
-                inv = one / math.sqrt(d2) if d2 > zero else zero
-                delta = row_a[j]
-                e = d2 * inv - delta
-                r1 = delta * inv
-                dx = xb - xj
-                dy = yb - yj
-                dz = zb - zj
-                d2 = dx * dx + dy * dy + dz * dz
-                inv = one / math.sqrt(d2) if d2 > zero else zero
-                delta = row_b[j]
-                f = d2 * inv - delta
+                r1, e = _pair_terms(xa - xj, ya - yj, za - zj, row_a[j], zero, one)
+                r2, f = _pair_terms(xb - xj, yb - yj, zb - zj, row_b[j], zero, one)
                 sab += e * e + f * f
-                r2 = delta * inv
                 ra += r1
                 axa += r1 * xj
                 aya += r1 * yj
@@ -599,15 +592,8 @@ def _guttman3(D, X, Y, Xnext, bounds, sums, partial):
                 col_y[j] += r1 * ya + r2 * yb
                 col_z[j] += r1 * za + r2 * zb
             # The pair (b, a) itself.
-            dx = xb - xa
-            dy = yb - ya
-            dz = zb - za
-            d2 = dx * dx + dy * dy + dz * dz
-            inv = one / math.sqrt(d2) if d2 > zero else zero
-            delta = row_b[a]
-            e = d2 * inv - delta
+            r, e = _pair_terms(xb - xa, yb - ya, zb - za, row_b[a], zero, one)
             sab += e * e
-            r = delta * inv
             ra += r
             axa += r * xb
             aya += r * yb
