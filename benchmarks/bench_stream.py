@@ -23,6 +23,12 @@ process and the worker processes have paid their imports and kernel loads
 before anything is measured.
 
     python benchmarks/bench_stream.py --spp 1 --subjects 4 --runs 12 --out /tmp/stream
+
+Measured (session 3, 640x480, spp 1, 12 scans per mode, 12/12 identified in every run; the
+machine shared with other work): CPU per scan, all processes, 5.1 (streaming) / 4.9 (sequential)
+CPU-s before the renderer's thin textures and lookup shading, 2.5-2.7 after (the main process,
+which captures and renders, 3.2 -> 1.0). Throughput ratio streaming/sequential 1.52 at load 3.4-4
+(2.05 vs 3.13 s per scan), 1.35 at load 1.4-4, 1.03 at load 5-8: wall figures follow the load.
 """
 
 from __future__ import annotations
