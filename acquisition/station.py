@@ -46,11 +46,16 @@ from acquisition.pipeline import WORKER_NICENESS, Stage, StageWorkers, Streaming
 from acquisition.surface import RangeGrid, Surface
 from facescan.errors import FacescanError
 
-# The decision matcher: the best single system measured on the simulated database (db30, 330
-# expressive probes, benchmarks/bench_recognition.py): rigid ICP on the 45 mm geodesic disc around the
-# sellion, rank-1 error 5.8 %, EER 4.85 % (whole-crop rigid ICP: 20.6 % / 16.2 %). The best canonical-
-# form signature ('disc', the nose disc re-embedded in R^3) is computed and enrolled beside it.
-DECISION_MATCHER = "rigid-upper"
+# The decision matcher, measured on the simulated database (db30, all 780 expressive probes, crops of
+# N = 2500, benchmarks/bench_recognition.py): rigid ICP on the 45 mm geodesic disc around the sellion
+# over the whole gallery, its best 3 re-ordered by whole-crop trimmed ICP + the disc's residual:
+# rank-1 error 0.77 % (every error a twin), against 2.69 % for the disc alone; about 0.2 CPU-s per
+# probe against 6-10 enrolled (the fully fused 'fusion-rigid' costs 0.3-0.5 s for the same rank-1).
+# Its scores are normalized over the gallery, which needs 3 enrolled people: below that the station
+# ranks by the first stage alone (`SMALL_GALLERY`). The best canonical-form signature ('disc', the nose
+# disc re-embedded in R^3) is computed and enrolled beside it.
+DECISION_MATCHER = "rerank-rigid"
+SMALL_GALLERY = 3
 FORM_MATCHER = "disc"
 
 STAGES = ("capture", "decode", "surface", "mask", "geodesics", "embedding", "signature", "match")
@@ -316,17 +321,38 @@ class ScanStation:
             if len(gallery) == 0:
                 raise FacescanError(f"the gallery {self.gallery_path} is empty: enroll someone first")
             if action == "identify":
-                ranked = gallery.identify(signature, matrix=lambda p, g: dissimilarity_matrix(self.matcher, p, g), top=3)
+                matrix, decided_by = self._identify_matrix(len(gallery.signatures(signature.matcher)))
+                ranked = gallery.identify(signature, matrix=matrix, top=3)
                 best = ranked[0]
                 return {"action": "identify", "verdict": "IDENTIFIED", "name": best.name, "score": best.score,
-                        "ranked": [(m.name, m.score) for m in ranked], "matcher": self.matcher_name}
+                        "ranked": [(m.name, m.score) for m in ranked], "matcher": decided_by}
             if action == "verify":
                 if not name:
                     raise FacescanError("verify needs the name to verify against")
-                result = gallery.verify(name, signature, threshold=self.threshold)
+                # A cohort-normalized matcher scores the probe against everyone enrolled (its threshold is on
+                # that scale); it refuses, with what to do, a gallery too small to be a cohort.
+                cohort = getattr(self.matcher, "cohort_normalized", False)
+                result = gallery.verify(name, signature, threshold=self.threshold,
+                                        matrix=(lambda p, g: dissimilarity_matrix(self.matcher, p, g)) if cohort else None)
                 return {"action": "verify", "verdict": "ACCEPT" if result.accepted else "REJECT", "name": name,
                         "score": result.score, "threshold": result.threshold, "matcher": self.matcher_name}
         raise FacescanError(f"unknown action {action!r}: capture, enroll, identify or verify")
+
+    def _identify_matrix(self, enrolled: int):
+        """(matrix(probes, gallery) -> scores, name of what decides) for `enrolled` signatures of the matcher.
+
+        A cohort-normalized matcher needs `SMALL_GALLERY` enrolled signatures; below that the station ranks
+        by its first component alone (raw dissimilarities of the same enrolled signatures), so an
+        operator's first enrollments can already be identified.
+        """
+        from recognition.matchers import dissimilarity_matrix
+
+        matcher = self.matcher
+        if getattr(matcher, "cohort_normalized", False) and enrolled < SMALL_GALLERY:
+            first = matcher.components[0]
+            return (lambda p, g: dissimilarity_matrix(first, [matcher.split(s)[0] for s in p],
+                                                      [matcher.split(s)[0] for s in g])), first.name
+        return (lambda p, g: dissimilarity_matrix(matcher, p, g)), self.matcher_name
 
     # ------------------------------------------------------------------ the console's entry points
     def rig_status(self) -> dict:

@@ -116,3 +116,50 @@ def test_stages_far_inside_their_budgets_yield_to_those_near_theirs(world, tmp_p
     assert yielding and others
     # Every yielding stage has a larger budget than every stage it yields to.
     assert min(DEFAULT_BUDGETS[n] for n in yielding) > max(DEFAULT_BUDGETS[n] for n in others)
+
+
+@pytest.fixture(scope="module")
+def decision_signatures(tmp_path_factory, data_dir):
+    """Decision-matcher signatures of 4 subjects' neutral and expressive scans (virtual scanner, real crops)."""
+    from acquisition.station import DECISION_MATCHER
+    from acquisition.surface import read_ply
+    from recognition.canonize import canonize
+    from recognition.matchers import get_matcher
+    from sim.dataset import generate_dataset
+
+    dataset = tmp_path_factory.mktemp("decision")
+    manifest = generate_dataset(dataset, subjects=4, twins=0, expressions=1, seed=11, progress=False)
+    matcher = get_matcher(DECISION_MATCHER)
+    return {(scan["subject"], scan["expression"] == "neutral"):
+            matcher.signature(canonize(read_ply(dataset / scan["file"]), space="rigid", n_points=1200))
+            for scan in manifest["scans"]}
+
+
+def test_identify_below_a_cohort_ranks_by_the_first_stage_then_by_the_decision_matcher(world, tmp_path,
+                                                                                       decision_signatures):
+    from acquisition.rig import SimRig
+    from acquisition.station import DECISION_MATCHER, SMALL_GALLERY
+
+    signatures = decision_signatures
+    with ScanStation(SimRig(world), tmp_path / "g.sqlite", threshold=0.0) as station:
+        assert station.matcher_name == DECISION_MATCHER == "rerank-rigid"
+        for subject in range(4):
+            station.decide("enroll", signatures[(subject, True)], name=f"p{subject}")
+            for probe_subject in range(subject + 1):
+                result = station.decide("identify", signatures[(probe_subject, False)])
+                assert result["name"] == f"p{probe_subject}", result
+                expected = "rigid-upper" if subject + 1 < SMALL_GALLERY else "rerank-rigid"
+                assert result["matcher"] == expected
+        # A full cohort: verification is on the normalized scale, the right name scores below every other.
+        own = station.decide("verify", signatures[(2, False)], name="p2")["score"]
+        others = [station.decide("verify", signatures[(2, False)], name=f"p{k}")["score"] for k in (0, 1, 3)]
+        assert own < min(others)
+
+
+def test_verify_with_a_cohort_matcher_refuses_a_gallery_too_small_to_normalize(world, tmp_path, decision_signatures):
+    from acquisition.rig import SimRig
+
+    with ScanStation(SimRig(world), tmp_path / "g.sqlite", threshold=0.0) as station:
+        station.decide("enroll", decision_signatures[(0, True)], name="p0")
+        with pytest.raises(FacescanError, match=">= 3 gallery"):
+            station.decide("verify", decision_signatures[(0, False)], name="p0")
