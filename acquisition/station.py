@@ -123,7 +123,9 @@ def embed_crop(crop, landmarks, distances: np.ndarray, *, space: str = "r3", rad
     from recognition.canonize import assemble_form, embed_stage
 
     anchor = dict(crop.landmarks).get("nose_tip")
-    embedding = embed_stage(distances, space=space, radius=radius, anchor=anchor)
+    # The distances come straight from the geodesics stage (symmetric, finite, zero diagonal by
+    # construction), so the Euclidean embedder's matrix checks (~25 ms at N = 2500) are skipped.
+    embedding = embed_stage(distances, space=space, radius=radius, anchor=anchor, check=False)
     return assemble_form(crop, landmarks, embedding, space=space, radius=radius)
 
 
