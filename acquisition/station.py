@@ -52,10 +52,9 @@ from facescan.errors import FacescanError
 # rank-1 error 0.77 % (every error a twin), against 2.69 % for the disc alone; about 0.2 CPU-s per
 # probe against 6-10 enrolled (the fully fused 'fusion-rigid' costs 0.3-0.5 s for the same rank-1).
 # Its scores are normalized over the gallery, which needs 3 enrolled people: below that the station
-# ranks by the first stage alone (`SMALL_GALLERY`). The best canonical-form signature ('disc', the nose
+# ranks by the first stage alone (`recognition.matchers.MIN_COHORT`). The best canonical-form signature ('disc', the nose
 # disc re-embedded in R^3) is computed and enrolled beside it.
 DECISION_MATCHER = "rerank-rigid"
-SMALL_GALLERY = 3
 FORM_MATCHER = "disc"
 
 STAGES = ("capture", "decode", "surface", "mask", "geodesics", "embedding", "signature", "match")
@@ -343,14 +342,14 @@ class ScanStation:
     def _identify_matrix(self, enrolled: int):
         """(matrix(probes, gallery) -> scores, name of what decides) for `enrolled` signatures of the matcher.
 
-        A cohort-normalized matcher needs `SMALL_GALLERY` enrolled signatures; below that the station ranks
+        A cohort-normalized matcher needs `MIN_COHORT` enrolled signatures; below that the station ranks
         by its first component alone (raw dissimilarities of the same enrolled signatures), so an
         operator's first enrollments can already be identified.
         """
-        from recognition.matchers import dissimilarity_matrix
+        from recognition.matchers import MIN_COHORT, dissimilarity_matrix
 
         matcher = self.matcher
-        if getattr(matcher, "cohort_normalized", False) and enrolled < SMALL_GALLERY:
+        if getattr(matcher, "cohort_normalized", False) and enrolled < MIN_COHORT:
             first = matcher.components[0]
             return (lambda p, g: dissimilarity_matrix(first, [matcher.split(s)[0] for s in p],
                                                       [matcher.split(s)[0] for s in g])), first.name

@@ -750,11 +750,11 @@ def evaluate_forms(forms: list, scans: list[dict], matcher, *, plots_dir=None, m
     extra : dict with the arrays (scores, genuine, impostor) for plotting several systems together
     """
     import time
-    from recognition.matchers import dissimilarity_matrix
     labels = [ScanLabel.from_manifest(s) for s in scans]
     ok = [i for i, f in enumerate(forms) if f is not None]
     gallery_idx = [i for i in ok if labels[i].strength == "neutral" or labels[i].expression == "neutral"]
-    probe_idx = [i for i in ok if i not in set(gallery_idx)]
+    in_gallery = set(gallery_idx)
+    probe_idx = [i for i in ok if i not in in_gallery]
     failed_probes = [scans[i]["file"] for i, f in enumerate(forms) if f is None and labels[i].expression != "neutral"]
     if not gallery_idx or not probe_idx:
         raise FacescanError("the dataset needs a neutral (gallery) scan and at least one expressive probe that canonize")

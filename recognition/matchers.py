@@ -85,8 +85,7 @@ different matchers or options raises `FacescanError`.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from typing import Callable, Sequence
 
 import numpy as np
@@ -582,9 +581,9 @@ class FusionMatcher(Matcher):
     def matrix(self, probes, gallery) -> np.ndarray:
         from recognition.evaluation import normalize_rows
         mats = self.component_matrices(probes, gallery)
-        if self.scales is None and len(gallery) < 3:
+        if self.scales is None and len(gallery) < MIN_COHORT:
             raise FacescanError(f"an unfitted '{self.name}' normalizes each probe over the gallery, which needs "
-                                f">= 3 gallery signatures (got {len(gallery)}); fit it on a training split instead")
+                                f">= {MIN_COHORT} gallery signatures (got {len(gallery)}); fit it on a training split instead")
         total = np.zeros((len(probes), len(gallery)))
         for i, (m, w) in enumerate(zip(mats, self.weights)):
             if self.scales is not None:
@@ -593,6 +592,11 @@ class FusionMatcher(Matcher):
             else:  # per-probe robust normalization over the gallery: label-free (see evaluation.normalize_rows)
                 total += w * normalize_rows(m)
         return total
+
+
+# Scores normalized per probe over the gallery (median and MAD) mean something only against this many
+# gallery signatures.
+MIN_COHORT = 3
 
 
 class CohortFusionMatcher(FusionMatcher):
@@ -620,12 +624,16 @@ class CohortFusionMatcher(FusionMatcher):
                             "score a probe against >= 3 gallery signatures (dissimilarity_matrix, "
                             "Gallery.identify/verify with matrix=)")
 
+    def require_cohort(self, gallery) -> None:
+        """Raise a FacescanError saying what to do when `gallery` is too small to normalize a probe over."""
+        if len(gallery) < MIN_COHORT:
+            raise FacescanError(f"'{self.name}' normalizes each probe over the gallery, which needs >= {MIN_COHORT} "
+                                f"gallery signatures (got {len(gallery)}); enroll more people or use one of its "
+                                f"components ({', '.join(c.name for c in self.components)})")
+
     def matrix(self, probes, gallery) -> np.ndarray:
         from recognition.evaluation import normalize_rows
-        if len(gallery) < 3:
-            raise FacescanError(f"'{self.name}' normalizes each probe over the gallery, which needs >= 3 gallery "
-                                f"signatures (got {len(gallery)}); enroll more people or use one of its components "
-                                f"({', '.join(c.name for c in self.components)})")
+        self.require_cohort(gallery)
         mats = self.component_matrices(probes, gallery)
         return normalize_rows(sum(w * normalize_rows(m) for m, w in zip(mats, self.weights)))
 
@@ -649,9 +657,7 @@ class RerankMatcher(CohortFusionMatcher):
 
     def matrix(self, probes, gallery) -> np.ndarray:
         from recognition.evaluation import normalize_rows, rerank, top_candidates
-        if len(gallery) < 3:
-            raise FacescanError(f"'{self.name}' normalizes each probe over the gallery, which needs >= 3 gallery "
-                                f"signatures (got {len(gallery)}); enroll more people or use '{self.components[0].name}'")
+        self.require_cohort(gallery)
         first, finer = self.components
         ps, gs = [self.split(s) for s in probes], [self.split(s) for s in gallery]
         coarse = dissimilarity_matrix(first, [p[0] for p in ps], [g[0] for g in gs])

@@ -223,16 +223,17 @@ class FirmwareServer:
     def serve_forever(self) -> None:
         decoder = fr.FrameDecoder()
         while not self._stop.is_set():
-            ready, _, _ = select.select([self.master], [], [], 0.05)
-            if not ready:
-                continue
+            # `stop` may close the pty under a select, read or write: the device is gone, so serving ends.
             try:
+                ready, _, _ = select.select([self.master], [], [], 0.05)
+                if not ready:
+                    continue
                 data = os.read(self.master, 4096)
+                for command in decoder.feed(data):
+                    if not self._answer(command):
+                        return
             except OSError:
                 return
-            for command in decoder.feed(data):
-                if not self._answer(command):
-                    return
 
     def _answer(self, command: fr.Frame) -> bool:
         """Reply to one command through the fault plan; False once the firmware 'disconnects'."""
@@ -241,8 +242,8 @@ class FirmwareServer:
         if plan.disconnect_at and self.commands_seen >= plan.disconnect_at:
             os.close(self.master)
             return False
-        if plan.stall_s and self.commands_seen == plan.stall_at:
-            time.sleep(plan.stall_s)
+        if plan.stall_s and self.commands_seen == plan.stall_at and self._stop.wait(plan.stall_s):
+            return False  # stopped during the stall
         reply = self.state.handle(command)
         if rnd.random() < plan.out_of_sequence:
             reply = fr.Frame((self._last_seq) & 0xFF, reply.code, reply.payload)

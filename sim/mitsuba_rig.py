@@ -73,6 +73,11 @@ SHADOW_RAY_SLACK = 1e-4
 _MITSUBA = {}
 
 
+def _ambient_emitter() -> dict:
+    """The uniform environment of radiance 1 that the ambient frame is rendered under (a fresh dict per scene)."""
+    return {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}
+
+
 def load_mitsuba(variant: str | None = None):
     """Import Mitsuba 3 with a vectorized variant, falling back to ``scalar_rgb`` with a warning.
 
@@ -502,7 +507,7 @@ class SimulatedRig:
             mi = self._use_variant()
             emitters = {f"projector_{layout}": self._projector_dict(layout) for layout in ("columns", "rows")}
             if self._ambient_in_main_scene():
-                emitters["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}}
+                emitters["ambient"] = _ambient_emitter()
             scene = mi.load_dict({"type": "scene", "sensor": self._sensor_dict(self.spp), **emitters,
                                   "subject": self._subject})
             self._scenes["main"] = (scene, mi.traverse(scene))
@@ -515,7 +520,7 @@ class SimulatedRig:
         if light == "full" or (light == "ambient" and not self._ambient_in_main_scene()):
             if light not in self._scenes:
                 emitter = (self._projector_dict("full") if light == "full" else
-                           {"type": "constant", "radiance": {"type": "rgb", "value": [1.0, 1.0, 1.0]}})
+                           _ambient_emitter())
                 scene = mi.load_dict({"type": "scene", "sensor": self._sensor_dict(self.spp), light: emitter,
                                       "subject": self._subject})
                 self._scenes[light] = (scene, mi.traverse(scene))

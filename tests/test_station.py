@@ -138,7 +138,8 @@ def decision_signatures(tmp_path_factory, data_dir):
 def test_identify_below_a_cohort_ranks_by_the_first_stage_then_by_the_decision_matcher(world, tmp_path,
                                                                                        decision_signatures):
     from acquisition.rig import SimRig
-    from acquisition.station import DECISION_MATCHER, SMALL_GALLERY
+    from acquisition.station import DECISION_MATCHER
+    from recognition.matchers import MIN_COHORT
 
     signatures = decision_signatures
     with ScanStation(SimRig(world), tmp_path / "g.sqlite", threshold=0.0) as station:
@@ -148,7 +149,7 @@ def test_identify_below_a_cohort_ranks_by_the_first_stage_then_by_the_decision_m
             for probe_subject in range(subject + 1):
                 result = station.decide("identify", signatures[(probe_subject, False)])
                 assert result["name"] == f"p{probe_subject}", result
-                expected = "rigid-upper" if subject + 1 < SMALL_GALLERY else "rerank-rigid"
+                expected = "rigid-upper" if subject + 1 < MIN_COHORT else "rerank-rigid"
                 assert result["matcher"] == expected
         # A full cohort: verification is on the normalized scale, the right name scores below every other.
         own = station.decide("verify", signatures[(2, False)], name="p2")["score"]
