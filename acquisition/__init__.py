@@ -1,1 +1,1 @@
-"""Acquisition: coded-light patterns, decoding, triangulation, surfaces, rig drivers, the streaming pipeline and the console."""
+"""Acquisition: coded-light patterns, capture directories, decoding, triangulation, the rig protocol and its drivers."""

@@ -41,8 +41,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from acquisition.patterns import PatternSpec, parse_patterns
-from calibration.model import RigCalibration, load_calibration, save_calibration
+from facescan.acquisition.patterns import PatternSpec, parse_patterns
+from facescan.calibration.model import RigCalibration, load_calibration, save_calibration
 from facescan.errors import FacescanError
 
 CAPTURE_FORMAT = "facescan-capture"
@@ -430,8 +430,8 @@ def simulate_capture(calib: RigCalibration, spec: PatternSpec, *, plane=((0.0, 0
     """
     import cv2 as _cv2
 
-    from acquisition.patterns import generate_patterns
-    from acquisition.triangulation import camera_rays
+    from facescan.acquisition.patterns import generate_patterns
+    from facescan.acquisition.triangulation import camera_rays
 
     rng = np.random.default_rng(rng)
     W, H = calib.camera_size

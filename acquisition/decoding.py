@@ -16,7 +16,7 @@ Python loop). Per axis (columns, then rows if coded):
    modulation B = (2 / N) |sum I_n e^(i 2 pi n / N)| must exceed both
    ``min_modulation * (white - black) / 2`` and the noise floor. The period index
    comes from the Gray code, ``n = round((x_gray - P phi / 2 pi) / P)`` (see
-   `acquisition.patterns` for why P = 2 * stripe makes that robust), so
+   `facescan.acquisition.patterns` for why P = 2 * stripe makes that robust), so
    off-by-one Gray stripes at borders are fixed by the phase; a pixel whose Gray
    and phase estimates disagree by more than `max_gray_phase_residual` stripes
    is rejected.
@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numba
 import numpy as np
 
-from acquisition.patterns import PatternSpec, gray_decode
+from facescan.acquisition.patterns import PatternSpec, gray_decode
 from facescan.errors import FacescanError
 
 # Bits of `Decoded.diagnostics['reason']`: why a pixel is invalid (0 = valid).

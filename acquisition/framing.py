@@ -2,8 +2,8 @@
 
 Nothing here touches a port: `encode_frame` turns a message into bytes and a
 `FrameDecoder` turns any byte stream, garbage included, back into messages.
-The rig device (`acquisition.serial_rig`) and the emulated firmware
-(`sim.firmware`) both build on these, so the two sides cannot drift apart.
+The rig device (`facescan.acquisition.serial_rig`) and the emulated firmware
+(`facescan.sim.firmware`) both build on these, so the two sides cannot drift apart.
 """
 
 from __future__ import annotations

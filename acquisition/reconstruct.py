@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition.capture import Capture, check_calibration, read_capture
-from acquisition.decoding import Decoded, decode
-from acquisition.surface import RangeGrid, Surface
-from acquisition.triangulation import triangulate
-from calibration.model import RigCalibration, load_calibration
+from facescan.acquisition.capture import Capture, check_calibration, read_capture
+from facescan.acquisition.decoding import Decoded, decode
+from facescan.geometry.surface import RangeGrid, Surface
+from facescan.acquisition.triangulation import triangulate
+from facescan.calibration.model import RigCalibration, load_calibration
 from facescan.errors import FacescanError
 
 # Fewer valid pixels than this fraction of the image: nothing worth meshing was scanned.
@@ -80,7 +80,7 @@ def reconstruct(capture: str | Path | Capture, calib: RigCalibration | str | Pat
     Parameters
     ----------
     capture : path or Capture
-        A capture directory (see `acquisition.capture`) or one already loaded.
+        A capture directory (see `facescan.acquisition.capture`) or one already loaded.
     calib : RigCalibration, path or None
         Rig calibration; default the capture's own calibration.yaml.
     patterns : str or PatternSpec, optional

@@ -1,22 +1,22 @@
-"""Rigs: the one thing the pipeline asks of a scanner, `capture(spec) -> Capture`, in two implementations.
+"""Rigs: the one thing the pipeline asks of a scanner, `capture(spec) -> Capture`, and the hardware rig.
 
+`Rig`
+    The protocol every rig implements; the simulated rigs live in
+    `facescan.sim.rigs`, the choice by name in `facescan.station.rigs`.
 `SerialScanRig`
-    A projector/camera controller on a serial line (`acquisition.serial_rig`),
+    A projector/camera controller on a serial line (`facescan.acquisition.serial_rig`),
     real hardware or the emulated firmware (`facescan sim firmware`), plus a
     camera backend that delivers the frame of each exposure.
-`SimRig`
-    The Mitsuba rig in process (`sim.world.SimWorld`), no serial line.
 
-Both return the same `acquisition.capture.Capture` (frames in spec order, the
-spec, the calibration), which `write_capture` stores in the directory format
+Every rig returns the same `facescan.acquisition.capture.Capture` (frames in spec order,
+the spec, the calibration), which `write_capture` stores in the directory format
 `facescan reconstruct` reads. A capture is complete or it is not returned: a
 failure mid-sequence aborts the controller and raises, so no half scan is
 ever reconstructed or enrolled.
 
 Camera backends: `SimulatedCamera` reads the frames the emulated firmware
 exposed from a `FrameSpool`; `OpenCVCamera` wraps `cv2.VideoCapture` for a
-real camera (it cannot run here: no camera is attached to this machine, so only
-its error path is tested).
+real camera (only its error path is tested until a camera is attached).
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from acquisition.capture import Capture
-from acquisition.patterns import PatternSpec
-from acquisition.serial_rig import RigError, SerialRig
-from calibration.model import RigCalibration
+from facescan.acquisition.capture import Capture
+from facescan.acquisition.patterns import PatternSpec
+from facescan.acquisition.serial_rig import RigError, SerialRig
+from facescan.calibration.model import RigCalibration
 from facescan.errors import FacescanError
 
 Progress = Callable[[int, int], None] | None
@@ -194,100 +194,3 @@ class SerialScanRig:
     def close(self) -> None:
         self.device.close()
         self.camera.close()
-
-
-class SimRig:
-    """The Mitsuba rig in process: renders every pattern on the subject the world holds."""
-
-    def __init__(self, world):
-        self.name = "sim"
-        self.world = world
-        self.calibration = world.calibration
-
-    def capture(self, spec: PatternSpec, *, progress: Progress = None) -> Capture:
-        from acquisition.patterns import generate_patterns
-
-        patterns = generate_patterns(spec)
-        frames = []
-        for k in range(len(patterns)):
-            frames.append(self.world.expose(patterns, k, key=repr(spec.to_dict())))
-            if progress:
-                progress(k + 1, len(patterns))
-        frames = np.stack(frames)
-        return Capture(frames, spec, calibration=self.calibration, ground_truth=self.world.ground_truth(),
-                       meta={"rig": self.name, "subject": self.world.subject_info})
-
-    def status(self) -> dict:
-        return {"rig": self.name, "connected": True, "firmware": "in-process Mitsuba rig", "retries": 0, "faults": ""}
-
-    def close(self) -> None:
-        pass
-
-
-# ------------------------------------------------------------------ choosing a rig by name
-
-class EmulatedSerialRig(SerialScanRig):
-    """The emulated firmware on a real pty in this process, driven over the serial line like hardware.
-
-    The simulated world is shared: the host may change who stands in front of
-    the rig (`world.place`), but every frame still travels the protocol:
-    LOAD, SHOW k, TRIGGER, the camera's frame from the firmware's spool.
-    """
-
-    def __init__(self, world, *, faults=None, reply_timeout: float = 5.0, retries: int = 3, exposure_us: int = 20000):
-        import tempfile
-
-        from sim.firmware import FirmwareServer, FirmwareState
-        from sim.world import FirmwareCamera
-
-        self._spool_dir = tempfile.TemporaryDirectory(prefix="facescan-spool-")
-        spool = FrameSpool(self._spool_dir.name)
-        width, height = world.calibration.projector_size
-        state = FirmwareState(projector_width=width, projector_height=height, on_expose=FirmwareCamera(world, spool))
-        self.server = FirmwareServer(state, faults).start()
-        self.world = world
-        try:
-            super().__init__(self.server.port, SimulatedCamera(spool), world.calibration, exposure_us=exposure_us,
-                             reply_timeout=reply_timeout, retries=retries)
-        except Exception:
-            self.server.stop()
-            raise
-        self.name = f"emulated:{self.server.port}"
-
-    def close(self) -> None:
-        super().close()
-        self.server.stop()
-        self._spool_dir.cleanup()
-
-
-def open_rig(text: str, *, camera: str | None = None, calib: str | None = None, resolution=(640, 480),
-             projector=(1024, 768), spp: int = 4, faults=None):
-    """A rig from its name: 'sim' (in process), 'emulated' (firmware on a pty here) or 'serial:PORT'.
-
-    Returns (rig, world): `world` is the `sim.world.SimWorld` of a simulated rig
-    (place a subject in it before capturing), None for hardware.
-    """
-    from calibration.model import load_calibration
-
-    if text in ("sim", "emulated"):
-        from sim.world import SimWorld
-
-        world = SimWorld(resolution=resolution, projector=projector, spp=spp)
-        rig = SimRig(world) if text == "sim" else EmulatedSerialRig(world, faults=faults)
-        return rig, world
-    if text.startswith("serial:"):
-        port = text.split(":", 1)[1]
-        if not calib:
-            raise FacescanError("a serial rig needs its calibration: --calib FILE (from 'facescan calibrate', or "
-                                "'facescan sim firmware --calib-out FILE' for the emulator)")
-        if not camera:
-            raise FacescanError("a serial rig needs a camera: --camera sim:SPOOL_DIR (the emulator's) or opencv:INDEX")
-        kind, _, where = camera.partition(":")
-        if kind == "sim":
-            backend = SimulatedCamera(FrameSpool(where))
-        elif kind == "opencv":
-            backend = OpenCVCamera(int(where) if where.isdigit() else where)
-        else:
-            raise FacescanError(f"unknown camera {camera!r}: use sim:SPOOL_DIR or opencv:INDEX")
-        return SerialScanRig(port, backend, load_calibration(calib)), None
-    raise FacescanError(f"unknown rig {text!r}: use sim, emulated or serial:PORT")

@@ -1,7 +1,7 @@
 """The rig device on a serial line: commands, timeouts, bounded retries and resynchronisation.
 
 Three layers, each testable alone (the pymeasure/pyserial pattern):
-transport (a pyserial port: bytes in and out), framing (`acquisition.framing`,
+transport (a pyserial port: bytes in and out), framing (`facescan.acquisition.framing`,
 pure functions) and this device class, which turns protocol exchanges into
 method calls and every failure into a `RigError` that says which command, on
 which port, and what came back.
@@ -16,7 +16,7 @@ import time
 
 import serial
 
-from acquisition import framing as fr
+from facescan.acquisition import framing as fr
 from facescan.errors import FacescanError
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,6 @@
 """Triangulation: decoded projector coordinates + rig calibration -> points in mm in the camera frame.
 
-Conventions are those of `calibration.model.RigCalibration` (OpenCV):
+Conventions are those of `facescan.calibration.model.RigCalibration` (OpenCV):
 ``X_projector = R @ X_camera + T`` in mm, pixel centres at integers, OpenCV
 distortion models on both sides. Two methods:
 
@@ -31,9 +31,9 @@ import functools
 import numba
 import numpy as np
 
-from acquisition.decoding import Decoded, run_in_row_bands
-from acquisition.surface import RangeGrid
-from calibration.model import RigCalibration
+from facescan.acquisition.decoding import Decoded, run_in_row_bands
+from facescan.geometry.surface import RangeGrid
+from facescan.calibration.model import RigCalibration
 from facescan.errors import FacescanError
 
 
@@ -369,7 +369,7 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
     Parameters
     ----------
     decoded : Decoded
-        From `acquisition.decoding.decode`, camera-sized.
+        From `facescan.acquisition.decoding.decode`, camera-sized.
     calib : RigCalibration
         Must be for this camera size and the spec's projector size.
     method : {'column', 'ray-ray'}

@@ -7,13 +7,13 @@ Prints one JSON document:
   spacing (mean, min, max, error %) and planarity (RMS mm), over the corners
   kept and over every decoded corner, plus the seconds taken.
 - ``simulated``: a calibration target rendered with the Mitsuba rig
-  (`sim.calibration_target.render_target`, or an existing one with
+  (`facescan.sim.calibration_target.render_target`, or an existing one with
   ``--target DIR``), calibrated, compared with the rig's exact calibration
   (focal lengths %, principal points px, baseline mm, rotation deg), the
   corners found against the true corners (the board's true pose through
   the true calibration: camera and projector px, RMS and worst per-view
   mean), and a
-  face scanned with the same rig (`sim.mitsuba_rig.scan_subject`)
+  face scanned with the same rig (`facescan.sim.mitsuba_rig.scan_subject`)
   reconstructed with the calibrated parameters and with the true ones
   (median / RMS / bias of the surface error, mm).
 
@@ -37,8 +37,8 @@ if str(ROOT) not in sys.path:
 
 def real_figures(work: Path) -> dict:
     """Calibrate the three real poses and report every figure the issue names."""
-    from calibration.boards import parse_board
-    from calibration.calibrate import run_calibration
+    from facescan.calibration.boards import parse_board
+    from facescan.acquisition.rig_calibration import run_calibration
     from facescan.settings import data_file
 
     root = data_file("procam-graycode")
@@ -76,11 +76,11 @@ def real_figures(work: Path) -> dict:
 
 def simulated_figures(work: Path, *, poses: int, target: Path | None, face: Path | None) -> dict:
     """Render (or reuse) a target, calibrate it, compare with the truth, then reconstruct a face with it."""
-    from acquisition.reconstruct import reconstruct
-    from calibration.calibrate import run_calibration
-    from calibration.model import load_calibration
-    from sim.calibration_target import compare_calibrations, render_target, target_captures
-    from sim.mitsuba_rig import scan_subject
+    from facescan.acquisition.reconstruct import reconstruct
+    from facescan.acquisition.rig_calibration import run_calibration
+    from facescan.calibration.model import load_calibration
+    from facescan.sim.calibration_target import compare_calibrations, render_target, target_captures
+    from facescan.sim.mitsuba_rig import scan_subject
 
     out = {}
     if target is None:

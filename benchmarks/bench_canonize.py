@@ -18,7 +18,7 @@ they were at git revision REV and every other module as it is now (the landmarks
 are another owner's and change independently): the before/after table; --baseline-files narrows
 the modules taken from REV (e.g. only geodesics.py, smacof.py, canonize.py). --plot writes a
 timing-bar PNG (stages stacked, one bar per version, the paper's beside them). --profile-crop
-adds where the crop stage (``recognition.mask.crop_face``) spends its time on the first face
+adds where the crop stage (``facescan.recognition.mask.crop_face``) spends its time on the first face
 (cProfile, cumulative seconds of its heaviest calls). --accuracy K checks, on the first K faces,
 the geodesics against exact MMP geodesics (pygeodesic, 20 sources) for both all-pairs methods and
 the 40-iteration SMACOF in single against double precision.
@@ -59,7 +59,7 @@ TARGET_TOTAL_S = 1.0
 
 def choose_scans(dataset: Path, count: int) -> list[str]:
     """`count` scan files spread over the dataset's subjects and expressions (every k-th, offset per pick)."""
-    from recognition.evaluation import load_dataset_manifest
+    from facescan.evaluation.metrics import load_dataset_manifest
 
     scans = load_dataset_manifest(dataset)["scans"]
     step = max(1, len(scans) // count)
@@ -69,9 +69,9 @@ def choose_scans(dataset: Path, count: int) -> list[str]:
 
 def measure(dataset: Path, files: list[str], *, repeats: int, points: int, space: str) -> dict:
     """Per-stage wall times of `canonize` (all faces x repeats) and CPU seconds per canonization."""
-    from acquisition.surface import read_ply
-    from recognition import canonize as canonize_module
-    from recognition.canonize import canonize
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition import canonize as canonize_module
+    from facescan.recognition.canonize import canonize
 
     surfaces = [read_ply(dataset / f) for f in files]
     canonize(surfaces[0], space=space, n_points=points)  # warm-up (numba compilation or cache load)
@@ -98,7 +98,7 @@ def stage_cpu_seconds(surface, *, points: int, space: str) -> dict:
     """Process CPU seconds (all threads) of each stage function run alone: less load-sensitive than wall time."""
     import math
 
-    from recognition import canonize as cz
+    from facescan.recognition import canonize as cz
 
     out = {}
 
@@ -123,9 +123,9 @@ def stage_cpu_seconds(surface, *, points: int, space: str) -> dict:
 
 def measure_matching(dataset: Path, files: list[str], *, points: int, space: str, names: list[str]) -> dict:
     """Signature time per face and time per comparison for each matcher (paper: matching < 5 ms)."""
-    from acquisition.surface import read_ply
-    from recognition.canonize import canonize
-    from recognition.matchers import default_matcher, get_matcher
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition.canonize import canonize
+    from facescan.recognition.matchers import default_matcher, get_matcher
 
     forms = [canonize(read_ply(dataset / f), space=space, n_points=points) for f in files[:3]]
     out = {}
@@ -155,10 +155,10 @@ def measure_accuracy(dataset: Path, files: list[str], *, points: int, sources: i
     import numpy as np
     import pygeodesic.geodesic as pyg
 
-    from acquisition.surface import read_ply
-    from recognition.canonize import crop_scan
-    from recognition.geodesics import all_pairs
-    from recognition.smacof import embed_euclidean
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition.canonize import crop_scan
+    from facescan.recognition.geodesics import all_pairs
+    from facescan.recognition.smacof import embed_euclidean
 
     out = []
     for name in files:
@@ -189,10 +189,10 @@ def measure_accuracy(dataset: Path, files: list[str], *, points: int, sources: i
 
 def profile_crop(dataset: Path, file: str, *, points: int, top: int = 14) -> dict:
     """Cumulative seconds of the heaviest calls inside one `crop_face` (cProfile; inflates small calls)."""
-    from acquisition.surface import read_ply
-    from recognition.landmarks import find_landmarks
-    from recognition.mask import crop_face
-    from recognition.preprocess import clean
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition.landmarks import find_landmarks
+    from facescan.recognition.mask import crop_face
+    from facescan.recognition.preprocess import clean
 
     cleaned = clean(read_ply(dataset / file))
     landmarks = find_landmarks(cleaned)

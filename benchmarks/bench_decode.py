@@ -1,14 +1,14 @@
 """Decoder benchmark: agreement with OpenCV's GrayCodePattern.getProjPixel, speed-up over it, and 640x480 speed.
 
 1. Real photographs (`procam-graycode/capture_0..2`, 1280x1024 camera,
-   1024x768 projector, OpenCV layout): `acquisition.decoding.decode` on the
+   1024x768 projector, OpenCV layout): `facescan.acquisition.decoding.decode` on the
    whole image vs `getProjPixel` on `--samples` random pixels; agreement is
    the share of pixels both call valid where both give the same (column, row).
    OpenCV's time per pixel is measured on those samples, ours is the whole
    image's decode time divided by its pixel count; their ratio is the speed-up.
 2. Simulated frames: the OpenCV pattern set rendered by the Mitsuba rig
-   (`sim.mitsuba_rig.scan_subject`, 640x480) and compared the same way; if the
-   rig cannot render here, frames from `acquisition.capture.simulate_capture`
+   (`facescan.sim.mitsuba_rig.scan_subject`, 640x480) and compared the same way; if the
+   rig cannot render here, frames from `facescan.acquisition.capture.simulate_capture`
    (a sphere before a plane through a known calibration) are used and the JSON
    says so.
 3. Speed: decode + triangulation of a 640x480 capture of the default pattern
@@ -38,10 +38,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cv2  # noqa: E402
 
-from acquisition.capture import example_calibration, read_capture, simulate_capture  # noqa: E402
-from acquisition.decoding import decode  # noqa: E402
-from acquisition.patterns import default_spec, opencv_graycode_spec  # noqa: E402
-from acquisition.triangulation import camera_rays, triangulate  # noqa: E402
+from facescan.acquisition.capture import example_calibration, read_capture, simulate_capture  # noqa: E402
+from facescan.acquisition.decoding import decode  # noqa: E402
+from facescan.acquisition.patterns import default_spec, opencv_graycode_spec  # noqa: E402
+from facescan.acquisition.triangulation import camera_rays, triangulate  # noqa: E402
 from facescan import settings  # noqa: E402
 
 
@@ -82,15 +82,15 @@ def simulated_opencv_frames(tmp: Path):
     """OpenCV-layout frames at 640x480 from the Mitsuba rig, or from the analytic test double."""
     spec = opencv_graycode_spec(1024, 768)
     try:
-        from sim.mitsuba_rig import scan_subject
+        from facescan.sim.mitsuba_rig import scan_subject
         t = time.perf_counter()
         directory = scan_subject(tmp / "mitsuba_opencv", subject_seed=3, resolution=(640, 480), patterns=spec, spp=4)
         cap = read_capture(directory)
-        return cap.frames, spec, {"source": "sim.mitsuba_rig.scan_subject", "subject_seed": 3, "spp": 4,
+        return cap.frames, spec, {"source": "facescan.sim.mitsuba_rig.scan_subject", "subject_seed": 3, "spp": 4,
                                   "render_seconds": time.perf_counter() - t}
     except Exception as error:  # the rig is optional here: say why it was not used
         cap = simulate_capture(example_calibration((640, 480)), spec, sphere=((0.0, 0.0, 600.0), 90.0), rng=0)
-        return cap.frames, spec, {"source": "acquisition.capture.simulate_capture (sphere + plane)",
+        return cap.frames, spec, {"source": "facescan.acquisition.capture.simulate_capture (sphere + plane)",
                                   "mitsuba_unavailable": f"{type(error).__name__}: {error}"}
 
 
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
         if args.no_mitsuba:
             cap = simulate_capture(example_calibration((640, 480)), opencv_graycode_spec(1024, 768),
                                    sphere=((0.0, 0.0, 600.0), 90.0), rng=0)
-            frames, spec, info = cap.frames, cap.spec, {"source": "acquisition.capture.simulate_capture"}
+            frames, spec, info = cap.frames, cap.spec, {"source": "facescan.acquisition.capture.simulate_capture"}
         else:
             frames, spec, info = simulated_opencv_frames(Path(tmp))
         result["simulated"] = dict(info, **compare_with_opencv(frames, spec, samples=args.samples))

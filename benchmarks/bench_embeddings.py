@@ -16,7 +16,7 @@ reported at the start and the end).
 --baseline-rev REV times the geodesics, SMACOF and S^3 modules as they were at git revision
 REV (extracted with ``git show`` into a temporary package) beside the current ones, on the
 same inputs: the before/after table. --real N adds N scans of --dataset, cropped by the
-project's pipeline (``recognition.canonize.crop_scan``, N = 2500), with geodesic errors
+project's pipeline (``facescan.recognition.canonize.crop_scan``, N = 2500), with geodesic errors
 against exact MMP distances from a sample of sources (all pairs would take minutes each).
 """
 
@@ -38,8 +38,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.defaults import output_dir, standard_dataset  # noqa: E402
 
-from acquisition.surface import Surface  # noqa: E402
-from recognition import geodesics, smacof, spherical  # noqa: E402
+from facescan.geometry.surface import Surface  # noqa: E402
+from facescan.recognition import geodesics, smacof, spherical  # noqa: E402
 
 CROPS = {  # name: (row of default_rng(0).normal(size=(3, 20)) as identity weights, expression, target vertices)
     "c1000": (2, {"browInnerUp_L": 0.6, "browInnerUp_R": 0.6}, 1000),
@@ -53,7 +53,7 @@ def make_crop(model, row, expression, target_n):
     """(vertices (n, 3) mm, faces (m, 3), nose-tip index) of an isotropically remeshed face crop."""
     import gpytoolbox as gp
 
-    from recognition.preprocess import face_components
+    from facescan.recognition.preprocess import face_components
 
     w = np.random.default_rng(0).normal(size=(3, 20))[row]
     V = model.shape(w, expression)
@@ -83,7 +83,7 @@ def exact_distances(V, F):
 
 
 def load_crops(cache: Path):
-    from sim.face_model import FaceModel
+    from facescan.sim.face_model import FaceModel
     crops = {}
     model = None
     for name, (seed, expression, target) in CROPS.items():
@@ -185,7 +185,7 @@ def load_baseline(rev: str):
     for name in BASELINE_MODULES:
         text = subprocess.run(["git", "-C", str(repo), "show", f"{rev}:recognition/{name}.py"], check=True,
                               capture_output=True, text=True).stdout
-        text = text.replace("from recognition.smacof", "from baseline_recognition.smacof")
+        text = text.replace("from facescan.recognition.smacof", "from baseline_recognition.smacof")
         (package / f"{name}.py").write_text(text)
     sys.path.insert(0, str(folder))
     return {name: importlib.import_module(f"baseline_recognition.{name}") for name in BASELINE_MODULES}
@@ -223,8 +223,8 @@ def compare_versions(surface, versions, *, exact_rows=None, sources=None, radius
 
 def real_crops(dataset: Path, count: int):
     """`count` db30 scans (different subjects, varied expressions) cropped by the project's pipeline at N = 2500."""
-    from acquisition.surface import read_ply
-    from recognition.canonize import crop_scan
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition.canonize import crop_scan
     manifest = json.loads((dataset / "manifest.json").read_text())
     scans = manifest["scans"]
     picked = [scans[(k * 7 * 27 + 3 * k) % len(scans)] for k in range(count)]

@@ -13,8 +13,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.defaults import output_dir  # noqa: E402
 
-from recognition import isometry_check  # noqa: E402
-from sim.face_model import FaceModel  # noqa: E402
+from facescan.evaluation import isometry as isometry_check  # noqa: E402
+from facescan.sim.face_model import FaceModel  # noqa: E402
 
 
 def main() -> int:

@@ -1,16 +1,16 @@
 """Do the two acquisition paths agree? Mitsuba coded-light scans identified against a virtual-scanner gallery.
 
-The same simulated subjects (`sim.dataset.plan_subjects`, i.e. `sim.subjects.draw_subject`
+The same simulated subjects (`facescan.sim.dataset.plan_subjects`, i.e. `facescan.sim.subjects.draw_subject`
 seeds) are scanned twice:
 
-- by the *virtual range scanner* (`sim.dataset.scan_expression`: 640x480, fx = 700 px, nose
+- by the *virtual range scanner* (`facescan.sim.dataset.scan_expression`: 640x480, fx = 700 px, nose
   at 600 mm, ~0.86 mm/px, a random small head pose, its defect model), and
-- by the *Mitsuba coded-light rig* (`sim.mitsuba_rig.scan_subject`: frames rendered for real,
-  decoded and triangulated by `acquisition.reconstruct.reconstruct`; the rig's own
+- by the *Mitsuba coded-light rig* (`facescan.sim.mitsuba_rig.scan_subject`: frames rendered for real,
+  decoded and triangulated by `facescan.acquisition.reconstruct.reconstruct`; the rig's own
   `RigGeometry`: 28 deg vertical field of view, subject at 640 mm, ~0.67 mm/px at 640x480,
   frontal pose).
 
-Both go through the same canonization stages (`recognition.canonize`: clean -> landmarks ->
+Both go through the same canonization stages (`facescan.recognition.canonize`: clean -> landmarks ->
 crop -> geodesics -> R^3 SMACOF, composed as `canonize` does, with the crop shared by the R^3
 form and the rigid baseline, whose form is the crop itself). Then:
 
@@ -18,7 +18,7 @@ form and the rigid baseline, whose form is the crop itself). Then:
 - ``reverse``: virtual-scanner probes against the Mitsuba neutral gallery;
 - ``within_virtual`` / ``within_mitsuba``: each path against itself, for scale;
 
-each with the default R^3 matcher (`recognition.matchers.default_matcher('r3')`) and the
+each with the default R^3 matcher (`facescan.recognition.matchers.default_matcher('r3')`) and the
 rigid baseline (``rigid-icp``): rank-1 correct per probe, the dissimilarity to the subject's
 own gallery entry and to the nearest other subject, and their ratio (margin).
 
@@ -57,25 +57,25 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from acquisition.reconstruct import reconstruct  # noqa: E402
+from facescan.acquisition.reconstruct import reconstruct  # noqa: E402
 from facescan.errors import FacescanError  # noqa: E402
-from recognition.canonize import StageTimer, assemble_form, crop_scan, embed_stage, geodesics_stage  # noqa: E402
-from recognition.icp import IcpTarget, icp, vertex_normals  # noqa: E402
-from recognition.matchers import default_matcher, dissimilarity_matrix, get_matcher  # noqa: E402
+from facescan.recognition.canonize import StageTimer, assemble_form, crop_scan, embed_stage, geodesics_stage  # noqa: E402
+from facescan.recognition.icp import IcpTarget, icp, vertex_normals  # noqa: E402
+from facescan.recognition.matchers import default_matcher, dissimilarity_matrix, get_matcher  # noqa: E402
 
 MATCHER_NAMES = (default_matcher("r3"), default_matcher("rigid"))
 
 
 # ------------------------------------------------------------------ the two acquisition paths
 def virtual_scan(model, planned, expression_name: str, *, seed: int):
-    """Scan `planned` (a `sim.dataset.PlannedSubject`) with the virtual range scanner.
+    """Scan `planned` (a `facescan.sim.dataset.PlannedSubject`) with the virtual range scanner.
 
     Returns (Surface mm camera frame, manifest-style record with 'pose' and 'landmarks', seconds).
     """
-    from sim.albedo import subject_albedo
-    from sim.dataset import scan_expression
-    from sim.range_scanner import ScannerConfig
-    from sim.subjects import standard_expressions
+    from facescan.sim.albedo import subject_albedo
+    from facescan.sim.dataset import scan_expression
+    from facescan.sim.range_scanner import ScannerConfig
+    from facescan.sim.subjects import standard_expressions
 
     table = {e.name: (i, e) for i, e in enumerate(standard_expressions())}
     index, expression = table[expression_name]
@@ -90,7 +90,7 @@ def mitsuba_scan(rig, subject_seed: int, expression_name: str, out_dir: Path, *,
 
     Returns (Surface mm camera frame, reconstruction report, capture meta (subject info, timings)).
     """
-    from sim.mitsuba_rig import scan_subject
+    from facescan.sim.mitsuba_rig import scan_subject
 
     capture = scan_subject(out_dir, subject_seed=subject_seed, expression=expression_name,
                            resolution=rig.geometry.camera_size, projector=rig.geometry.projector_size,
@@ -103,7 +103,7 @@ def mitsuba_scan(rig, subject_seed: int, expression_name: str, out_dir: Path, *,
 def canonical_forms(surface, *, n_points: int):
     """The R^3 canonical form and the rigid form (the crop) of one scan, sharing one crop.
 
-    The same stages `recognition.canonize.canonize` composes (clean, landmarks, crop,
+    The same stages `facescan.recognition.canonize.canonize` composes (clean, landmarks, crop,
     geodesics, embed with SMACOF's default budget), timed by stage.
 
     Returns (r3 form, rigid form, Landmarks of the cleaned surface, FaceCrop, stage seconds, mean geodesic mm).
@@ -124,8 +124,8 @@ def canonical_forms(surface, *, n_points: int):
 # ------------------------------------------------------------------ measurements
 def landmark_errors(model, identity, weights: dict, pose_dict: dict, landmarks) -> dict:
     """Distance (mm) of the found nose tip and sellion from the model's true ones in the scan frame."""
-    from sim.dataset import ground_truth_landmarks
-    from sim.range_scanner import Pose
+    from facescan.sim.dataset import ground_truth_landmarks
+    from facescan.sim.range_scanner import Pose
 
     pose = Pose(R=np.array(pose_dict["R"]), t=np.array(pose_dict["t_mm"]))
     truth = ground_truth_landmarks(model, model.shape(identity, weights), pose)
@@ -194,10 +194,10 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def run(args) -> dict:
-    from sim.dataset import plan_subjects
-    from sim.face_model import FaceModel
-    from sim.mitsuba_rig import RigGeometry, SimulatedRig
-    from sim.subjects import standard_expressions
+    from facescan.sim.dataset import plan_subjects
+    from facescan.sim.face_model import FaceModel
+    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig
+    from facescan.sim.subjects import standard_expressions
 
     known = [e.name for e in standard_expressions()]
     expressions = [e.strip() for e in args.expressions.split(",") if e.strip()]
@@ -302,7 +302,7 @@ def run(args) -> dict:
     summary = {name: {m: f"{r[m]['rank1_correct']}/{r[m]['n_probes']}" for m in MATCHER_NAMES}
                for name, r in results.items()}
     doc = {"benchmark": "paths", "subjects": [{"index": p.index, "seed": p.subject.seed} for p in plan],
-           "expressions": expressions, "mitsuba": {**rig.describe()}, "virtual": {"scanner": "sim.range_scanner defaults"},
+           "expressions": expressions, "mitsuba": {**rig.describe()}, "virtual": {"scanner": "facescan.sim.range_scanner defaults"},
            "points": args.points, "matchers": list(MATCHER_NAMES), "summary": summary,
            "identification": results, "surface_difference": surfaces, "scans": scans,
            "failed": [s["label"] for s in scans if "error" in s], "load_average": os.getloadavg()}

@@ -61,8 +61,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recognition import evaluation  # noqa: E402
-from recognition.matchers import default_matcher, get_matcher  # noqa: E402
+from facescan.evaluation import metrics as evaluation  # noqa: E402
+from facescan.recognition.matchers import default_matcher, get_matcher  # noqa: E402
 
 
 SYSTEM_MATCHERS = {"rigid": "rigid-icp", "rigid-lts": "rigid-lts", "rigid-core": "rigid-core",

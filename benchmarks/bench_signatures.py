@@ -1,7 +1,7 @@
 """Benchmark of the signature stage: ICP per pair, moments, canonical images and the SH transform.
 
 Builds two ICT faces cropped (80 mm geodesic) and remeshed to about N points, with heat-method
-geodesics and SMACOF (recognition.smacof), then times each matcher's signature and dissimilarity,
+geodesics and SMACOF (facescan.recognition.smacof), then times each matcher's signature and dissimilarity,
 and the spherical harmonic transform alone. Prints a table, or JSON with --json. Wall and CPU
 (process) time are both reported, since this machine is shared.
 
@@ -20,12 +20,12 @@ import numpy as np
 import potpourri3d as pp
 from scipy.spatial import cKDTree
 
-from recognition.canonical import CanonicalForm
-from recognition.harmonics import sh_transform
-from recognition.matchers import get_matcher
-from recognition.smacof import embed_euclidean
-from recognition.spherical import exp_map_at_pole
-from sim.face_model import FaceModel
+from facescan.recognition.canonical import CanonicalForm
+from facescan.recognition.harmonics import sh_transform
+from facescan.recognition.matchers import get_matcher
+from facescan.recognition.smacof import embed_euclidean
+from facescan.recognition.spherical import exp_map_at_pole
+from facescan.sim.face_model import FaceModel
 
 
 def crop_form(model, seed: int, n_points: int) -> CanonicalForm:

@@ -1,7 +1,7 @@
 """Accuracy and speed of the Mitsuba-simulated scanner: render, decode, triangulate, compare with the truth.
 
 For every camera resolution, subject and expression: `scan_subject` renders
-the full pattern set (timed: wall clock and CPU), `acquisition.reconstruct`
+the full pattern set (timed: wall clock and CPU), `facescan.acquisition.reconstruct`
 decodes and triangulates it with the rig's exact calibration, and the result
 is measured against the ray-cast ground truth, on the lit pixels of the face
 region (the ICT model's 'face') and on every lit pixel of the object:
@@ -38,10 +38,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.defaults import output_dir  # noqa: E402
 
-from acquisition.capture import read_capture  # noqa: E402
-from acquisition.patterns import default_spec  # noqa: E402
-from acquisition.reconstruct import reconstruct  # noqa: E402
-from sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject  # noqa: E402
+from facescan.acquisition.capture import read_capture  # noqa: E402
+from facescan.acquisition.patterns import default_spec  # noqa: E402
+from facescan.acquisition.reconstruct import reconstruct  # noqa: E402
+from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject  # noqa: E402
 
 TARGETS = {"median_error_mm": 0.10, "rms_error_mm": 0.25, "abs_bias_mm": 0.02, "valid_fraction": 0.95,
            "scan_seconds_640x480": 10.0}
@@ -137,8 +137,8 @@ def run_resolution(resolution, args, work: Path, out: Path) -> dict:
             timings = capture.meta["timings_s"]
             truth_full = rig.ground_truth()
             _, report = reconstruct(capture)
-            from acquisition.decoding import decode  # noqa: F401  (reconstruct already decoded; re-run for the grid)
-            from acquisition.triangulation import triangulate
+            from facescan.acquisition.decoding import decode  # noqa: F401  (reconstruct already decoded; re-run for the grid)
+            from facescan.acquisition.triangulation import triangulate
             grid = triangulate(decode(capture.frames, capture.spec), capture.calibration)
             truth = {"points": truth_full.points}
             lit = truth_full.lit

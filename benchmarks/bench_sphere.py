@@ -10,7 +10,7 @@ Two parts (either or both):
            time; numba threads = --threads.
 --systems  recognition systems on the same probes and gallery (neutral gallery, every other scan a
            probe, in manifest order as benchmarks/bench_recognition.py): S^3 ('s3-moments' and the sphere
-           matchers of recognition.sphere_matchers) and S^2 ('sh-alm', 'sh-band', 'pca:sh-alm') at the
+           matchers of facescan.recognition.sphere_matchers) and S^2 ('sh-alm', 'sh-band', 'pca:sh-alm') at the
            radii given, from the forms `facescan sweep` cached; R^3 ('moments-mesh', 'disc') and rigid
            ('rigid-icp', 'rigid-upper') from the R^3 forms. S^2 systems run twice: with the dataset's own
            albedo and with --shared's (one albedo for all subjects; same geometry), so the share of
@@ -51,7 +51,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.defaults import output_dir, require_dataset, standard_dataset  # noqa: E402
 
-from recognition import evaluation, sphere_cli  # noqa: E402
+from facescan.evaluation import metrics as evaluation  # noqa: E402
+
+from facescan.station.commands import sweep as sphere_cli  # noqa: E402
 
 
 def _timed(function, repeat: int):
@@ -74,8 +76,8 @@ def _split(D, radius: float, space: str, embedding, repeat: int) -> dict:
     """
     import numba as nb
 
-    from recognition import spherical
-    from recognition.smacof import check_distance_matrix
+    from facescan.recognition import spherical
+    from facescan.recognition.smacof import check_distance_matrix
     n = len(D)
     dim = 3 if space == "s3" else 2
     check = _timed(lambda: check_distance_matrix(D), repeat)
@@ -98,10 +100,10 @@ def timing(args) -> dict:
     """Embedding speed and convergence on real crops (see the module docstring)."""
     import numba as nb
 
-    from acquisition.surface import read_ply
-    from recognition.canonize import crop_scan, geodesics_stage
-    from recognition.smacof import embed_euclidean
-    from recognition.spherical import embed_s2, embed_s3
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition.canonize import crop_scan, geodesics_stage
+    from facescan.recognition.smacof import embed_euclidean
+    from facescan.recognition.spherical import embed_s2, embed_s3
     nb.set_num_threads(min(args.threads, nb.config.NUMBA_NUM_THREADS))
     rows = []
     warm = np.abs(np.subtract.outer(np.arange(60.0), np.arange(60.0)))
@@ -150,8 +152,8 @@ SYSTEMS = {  # name: (space of the forms, matcher, albedo source: None | 'own' |
 
 def systems(args) -> dict:
     """Sphere systems beside R^3 and rigid ones on the same probes (see the module docstring)."""
-    from recognition.canonical import CanonicalForm
-    from recognition.matchers import get_matcher
+    from facescan.recognition.canonical import CanonicalForm
+    from facescan.recognition.matchers import get_matcher
     manifest = evaluation.load_dataset_manifest(args.dataset)
     scans = sphere_cli.select_sweep_scans(manifest, limit_subjects=args.limit_subjects, expressions=args.expressions)
     cache = Path(args.cache)

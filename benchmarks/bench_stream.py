@@ -43,11 +43,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from acquisition.pipeline import WORKER_NICENESS, TimingLog  # noqa: E402
-from acquisition.rig import open_rig  # noqa: E402
-from acquisition.rig_cli import stream_jobs  # noqa: E402
-from acquisition.station import PER_SCAN_TARGET_S, ScanStation  # noqa: E402
-from acquisition.timing_report import summarize, write_report  # noqa: E402
+from facescan.station.pipeline import WORKER_NICENESS, TimingLog  # noqa: E402
+from facescan.station.rigs import open_rig  # noqa: E402
+from facescan.station.station import stream_jobs  # noqa: E402
+from facescan.station.station import PER_SCAN_TARGET_S, ScanStation  # noqa: E402
+from facescan.station.timing_report import summarize, write_report  # noqa: E402
 
 EXPRESSIONS = ["smile_mild", "jaw_open_half", "frown", "smile_open", "surprise", "jaw_open_full"]
 MODES = ("streaming", "threads", "sequential")

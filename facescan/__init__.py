@@ -2,7 +2,7 @@
 
 The distribution's own package holds only what every subsystem shares: the
 settings (`facescan.settings`), the error type users see (`facescan.errors`)
-and the command line (`facescan.cli`). The work itself lives in the top-level
+and the command line (`facescan.station.cli`). The work itself lives in the top-level
 packages `acquisition`, `calibration`, `recognition` and `sim`.
 """
 

@@ -2,6 +2,6 @@
 
 import sys
 
-from facescan.cli import main
+from facescan.station.cli import main
 
 sys.exit(main())

@@ -1,1 +1,1 @@
-"""Recognition: preprocessing, landmarks, geodesic mask, geodesics, embeddings, signatures, the gallery and evaluation."""
+"""Recognition: cleaning, landmarks, geodesic mask, geodesics, embeddings, signatures, matchers and the gallery."""

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facescan.errors import FacescanError
-from recognition.harmonics import SphereGrid
+from facescan.recognition.harmonics import SphereGrid
 
 FILLS = ("zero", "mean")
 
@@ -101,7 +101,7 @@ def canonical_image(form, grid: SphereGrid, *, fill: str = "zero", values: np.nd
     ----------
     form : CanonicalForm with space 's2' (points (n, 3) on |x| = R, nose tip at the north pole)
         and albedo (n,), unless `values` is given.
-    grid : SphereGrid (see `recognition.harmonics.sh_transform(...).grid`)
+    grid : SphereGrid (see `facescan.recognition.harmonics.sh_transform(...).grid`)
     fill : {'zero', 'mean'}, value outside the face
     values : (n,) float64, optional; per-point values to warp instead of the albedo
 

@@ -5,12 +5,12 @@ The stages (paper Sec. III, each a plain function of its own module, each callab
 =========== ======================================== ==========================================
 stage       function                                 gives
 =========== ======================================== ==========================================
-clean       ``recognition.preprocess.clean``         Surface without spikes/holes, smoothed
-landmarks   ``recognition.landmarks.find_landmarks`` nose tip, sellion, lip contour
-crop        ``recognition.mask.crop_face``           geodesic-mask crop, remeshed to ~N points,
+clean       ``facescan.recognition.preprocess.clean``         Surface without spikes/holes, smoothed
+landmarks   ``facescan.recognition.landmarks.find_landmarks`` nose tip, sellion, lip contour
+crop        ``facescan.recognition.mask.crop_face``           geodesic-mask crop, remeshed to ~N points,
                                                      cut along the lips
-geodesics   ``recognition.geodesics.all_pairs``      (n, n) geodesic distances, mm
-embed       ``recognition.smacof`` / ``spherical``   points in R^3, S^3, S^2 or R^2
+geodesics   ``facescan.recognition.geodesics.all_pairs``      (n, n) geodesic distances, mm
+embed       ``facescan.recognition.smacof`` / ``spherical``   points in R^3, S^3, S^2 or R^2
 =========== ======================================== ==========================================
 
 `canonize` composes them and records each stage's wall time (``time.perf_counter``) in
@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from recognition.canonical import CanonicalForm
+from facescan.recognition.canonical import CanonicalForm
 
 METHODS = ("r3", "s3", "s2", "r2", "rigid")
 DEFAULT_RADIUS = {"s3": 100.0, "s2": 100.0}  # mm; least embedding error on db30 (the paper's best was 75 mm)
@@ -51,25 +51,25 @@ class StageTimer:
 # ------------------------------------------------------------------------------------- stages
 def clean_stage(surface: Surface, **options) -> Surface:
     """Spike removal, hole filling and smoothing (validates the scan: NaNs, units, size)."""
-    from recognition.preprocess import clean
+    from facescan.recognition.preprocess import clean
     return clean(surface, **options)
 
 
 def landmarks_stage(surface: Surface):
     """Nose tip, sellion and lip contour of a cleaned surface."""
-    from recognition.landmarks import find_landmarks
+    from facescan.recognition.landmarks import find_landmarks
     return find_landmarks(surface)
 
 
 def crop_stage(surface: Surface, landmarks, *, n_points: int = 2500, **options):
     """Geodesic-mask crop, isotropic remesh to about `n_points`, lip cut: a `FaceCrop`."""
-    from recognition.mask import crop_face
+    from facescan.recognition.mask import crop_face
     return crop_face(surface, landmarks, n_points=n_points, **options)
 
 
 def geodesics_stage(crop_surface: Surface) -> np.ndarray:
     """(n, n) float64 mm: all-pairs geodesic distances on the cropped face."""
-    from recognition.geodesics import all_pairs
+    from facescan.recognition.geodesics import all_pairs
     return all_pairs(crop_surface)
 
 
@@ -86,14 +86,14 @@ def embed_stage(distances: np.ndarray, *, space: str = "r3", radius: float = mat
     options = {k: v for k, v in dict(iterations=iterations, tol=tol, init=init).items() if v is not None}
     if space in ("r3", "r2") or (space in ("s3", "s2") and math.isinf(radius)):
         # R -> inf is the Euclidean limit of the spheres (the sweep's right end).
-        from recognition.smacof import embed_euclidean
+        from facescan.recognition.smacof import embed_euclidean
         dim = 2 if space in ("r2", "s2") else 3
         return embed_euclidean(distances, dim=dim, check=check, **options)
     if space == "s3":
-        from recognition.spherical import embed_s3
+        from facescan.recognition.spherical import embed_s3
         return embed_s3(distances, radius=radius, **options)
     if space == "s2":
-        from recognition.spherical import embed_s2
+        from facescan.recognition.spherical import embed_s2
         if anchor is None:
             raise FacescanError("an S^2 embedding needs the nose tip as its anchor, and the crop has none")
         return embed_s2(distances, radius=radius, anchor=int(anchor), **options)

@@ -33,7 +33,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from facescan.errors import FacescanError
-from recognition.canonical import Signature
+from facescan.recognition.canonical import Signature
 
 GALLERY_FORMAT = "facescan-gallery"
 GALLERY_VERSION = 1
@@ -242,7 +242,7 @@ class Gallery:
         """1:N: every enrolled person ranked by dissimilarity to `probe` (closest first).
 
         A person's score is the smallest dissimilarity over their signatures of the probe's
-        matcher. `dissimilarity` defaults to that matcher's (``recognition.matchers``);
+        matcher. `dissimilarity` defaults to that matcher's (``facescan.recognition.matchers``);
         `matrix(probes, gallery) -> (P, G)` scores the whole gallery at once instead (matchers
         that normalize a probe's scores over the gallery, e.g. an unfitted fusion, need it).
         """
@@ -401,5 +401,5 @@ def _decode(shape_json: str, blob: bytes, path: Path) -> np.ndarray:
 
 
 def _matcher_dissimilarity(matcher: str) -> Dissimilarity:
-    from recognition.matchers import get_matcher  # H4's registry; imported late so the gallery stands alone
+    from facescan.recognition.matchers import get_matcher  # H4's registry; imported late so the gallery stands alone
     return get_matcher(matcher).dissimilarity

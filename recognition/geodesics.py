@@ -81,7 +81,7 @@ def all_pairs(surface, *, method: str = "fast") -> np.ndarray:
     Returns
     -------
     (n, n) float64, mm
-        Symmetric, zero diagonal, finite (the checks `recognition.smacof.check_distance_matrix`
+        Symmetric, zero diagonal, finite (the checks `facescan.recognition.smacof.check_distance_matrix`
         makes hold by construction).
 
     Raises
@@ -146,7 +146,7 @@ def _checked_mesh(surface):
         raise FacescanError(f"geodesics need a triangle mesh; got {n} vertices and {len(faces)} triangles")
     if not np.isfinite(vertices).all():
         raise FacescanError("surface vertices contain NaN or infinite coordinates; clean the surface first "
-                            "(recognition.preprocess.clean)")
+                            "(facescan.recognition.preprocess.clean)")
     used = np.zeros(n, dtype=bool)
     used[faces.ravel()] = True
     if not used.all():

@@ -37,9 +37,9 @@ import numba
 import numpy as np
 from scipy import ndimage
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from recognition.preprocess import (NOSE_PROTRUSION_MM, HeightMap, fill_enclosed, height_map, nose_protrusion,
+from facescan.recognition.preprocess import (NOSE_PROTRUSION_MM, HeightMap, fill_enclosed, height_map, nose_protrusion,
                                     view_frame)
 
 PIXEL_MM = 0.5                  # height-map resolution for landmarks

@@ -35,10 +35,10 @@ import numba
 import numpy as np
 import potpourri3d as pp3d
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from recognition.landmarks import Landmarks
-from recognition.preprocess import (
+from facescan.recognition.landmarks import Landmarks
+from facescan.recognition.preprocess import (
     POISSON_DENSITY,
     HeightMap,
     _rasterize_max,
@@ -343,7 +343,7 @@ def trim_border_slivers(surface: Surface, *, min_angle_deg: float = SLIVER_DEG, 
     Interior triangles are never touched (the resampling keeps them well
     shaped); vertex 0 and 1 stay.
     """
-    from recognition.preprocess import triangle_angles
+    from facescan.recognition.preprocess import triangle_angles
 
     for _ in range(rounds):
         edges = boundary_half_edges(surface.faces)
@@ -435,6 +435,6 @@ def _lip_landmarks(surface: Surface, lip_cut: np.ndarray, landmarks: Landmarks) 
 
 def _euler(surface: Surface) -> int:
     """V - E + F of the mesh."""
-    from recognition.preprocess import unique_edges
+    from facescan.recognition.preprocess import unique_edges
 
     return int(surface.n_vertices - len(unique_edges(surface.faces)) + surface.n_faces)

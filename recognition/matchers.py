@@ -91,12 +91,14 @@ from typing import Callable, Sequence
 import numpy as np
 
 from facescan.errors import FacescanError
-from recognition.alignment import REFLECTION_3, align, signed_permutations
-from recognition.canonical import CanonicalForm, Signature
-from recognition.canonical_image import canonical_image
-from recognition.harmonics import alm_magnitudes, band_energies, sh_transform
-from recognition.icp import IcpTarget, icp, icp_batch, rotations_about_axes, subsample_indices, vertex_normals
-from recognition.moments import MomentOptions, moment_orbit, moment_signature
+from facescan.recognition.alignment import REFLECTION_3, align, signed_permutations
+from facescan.recognition.canonical import CanonicalForm, Signature
+from facescan.recognition.canonical_image import canonical_image
+from facescan.recognition.harmonics import alm_magnitudes, band_energies, sh_transform
+from facescan.recognition.icp import IcpTarget, icp, icp_batch, rotations_about_axes, subsample_indices, vertex_normals
+from facescan.recognition.moments import MomentOptions, moment_orbit, moment_signature
+from facescan.recognition.regions import disc_form, geodesic_disc, restrict_form  # noqa: F401  (re-exported)
+from facescan.recognition.sphere_matchers import register_sphere_matchers
 
 
 class Matcher:
@@ -282,66 +284,6 @@ class IcpMatcher(Matcher):
 # ----------------------------------------------------------------------------------------------
 # stable core: a fixed-radius geodesic disc around the nose tip
 # ----------------------------------------------------------------------------------------------
-def geodesic_disc(form: CanonicalForm, radius: float, *, centre: str = "nose_tip") -> np.ndarray:
-    """Indices (k,) int64 of the form's vertices within geodesic `radius` (mm) of a landmark (`centre`) on the crop.
-
-    The distances are measured on the cropped surface (``form.surface_points``), so the disc is
-    the same patch of skin whatever the expression does to the mask border (near-isometry).
-    """
-    from acquisition.surface import Surface
-    from recognition.geodesics import distances_from
-    if centre not in form.landmarks:
-        raise FacescanError(f"a geodesic core needs the form's {centre.replace('_', ' ')} landmark; the form has none")
-    if not radius > 0:
-        raise FacescanError(f"core radius must be > 0 mm, got {radius}")
-    d = distances_from(Surface(vertices=form.surface_points, faces=form.faces), [int(form.landmarks[centre])])[0]
-    keep = np.flatnonzero(d <= radius)
-    # the frame's landmarks stay in even when a misplaced sellion lies outside the disc
-    keep = np.union1d(keep, [int(form.landmarks[k]) for k in ("nose_tip", "sellion") if k in form.landmarks])
-    if len(keep) < 50:
-        raise FacescanError(f"only {len(keep)} crop vertices lie within {radius:g} mm of the {centre.replace('_', ' ')}; "
-                            "give a larger core radius")
-    return keep
-
-
-def restrict_form(form: CanonicalForm, keep: np.ndarray, points: np.ndarray | None = None) -> CanonicalForm:
-    """The sub-form on vertices `keep` (triangles with all three corners kept), landmarks re-indexed.
-
-    `points` (len(keep), dim) replaces the embedded coordinates (a re-embedding of the disc).
-    """
-    remap = -np.ones(len(form.points), dtype=np.int64)
-    remap[keep] = np.arange(len(keep))
-    faces = remap[form.faces]
-    faces = faces[(faces >= 0).all(1)]
-    landmarks = {k: int(remap[v]) for k, v in form.landmarks.items() if remap[v] >= 0}
-    return CanonicalForm(points=form.points[keep] if points is None else points, faces=faces, space=form.space,
-                         radius=form.radius, surface_points=form.surface_points[keep],
-                         albedo=None if form.albedo is None else form.albedo[keep], landmarks=landmarks,
-                         stress=form.stress, iterations=form.iterations, meta=dict(form.meta))
-
-
-def disc_form(form: CanonicalForm, radius: float, *, reembed: bool, tol: float = 1e-6,
-              iterations: int = 1000, centre: str = "nose_tip") -> CanonicalForm:
-    """The geodesic disc of `radius` mm around the nose tip as a form of its own.
-
-    reembed=False keeps the disc's points of the whole crop's embedding (ICP on a stable core);
-    reembed=True embeds the disc's own geodesic distances (measured on the whole crop, so paths
-    may leave the disc) by SMACOF run to convergence (`tol`), starting from the crop's embedding:
-    a canonical form that the mask border cannot move.
-    """
-    if form.space != "r3":
-        raise FacescanError(f"geodesic discs are made of R^3 forms, got a '{form.space}' form")
-    keep = geodesic_disc(form, radius, centre=centre)
-    if not reembed:
-        return restrict_form(form, keep)
-    from acquisition.surface import Surface
-    from recognition.geodesics import distances_from
-    from recognition.smacof import embed_euclidean
-    sub = restrict_form(form, keep)
-    D = distances_from(Surface(vertices=form.surface_points, faces=form.faces), keep)[:, keep]
-    D = 0.5 * (D + D.T)  # fast marching is not exactly symmetric
-    embedding = embed_euclidean(D, iterations=iterations, tol=tol, init=form.points[keep] - form.points[keep].mean(0))
-    return restrict_form(form, keep, points=np.asarray(embedding.points, dtype=np.float64)) if len(sub.faces) else sub
 
 
 class DiscMatcher(Matcher):
@@ -568,7 +510,7 @@ class FusionMatcher(Matcher):
         impostor = labels[:, None] != labels[None, :]
         if not impostor.any():
             raise FacescanError("fusion needs training signatures of at least 2 subjects")
-        from recognition.evaluation import robust_impostor_scale
+        from facescan.recognition.scores import robust_impostor_scale
         mats = self.component_matrices(signatures, signatures)
         self.scales = [robust_impostor_scale(m, labels, labels) for m in mats]
 
@@ -579,7 +521,7 @@ class FusionMatcher(Matcher):
         return float(self.matrix([a], [b])[0, 0])
 
     def matrix(self, probes, gallery) -> np.ndarray:
-        from recognition.evaluation import normalize_rows
+        from facescan.recognition.scores import normalize_rows
         mats = self.component_matrices(probes, gallery)
         if self.scales is None and len(gallery) < MIN_COHORT:
             raise FacescanError(f"an unfitted '{self.name}' normalizes each probe over the gallery, which needs "
@@ -632,7 +574,7 @@ class CohortFusionMatcher(FusionMatcher):
                                 f"components ({', '.join(c.name for c in self.components)})")
 
     def matrix(self, probes, gallery) -> np.ndarray:
-        from recognition.evaluation import normalize_rows
+        from facescan.recognition.scores import normalize_rows
         self.require_cohort(gallery)
         mats = self.component_matrices(probes, gallery)
         return normalize_rows(sum(w * normalize_rows(m) for m, w in zip(mats, self.weights)))
@@ -656,7 +598,7 @@ class RerankMatcher(CohortFusionMatcher):
         self.top = int(top)
 
     def matrix(self, probes, gallery) -> np.ndarray:
-        from recognition.evaluation import normalize_rows, rerank, top_candidates
+        from facescan.recognition.scores import normalize_rows, rerank, top_candidates
         self.require_cohort(gallery)
         first, finer = self.components
         ps, gs = [self.split(s) for s in probes], [self.split(s) for s in gallery]
@@ -701,6 +643,8 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
     "rerank-rigid": lambda top=3, **o: RerankMatcher("rerank-rigid", MATCHERS["rigid-upper"](**o),
                                                      MATCHERS["rigid-lts"](**o), top=top),
 }
+
+register_sphere_matchers(MATCHERS)  # the S^3 tangent-space matchers: s3-aligned, s3-disc
 
 DEFAULTS = {"r3": "disc", "rigid": "rigid-lts", "s3": "s3-moments", "s2": "sh-alm"}
 
@@ -750,4 +694,3 @@ def dissimilarity_matrix(matcher: Matcher, probes: Sequence[Signature], gallery:
         for j, g in enumerate(gallery):
             out[i, j] = matcher.dissimilarity(p, g)
     return out
-from recognition.sphere_matchers import register_sphere_matchers; register_sphere_matchers(MATCHERS)  # noqa: E402  (helper D: S^3 tangent-space matchers)

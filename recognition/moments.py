@@ -2,7 +2,7 @@
 
 Point moments (eq. 6) ``mu_p = sum_i prod_k x_ik^p_k`` and mesh moments (eq. 7)
 ``mu_p = sum_t s_t prod_k xbar_tk^p_k`` (triangle areas s_t and centroids xbar_t) are taken of the
-form in its reference frame (`recognition.alignment`), for every exponent vector with
+form in its reference frame (`facescan.recognition.alignment`), for every exponent vector with
 ``min_order <= |p| <= order``; the dissimilarity is eq. 5, ``sum_p (mu_p - mu'_p)^2``, minimized
 over the frame's ambiguity group.
 
@@ -33,7 +33,7 @@ from functools import lru_cache
 import numpy as np
 
 from facescan.errors import FacescanError
-from recognition.alignment import Alignment, align, triangle_areas_and_centroids
+from facescan.recognition.alignment import Alignment, align, triangle_areas_and_centroids
 
 DENSITIES = ("mean", "sum")
 
@@ -47,7 +47,7 @@ class MomentOptions:
     mesh: bool = True            # eq. 7 (triangle areas and centroids) rather than eq. 6 (points)
     density: str = "mean"
     unit: float = 10.0           # mm; order-p moments divided by unit**p
-    alignment: str = "auto"      # see recognition.alignment.align
+    alignment: str = "auto"      # see facescan.recognition.alignment.align
     area_weighted_alignment: bool = True
 
     def validate(self) -> "MomentOptions":
@@ -136,7 +136,7 @@ def moment_signature(points: np.ndarray, faces: np.ndarray | None, *, space: str
     points : (n, 3) float64 (R^3) or (n, 4) float64 (S^3, R^4 coordinates), mm
     faces : (m, 3) int64 or None (required when ``options.mesh``)
     space : {'r3', 's3'}
-    landmarks : dict name -> point index, optional (see `recognition.alignment.align`)
+    landmarks : dict name -> point index, optional (see `facescan.recognition.alignment.align`)
     options : MomentOptions
 
     Returns

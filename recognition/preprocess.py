@@ -9,8 +9,8 @@ geodesic stages need (geodesic error follows triangle quality).
 Both work on what a frontal scanner gives: a surface that is a height field
 seen from the viewer. `height_map` rasterizes such a surface into a regular
 image of heights along the viewing direction (orthographic, in a "view frame"
-whose rows are right, up and out-of-the-face), which `recognition.landmarks`
-and `recognition.mask` also use.
+whose rows are right, up and out-of-the-face), which `facescan.recognition.landmarks`
+and `facescan.recognition.mask` also use.
 
 Resampling (`remesh`, `resample`) does not use gpytoolbox's Botsch-Kobbelt
 remesher: measured here it needs 1-5 s for a 50 k-vertex scan crop and keeps
@@ -32,7 +32,7 @@ from scipy.ndimage import map_coordinates
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import Delaunay
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
 
 # ----------------------------------------------------------------------------- tolerances (mm unless stated)
@@ -590,7 +590,7 @@ def check_scan(surface: Surface, *, min_points: int = MIN_POINTS, min_faces: int
     protrusion seen from the viewer (no face in view otherwise).
     """
     if not isinstance(surface, Surface):
-        raise FacescanError(f"expected an acquisition.surface.Surface, got {type(surface).__name__}")
+        raise FacescanError(f"expected an facescan.geometry.surface.Surface, got {type(surface).__name__}")
     finite = np.isfinite(surface.vertices)
     bad = ~rows_all(finite) if not finite.all() else np.zeros(surface.n_vertices, bool)
     if bad.any():

@@ -23,7 +23,7 @@ Initialization is classical (Torgerson) MDS unless `init` is given (Lanczos on t
 double-centred squared distances, matrix-free: ~18 products at n = 2500).
 
 `Embedding` is the result type of every embedding here and in
-`recognition.spherical`. Its stresses, so that spaces can be compared:
+`facescan.recognition.spherical`. Its stresses, so that spaces can be compared:
 
 - ``raw_stress``: sum_{i<j} (d_ij - delta_ij)^2, mm^2 (weighted if weights given);
 - ``stress``: raw / sum_{i<j} delta_ij^2 (normalized by the *input* distances:
@@ -131,7 +131,7 @@ def embed_euclidean(D, *, dim: int = 3, iterations: int = 40, tol: float | None 
         higher-dimensional embeddings always run in float64.
     check : bool
         Validate `D` (`check_distance_matrix`). Pass False only for a matrix that holds the
-        checks by construction (``recognition.geodesics.all_pairs``): it saves a pass over D.
+        checks by construction (``facescan.recognition.geodesics.all_pairs``): it saves a pass over D.
 
     Returns
     -------

@@ -10,7 +10,7 @@ that differ by a sphere isometry (and a small slide of the nose tip) become two 
 an R^3 rigid alignment matches. The log map is exact along geodesics from the nose tip; elsewhere
 it distorts by O((arc / R)^2), the same for every face at one radius, which is what a matcher needs.
 
-Names (registered into `recognition.matchers.MATCHERS` by `register_sphere_matchers`):
+Names (registered into `facescan.recognition.matchers.MATCHERS` by `register_sphere_matchers`):
 
 ============  =====  =====================================================================================
 's3-aligned'  s3     the whole crop's S^3 form, log-mapped at the nose tip, compared by the R^3 'aligned'
@@ -29,7 +29,8 @@ import math
 import numpy as np
 
 from facescan.errors import FacescanError
-from recognition.canonical import CanonicalForm, Signature
+from facescan.recognition.canonical import CanonicalForm, Signature
+from facescan.recognition.regions import geodesic_disc, restrict_form
 
 DISC_RADIUS = 55.0  # mm, as the R^3 'disc' matcher
 
@@ -66,7 +67,6 @@ def log_map(points: np.ndarray, anchor: int, *, radius: float) -> np.ndarray:
 
 def _tangent_form(form: CanonicalForm, points: np.ndarray | None = None, keep: np.ndarray | None = None) -> CanonicalForm:
     """The R^3 form of an S^3 form's log map at its nose tip (optionally of the sub-form on `keep`)."""
-    from recognition.matchers import restrict_form
     sub = form if keep is None else restrict_form(form, keep, points=points)
     if points is not None and keep is None:
         sub = CanonicalForm(points=points, faces=form.faces, space=form.space, radius=form.radius,
@@ -87,10 +87,9 @@ def s3_disc_form(form: CanonicalForm, radius: float = DISC_RADIUS, *, tol: float
 
     Returns (keep (k,) int64 vertex indices into the form, points (k, 4) float64 mm on |x| = form.radius).
     """
-    from acquisition.surface import Surface
-    from recognition.geodesics import distances_from
-    from recognition.matchers import geodesic_disc
-    from recognition.spherical import embed_s3
+    from facescan.geometry.surface import Surface
+    from facescan.recognition.geodesics import distances_from
+    from facescan.recognition.spherical import embed_s3
     keep = geodesic_disc(form, radius)
     D = distances_from(Surface(vertices=form.surface_points, faces=form.faces), keep)[:, keep]
     D = 0.5 * (D + D.T)  # fast marching is not exactly symmetric
@@ -102,17 +101,17 @@ def s3_disc_form(form: CanonicalForm, radius: float = DISC_RADIUS, *, tol: float
 class TangentMatcher:
     """An R^3 matcher applied to the log map of an S^3 form at its nose tip (see the module docstring).
 
-    Duck-typed like `recognition.matchers.Matcher` (name, space, trainable, signature, dissimilarity,
-    fit), so that this module does not import the matcher registry at import time.
+    Duck-typed like `facescan.recognition.matchers.Matcher` (name, space, trainable, signature, dissimilarity,
+    fit); the R^3 matcher it applies, `base`, is handed in by the registry (`matchers.MATCHERS`), so this
+    module sits below the matchers module and imports nothing from it.
     """
 
     space = "s3"
     trainable = False
 
-    def __init__(self, name: str, *, disc: bool, base: str = "aligned", core_radius: float = DISC_RADIUS, **options):
-        from recognition.matchers import get_matcher
+    def __init__(self, name: str, *, disc: bool, base, core_radius: float = DISC_RADIUS):
         self.name, self.disc, self.core_radius = name, bool(disc), float(core_radius)
-        self.base = get_matcher(base, **options)
+        self.base = base
         self.costly_signature = self.disc  # evaluation computes such signatures in worker processes
         self._bases: dict = {}
 
@@ -158,6 +157,14 @@ class TangentMatcher:
 
 
 def register_sphere_matchers(registry: dict) -> None:
-    """Add 's3-aligned' and 's3-disc' to a matcher registry (name -> factory of keyword options)."""
-    registry.setdefault("s3-aligned", lambda **o: TangentMatcher("s3-aligned", disc=False, **o))
-    registry.setdefault("s3-disc", lambda **o: TangentMatcher("s3-disc", disc=True, **o))
+    """Add 's3-aligned' and 's3-disc' to a matcher registry (name -> factory of keyword options).
+
+    Both apply the registry's 'aligned' matcher (made with the keyword options) in the tangent space;
+    `core_radius` is the disc's.
+    """
+    def factory(name: str, disc: bool):
+        def make(core_radius: float = DISC_RADIUS, **options):
+            return TangentMatcher(name, disc=disc, base=registry["aligned"](**options), core_radius=core_radius)
+        return make
+    registry.setdefault("s3-aligned", factory("s3-aligned", False))
+    registry.setdefault("s3-disc", factory("s3-disc", True))

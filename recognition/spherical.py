@@ -57,7 +57,7 @@ import numba as nb
 import numpy as np
 
 from facescan.errors import FacescanError
-from recognition.smacof import Embedding, check_distance_matrix, classical_mds, embed_euclidean
+from facescan.recognition.smacof import Embedding, check_distance_matrix, classical_mds, embed_euclidean
 
 # Default stopping rule: relative decrease of the objective per L-BFGS iteration.
 DEFAULT_TOL = 1e-5
@@ -103,7 +103,7 @@ def embed_s3(D, *, radius: float, iterations: int = DEFAULT_ITERATIONS, tol: flo
     D : (n, n) float, mm
         Symmetric finite geodesic distances with zero diagonal.
     radius : float, mm
-        Sphere radius R > 0 (finite; R -> inf is `recognition.smacof.embed_euclidean`).
+        Sphere radius R > 0 (finite; R -> inf is `facescan.recognition.smacof.embed_euclidean`).
     iterations : int
         Maximum L-BFGS iterations.
     tol : float or None
@@ -252,7 +252,7 @@ def _check_radius(radius):
     if not value > 0:
         raise FacescanError(f"the sphere radius must be > 0 mm, got {radius!r}")
     if not math.isfinite(value):
-        raise FacescanError("an infinite radius is the Euclidean embedding: use recognition.smacof.embed_euclidean "
+        raise FacescanError("an infinite radius is the Euclidean embedding: use facescan.recognition.smacof.embed_euclidean "
                             "(dim=3 for S^3's limit R^3, dim=2 for S^2's limit R^2)")
     return value
 

@@ -1,1 +1,1 @@
-"""Simulation: the ICT face model, synthetic subjects and datasets, the Mitsuba rig and the emulated rig firmware."""
+"""Simulation: the ICT face model, synthetic subjects and datasets, the Mitsuba rig, the simulated rigs and the emulated firmware."""

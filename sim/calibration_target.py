@@ -1,10 +1,10 @@
 """A calibration target for the simulated rig: a printed planar board in several poses, rendered as captures.
 
 The board is a rectangle mesh (two triangles) carrying its printed face as a
-texture (`calibration.boards.render_board`: ChArUco by default, or a plain
-chessboard), placed in front of H7's Mitsuba rig (`sim.mitsuba_rig`) in a
+texture (`facescan.calibration.boards.render_board`: ChArUco by default, or a plain
+chessboard), placed in front of H7's Mitsuba rig (`facescan.sim.mitsuba_rig`) in a
 spread of tilts and distances, and lit by the full pattern set. Each pose is
-written as an ordinary capture directory (`acquisition.capture.write_capture`),
+written as an ordinary capture directory (`facescan.acquisition.capture.write_capture`),
 so `facescan calibrate` reads it like a real one; the exact calibration of the
 rig is saved beside them, never inside the captures, so a calibration can
 only be checked against it, not read from it::
@@ -14,7 +14,7 @@ only be checked against it, not read from it::
       true_calibration.yaml    the rig's exact RigCalibration
       pose_00/ ... pose_NN/    capture directories (frames, capture.json, ground_truth.npz)
 
-Board frame (as in `calibration.boards`): x along the printed rows, y down,
+Board frame (as in `facescan.calibration.boards`): x along the printed rows, y down,
 z = 0 on the board, mm; the printed face looks along -z, toward the camera
 when the board is not rotated.
 """
@@ -31,9 +31,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from acquisition.surface import Surface
-from calibration.boards import BoardSpec, board_origin_mm, parse_board, render_board
-from calibration.model import save_calibration
+from facescan.geometry.surface import Surface
+from facescan.calibration.boards import BoardSpec, board_origin_mm, parse_board, render_board
+from facescan.calibration.model import save_calibration
 from facescan.errors import FacescanError
 
 DEFAULT_BOARD = "charuco:7x9:30:18:DICT_4X4_50"
@@ -182,12 +182,12 @@ def render_target(out_dir: str | Path, *, n_poses: int = 12, board: BoardSpec | 
     seed : int
         Render, pose-jitter and sensor-noise seed.
     patterns : PatternSpec, optional
-        Default `acquisition.patterns.default_spec(*projector)` (Gray code + 4-step phase on both axes).
-    camera : sim.camera_model.CameraModel, optional
+        Default `facescan.acquisition.patterns.default_spec(*projector)` (Gray code + 4-step phase on both axes).
+    camera : facescan.sim.camera_model.CameraModel, optional
         Default: the standard camera at exposure TARGET_EXPOSURE (no clipped whites).
     ambient : float
         Ambient light level (fraction of the projector's white).
-    rig : sim.mitsuba_rig.SimulatedRig, optional
+    rig : facescan.sim.mitsuba_rig.SimulatedRig, optional
         A rig to reuse; its exact calibration is the truth written beside the captures.
     progress : callable, optional
         Called with (pose index, number of poses) after each pose.
@@ -196,10 +196,10 @@ def render_target(out_dir: str | Path, *, n_poses: int = 12, board: BoardSpec | 
     -------
     Path of the target folder.
     """
-    from acquisition.capture import replace_directory, write_capture
-    from acquisition.patterns import default_spec
-    from sim.camera_model import CameraModel
-    from sim.mitsuba_rig import RigGeometry, SimulatedRig
+    from facescan.acquisition.capture import replace_directory, write_capture
+    from facescan.acquisition.patterns import default_spec
+    from facescan.sim.camera_model import CameraModel
+    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig
 
     board = parse_board(board) if isinstance(board, str) else board
     out_dir = Path(out_dir)
@@ -225,7 +225,7 @@ def render_target(out_dir: str | Path, *, n_poses: int = 12, board: BoardSpec | 
             view_camera = exposed_for_white(rig, camera, ambient=ambient, seed=seed * 1000 + k)
             frames = rig.capture(spec, camera=view_camera, ambient=ambient, seed=seed * 1000 + k)
             truth = rig.ground_truth()
-            meta = {"source": "sim.calibration_target", "board": board.to_text(), "pose_index": k,
+            meta = {"source": "facescan.sim.calibration_target", "board": board.to_text(), "pose_index": k,
                     "pose": pose.to_dict(), "rig": rig.describe(), "camera_model": view_camera.to_dict(),
                     "ambient": float(ambient), "seed": int(seed)}
             write_capture(tmp / f"pose_{k:02d}", frames, spec,
@@ -251,9 +251,9 @@ def exposed_for_white(rig, camera, *, ambient: float, seed: int, white_level: fl
 
     Parameters
     ----------
-    rig : sim.mitsuba_rig.SimulatedRig
+    rig : facescan.sim.mitsuba_rig.SimulatedRig
         With the board already set as its mesh.
-    camera : sim.camera_model.CameraModel
+    camera : facescan.sim.camera_model.CameraModel
     ambient : float
         Ambient level the capture will use.
     seed : int

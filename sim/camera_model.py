@@ -6,7 +6,7 @@ pixel) into the irradiance image the projector really throws: a black level
 blur over the pixel grid, optionally at a finer texel grid than the
 projector's pixels so the blur and the pixels' edges are resolved.
 
-`CameraModel` turns linear radiance (as `sim.mitsuba_rig` renders it) into
+`CameraModel` turns linear radiance (as `facescan.sim.mitsuba_rig` renders it) into
 digital numbers: exposure to electrons, shot noise (Gaussian with the Poisson
 variance, or exact Poisson), read noise, clipping at full well, an optional
 gamma curve and quantization to 8-16 bits. Frames are stored in 16-bit PNGs

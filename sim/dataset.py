@@ -10,7 +10,7 @@ from ``default_rng([S, subject, expression])``, so the albedo choice
 (``'subject'`` or ``'shared'``) changes the texture but not the geometry.
 
 Subjects ``0 .. N-K-1`` are independent draws; subject ``N-K+k`` is the twin
-of subject ``k`` (`sim.subjects.twin_of`). In the manifest ``twin_of`` is
+of subject ``k`` (`facescan.sim.subjects.twin_of`). In the manifest ``twin_of`` is
 symmetric (each member of a pair names the other), ``twin_pairs`` lists
 (original, twin), and twins share skin tone but not marks.
 
@@ -29,12 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition.surface import write_ply
+from facescan.geometry.surface import write_ply
 from facescan.errors import FacescanError
 from facescan.settings import data_file
-from sim.albedo import shared_albedo, subject_albedo
-from sim.range_scanner import Pose, ScannerConfig, scan_face
-from sim.subjects import EXPRESSION_MODEL, N_PROBE_EXPRESSIONS, Expression, Subject, draw_subject, \
+from facescan.sim.albedo import shared_albedo, subject_albedo
+from facescan.sim.range_scanner import Pose, ScannerConfig, scan_face
+from facescan.sim.subjects import EXPRESSION_MODEL, N_PROBE_EXPRESSIONS, Expression, Subject, draw_subject, \
     expression_displacement_mm, select_expressions, twin_of
 
 FORMAT = "facescan-dataset"
@@ -72,7 +72,7 @@ def ground_truth_landmarks(model, vertices: np.ndarray, pose) -> dict:
     ----------
     model : FaceModel
     vertices : (V, 3) float, mm, model frame: the face as scanned (identity + expression)
-    pose : sim.range_scanner.Pose of the scan
+    pose : facescan.sim.range_scanner.Pose of the scan
 
     Returns
     -------
@@ -190,7 +190,7 @@ def generate_dataset(out_dir, *, subjects: int, twins: int = 0, expressions: int
         raise FacescanError(f"--albedo must be one of {ALBEDO_MODES}, got {albedo!r}")
     out_dir = Path(out_dir)
     _check_out_dir(out_dir, force)
-    from sim.face_model import MODEL_FILE, FaceModel
+    from facescan.sim.face_model import MODEL_FILE, FaceModel
     data_file(MODEL_FILE)  # the settings' message naming FACESCAN_DATA, even when a model is already cached
     model = FaceModel.load()
     plan = plan_subjects(subjects, twins, seed)
@@ -221,7 +221,7 @@ def generate_dataset(out_dir, *, subjects: int, twins: int = 0, expressions: int
         "n_subjects": subjects,
         "n_expressions": len(expression_set),
         "albedo": albedo,
-        "scanner": {"model": "sim.range_scanner (z-buffer, see its module docstring for the defect model)",
+        "scanner": {"model": "facescan.sim.range_scanner (z-buffer, see its module docstring for the defect model)",
                     **config.to_dict()},
         "subjects": [{"subject": p.index, "seed": p.subject.seed, "twin_of": p.twin_of,
                       "derived_from": p.derived_from} for p in plan],

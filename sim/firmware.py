@@ -24,7 +24,7 @@ import tty
 from dataclasses import dataclass, field
 from typing import Callable
 
-from acquisition import framing as fr
+from facescan.acquisition import framing as fr
 
 FIRMWARE_NAME = "facescan-emu"
 

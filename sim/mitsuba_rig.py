@@ -29,7 +29,7 @@ frames of the full render to within 1e-4 of white (tested); at spp 1 the
 default 38-pattern set costs 2 renders, otherwise 13 to 16. The sampler puts each pixel's
 samples on a fixed regular sub-pixel grid, so every frame integrates the same
 pixel area around the pixel centre, as a real pixel does; noise that differs
-from frame to frame is the camera model's job (`sim.camera_model`).
+from frame to frame is the camera model's job (`facescan.sim.camera_model`).
 
 The projector bitmap has 2x2 texels per projector pixel, blurred by the lens
 (0.5 px) and looked up bilinearly: crisp nearest-neighbour texels would make
@@ -54,8 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from acquisition.surface import Surface
-from calibration.model import RigCalibration
+from facescan.geometry.surface import Surface
+from facescan.calibration.model import RigCalibration
 from facescan.errors import FacescanError
 
 PREFERRED_VARIANT = "llvm_ad_rgb"
@@ -221,7 +221,7 @@ class RigGeometry:
         return RigCalibration(
             camera_matrix=self.camera_matrix(), camera_dist=np.zeros(5), camera_size=self.camera_size,
             projector_matrix=self.projector_matrix(), projector_dist=np.zeros(5), projector_size=self.projector_size,
-            R=R, T=T, meta={"source": "sim.mitsuba_rig exact", "baseline_mm": float(self.baseline_mm),
+            R=R, T=T, meta={"source": "facescan.sim.mitsuba_rig exact", "baseline_mm": float(self.baseline_mm),
                             "convergence_mm": float(self.convergence_mm)},
         )
 
@@ -278,14 +278,14 @@ class SimulatedRig:
         Mitsuba path depth: 2 is direct light only, 3 adds one interreflection.
     projector_supersample : int
         The projector bitmap given to Mitsuba has this many texels per projector
-        pixel per axis (filled by `sim.camera_model.ProjectorResponse`, looked up
+        pixel per axis (filled by `facescan.sim.camera_model.ProjectorResponse`, looked up
         bilinearly); 1 means crisp pixels with nearest filtering.
     projector_blur_px : float
         Projector lens blur (Gaussian sigma, projector px). The default 0.5 px with
         2x supersampling removes the staircase of crisp pixels, which would otherwise
         bias each phase-decoded point by up to half a projector pixel (~0.7 mm here).
     projector_black_level, projector_gamma : float
-        Projector response (see `sim.camera_model.ProjectorResponse`).
+        Projector response (see `facescan.sim.camera_model.ProjectorResponse`).
     variant : str, optional
         Mitsuba variant (default llvm_ad_rgb, falling back to scalar_rgb).
 
@@ -298,7 +298,7 @@ class SimulatedRig:
     def __init__(self, geometry: RigGeometry | None = None, *, spp: int = 4, skin: str = "diffuse",
                  max_depth: int = 2, projector_supersample: int = 2, projector_blur_px: float = 0.5,
                  projector_black_level: float = 0.0, projector_gamma: float = 1.0, variant: str | None = None):
-        from sim.camera_model import ProjectorResponse
+        from facescan.sim.camera_model import ProjectorResponse
 
         self.geometry = geometry or RigGeometry()
         _check_spp(spp)
@@ -433,7 +433,7 @@ class SimulatedRig:
         z = mesh.vertices[:, 2]
         if z.max() <= 0:
             raise FacescanError("the mesh is behind the camera (all z <= 0 mm in the camera frame): "
-                                "place it in front (sim.mitsuba_rig.subject_surface places a face)")
+                                "place it in front (facescan.sim.mitsuba_rig.subject_surface places a face)")
         mi = self._use_variant()
         subject = self._make_mesh(mesh, texture, uv)
         bsdf = mi.load_dict(self._bsdf_dict(self._albedo_texture(texture)))
@@ -699,7 +699,7 @@ class SimulatedRig:
         if mesh is not None:
             self.set_mesh(mesh)
         if hasattr(patterns, "to_dict"):
-            from acquisition.patterns import generate_patterns
+            from facescan.acquisition.patterns import generate_patterns
             Wp, Hp = self.geometry.projector_size
             spec_size = tuple(int(v) for v in patterns.projector_size)
             if spec_size != (Wp, Hp):
@@ -846,7 +846,7 @@ class SimulatedRig:
         Parameters
         ----------
         patterns : PatternSpec or (K, Hp, Wp) / (Hp, Wp) float
-        camera : sim.camera_model.CameraModel
+        camera : facescan.sim.camera_model.CameraModel
         ambient : float
             Ambient radiance level (fraction of the projector's white at convergence).
         seed : int
@@ -883,7 +883,7 @@ class SimulatedRig:
         -------
         (H, W) float32 in [0, 1]
         """
-        from acquisition.patterns import generate_patterns
+        from facescan.acquisition.patterns import generate_patterns
 
         if not 0 <= int(k) < spec.n_frames:
             raise FacescanError(f"frame index {k} is outside the pattern set (0..{spec.n_frames - 1})")
@@ -913,7 +913,7 @@ def resolve_expression(model, expression) -> tuple[str, dict]:
     if expression is None:
         return "neutral", {}
     if isinstance(expression, str):
-        from sim.subjects import standard_expressions
+        from facescan.sim.subjects import standard_expressions
 
         table = {e.name: e for e in standard_expressions()}
         if expression not in table:
@@ -935,8 +935,8 @@ def _skin_albedo(subject_seed: int, kind: str) -> np.ndarray:
     the lips and brows, marks, noise) is most of placing a subject (measured
     0.09 of 0.13 CPU-s), so a station scanning the same people again draws it once.
     """
-    from sim.albedo import shared_albedo, subject_albedo
-    from sim.face_model import FaceModel
+    from facescan.sim.albedo import shared_albedo, subject_albedo
+    from facescan.sim.face_model import FaceModel
 
     model = FaceModel.load()
     values = subject_albedo(model, subject_seed) if kind == "subject" else shared_albedo(model)
@@ -955,9 +955,9 @@ def subject_surface(subject_seed: int, *, expression=None, distance_mm: float = 
     labels : (m,) int16, the face-model region of each triangle
     info : dict, JSON-ready (subject seed, expression name and weights, pose)
     """
-    from sim.face_model import FaceModel
-    from sim.range_scanner import ScannerConfig, make_pose
-    from sim.subjects import draw_subject
+    from facescan.sim.face_model import FaceModel
+    from facescan.sim.range_scanner import ScannerConfig, make_pose
+    from facescan.sim.subjects import draw_subject
 
     model = FaceModel.load()
     subject = draw_subject(subject_seed)
@@ -990,7 +990,7 @@ def scan_subject(out_dir, *, subject_seed: int, expression=None, resolution=(640
     out_dir : path
         The capture directory to write (refused if it exists and is not empty, unless `overwrite`).
     subject_seed : int
-        Identity of the subject (`sim.subjects.draw_subject`).
+        Identity of the subject (`facescan.sim.subjects.draw_subject`).
     expression : None, str or dict
         Neutral, a standard expression name ('smile_mild', 'jaw_open_full', ...) or blendshape weights.
     resolution, projector : (int, int)
@@ -1000,12 +1000,12 @@ def scan_subject(out_dir, *, subject_seed: int, expression=None, resolution=(640
     seed : int
         Render and sensor-noise seed.
     patterns : PatternSpec, optional
-        Default `acquisition.patterns.default_spec(*projector)`.
-    camera : sim.camera_model.CameraModel, optional
+        Default `facescan.acquisition.patterns.default_spec(*projector)`.
+    camera : facescan.sim.camera_model.CameraModel, optional
     ambient : float
         Ambient light level (see `SimulatedRig.capture`).
     pose_deg : (yaw, pitch, roll), degrees
-        Head rotation about the neck (`sim.range_scanner.make_pose`).
+        Head rotation about the neck (`facescan.sim.range_scanner.make_pose`).
     albedo : {'subject', 'shared'}
         The subject's own skin texture or the one shared by all subjects.
     skin : {'diffuse', 'glossy'}
@@ -1019,9 +1019,9 @@ def scan_subject(out_dir, *, subject_seed: int, expression=None, resolution=(640
     """
     import time
 
-    from acquisition.capture import GROUND_TRUTH_FILE, write_capture
-    from acquisition.patterns import default_spec
-    from sim.camera_model import CameraModel
+    from facescan.acquisition.capture import GROUND_TRUTH_FILE, write_capture
+    from facescan.acquisition.patterns import default_spec
+    from facescan.sim.camera_model import CameraModel
 
     resolution = _size_pair(resolution, "camera resolution")
     projector = _size_pair(projector, "projector resolution")
@@ -1053,7 +1053,7 @@ def scan_subject(out_dir, *, subject_seed: int, expression=None, resolution=(640
     t = time.perf_counter()
     truth = rig.ground_truth()
     timings["ground_truth"] = time.perf_counter() - t
-    meta = {"source": "sim.mitsuba_rig", "subject": info, "rig": rig.describe(), "camera_model": camera.to_dict(),
+    meta = {"source": "facescan.sim.mitsuba_rig", "subject": info, "rig": rig.describe(), "camera_model": camera.to_dict(),
             "ambient": float(ambient), "seed": int(seed), "timings_s": timings}
     t = time.perf_counter()
     out = write_capture(out_dir, frames, spec, calibration=rig.calibration,
@@ -1073,7 +1073,7 @@ def _record_camera_gamma(capture_dir: Path, gamma: float) -> None:
     """Note a non-linear camera curve in capture.json's camera block (readers linearize with it)."""
     import json
 
-    from acquisition.capture import CAPTURE_JSON
+    from facescan.acquisition.capture import CAPTURE_JSON
 
     index = capture_dir / CAPTURE_JSON
     doc = json.loads(index.read_text())

@@ -4,7 +4,7 @@ It stands in for the coded-light rig when building large databases: one
 frontal pinhole camera, a z-buffer rasterizer (numba) and an exact ray-plane
 intersection per pixel, so a 640 x 480 scan takes about 70 ms of CPU instead
 of a Mitsuba render per pattern. The output is the same data type the
-coded-light path gives (`acquisition.surface.RangeGrid`, then
+coded-light path gives (`facescan.geometry.surface.RangeGrid`, then
 `RangeGrid.to_surface()`).
 
 Geometry
@@ -61,7 +61,7 @@ Texture
 + N(0, texture_noise))`` with the albedo and the normal interpolated
 (smooth vertex normals) at the hit point, a per-scan light direction within
 30 degrees of the camera axis, ``ambient ~ U(0.15, 0.3)`` and
-``exposure ~ U(0.8, 1.15)``. The albedo is what `sim.albedo` gives.
+``exposure ~ U(0.8, 1.15)``. The albedo is what `facescan.sim.albedo` gives.
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ from dataclasses import asdict, dataclass, replace
 import numba
 import numpy as np
 
-from acquisition.surface import RangeGrid
+from facescan.geometry.surface import RangeGrid
 from facescan.errors import FacescanError
 
 # The neck pivot of the head pose, model frame, mm (below and behind the mouth).
@@ -385,7 +385,7 @@ def scan_face(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray, *, rn
     grid_points = grid_points.reshape(H, W, 3)
     valid = valid.reshape(H, W)
     meta = {
-        "source": "sim.range_scanner",
+        "source": "facescan.sim.range_scanner",
         "frame": "camera",
         "camera": {"width": W, "height": H, "K": config.intrinsics.tolist()},
         "pose": pose.to_dict(),

@@ -1,9 +1,9 @@
 """The simulated world in front of the rig: who stands there, and what the camera sees when a pattern is shown.
 
-`SimWorld` holds one Mitsuba rig (`sim.mitsuba_rig.SimulatedRig`, scene loaded
+`SimWorld` holds one Mitsuba rig (`facescan.sim.mitsuba_rig.SimulatedRig`, scene loaded
 once), the camera model and the ambient light, and the subject currently in
 view. `expose(pattern, index)` renders what the camera records while the
-projector shows `pattern`: the in-process `acquisition.rig.SimRig` calls it for
+projector shows `pattern`: the in-process `facescan.acquisition.rig.SimRig` calls it for
 every pattern, and the emulated firmware calls it from TRIGGER through
 `FirmwareCamera`, with whatever pattern the host last told it to SHOW, so a host
 that drives the sequence wrongly gets wrong frames, as on hardware.
@@ -15,7 +15,7 @@ import threading
 
 import numpy as np
 
-from acquisition import framing as fr
+from facescan.acquisition import framing as fr
 from facescan.errors import FacescanError
 
 
@@ -36,8 +36,8 @@ class SimWorld:
 
     def __init__(self, *, resolution=(640, 480), projector=(1024, 768), spp: int = 4, ambient: float | None = None,
                  seed: int = 0, albedo: str = "subject"):
-        from sim.camera_model import CameraModel
-        from sim.mitsuba_rig import DEFAULT_AMBIENT, RigGeometry, SimulatedRig
+        from facescan.sim.camera_model import CameraModel
+        from facescan.sim.mitsuba_rig import DEFAULT_AMBIENT, RigGeometry, SimulatedRig
 
         self.rig = SimulatedRig(RigGeometry(camera_size=tuple(resolution), projector_size=tuple(projector)), spp=spp)
         self.camera = CameraModel()
@@ -55,7 +55,7 @@ class SimWorld:
 
     def place(self, subject_seed: int, *, expression=None, pose_deg=(0.0, 0.0, 0.0)) -> dict:
         """Put subject `subject_seed` with `expression` (None, a standard name or weights) in view."""
-        from sim.mitsuba_rig import subject_surface
+        from facescan.sim.mitsuba_rig import subject_surface
 
         surface, labels, info = subject_surface(subject_seed, expression=expression, pose_deg=pose_deg, albedo=self.albedo)
         with self._lock:
@@ -112,7 +112,7 @@ class FirmwareCamera:
         self._patterns = None
 
     def __call__(self, spec: dict | None, pattern_index: int, frame_counter: int) -> None:
-        from acquisition.patterns import PatternSpec, generate_patterns
+        from facescan.acquisition.patterns import PatternSpec, generate_patterns
 
         key = repr(sorted((spec or {}).items()))
         if key != self._spec_key:

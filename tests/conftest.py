@@ -17,5 +17,5 @@ def data_dir():
 
 @pytest.fixture(scope="session")
 def face_model(data_dir):
-    from sim.face_model import FaceModel
+    from facescan.sim.face_model import FaceModel
     return FaceModel.load()

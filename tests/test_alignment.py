@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition.alignment import (REFLECTION_3, align, random_isometry, signed_permutations,
+from facescan.recognition.alignment import (REFLECTION_3, align, random_isometry, signed_permutations,
                                    triangle_areas_and_centroids)
 
 

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.boards import (BoardNotFoundError, board_origin_mm, detect_board, neighbour_pairs, parse_board,
+from facescan.calibration.boards import (BoardNotFoundError, board_origin_mm, detect_board, neighbour_pairs, parse_board,
                                 render_board)
 from facescan.errors import FacescanError
 
@@ -87,9 +87,9 @@ def test_real_board_is_found_in_either_order(data_dir):
 
 
 def test_board_printed_on_the_simulated_rig_is_detected_where_it_projects():
-    from sim.calibration_target import BoardPose, DEFAULT_BOARD, _rotation, board_mesh, board_texture
-    from sim.camera_model import CameraModel
-    from sim.mitsuba_rig import RigGeometry, SimulatedRig
+    from facescan.sim.calibration_target import BoardPose, DEFAULT_BOARD, _rotation, board_mesh, board_texture
+    from facescan.sim.camera_model import CameraModel
+    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig
 
     board = parse_board(DEFAULT_BOARD)
     rig = SimulatedRig(RigGeometry(), spp=16)
@@ -111,7 +111,7 @@ def test_board_printed_on_the_simulated_rig_is_detected_where_it_projects():
 
 
 def test_uneven_light_is_flattened_to_the_printed_contrast():
-    from calibration.boards import flatten_illumination
+    from facescan.calibration.boards import flatten_illumination
 
     yy, xx = np.mgrid[0:240, 0:320].astype(np.float32)
     printed = np.where(((xx // 40) + (yy // 40)) % 2 == 0, 0.06, 0.85).astype(np.float32)

@@ -8,11 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.boards import parse_board
-from calibration.calibrate import ViewObservation, calibrate_rig, observe_capture, run_calibration
-from calibration.model import load_calibration, save_calibration
-from calibration.projector import ProjectorCorners
-from facescan.cli import main
+from facescan.calibration.boards import parse_board
+from facescan.acquisition.rig_calibration import observe_capture, run_calibration
+from facescan.calibration.calibrate import ViewObservation, calibrate_rig
+from facescan.calibration.model import load_calibration, save_calibration
+from facescan.calibration.projector import ProjectorCorners
+from facescan.station.cli import main
 from facescan.errors import FacescanError
 
 PATTERNS = "opencv-graycode:1024x768"
@@ -85,8 +86,8 @@ def test_projector_size_that_does_not_match_the_codes_is_refused(procam):
 
 def _plane_captures(root, n, camera_size=(192, 144)):
     """Captures of a bare wall (no board) from H6's analytic test double, written as capture directories."""
-    from acquisition.capture import example_calibration, simulate_capture, write_capture
-    from acquisition.patterns import default_spec
+    from facescan.acquisition.capture import example_calibration, simulate_capture, write_capture
+    from facescan.acquisition.patterns import default_spec
 
     dirs = []
     for k in range(n):
@@ -116,7 +117,7 @@ def test_too_few_views_is_a_clear_error():
 
 
 def _synthetic_observation(name, camera_size, projector_size=(1024, 768)):
-    from calibration.boards import BoardDetection, chessboard_object_points
+    from facescan.calibration.boards import BoardDetection, chessboard_object_points
 
     obj = chessboard_object_points((4, 3), 20.0)
     pts = obj[:, :2] * 2.0 + 50.0
@@ -137,7 +138,7 @@ def test_views_of_different_sizes_are_refused():
 
 
 def test_truncated_or_foreign_calibration_files_are_refused(tmp_path):
-    from acquisition.capture import example_calibration
+    from facescan.acquisition.capture import example_calibration
 
     good = save_calibration(example_calibration(), tmp_path / "good.yaml")
     text = good.read_text()
@@ -156,7 +157,7 @@ def test_truncated_or_foreign_calibration_files_are_refused(tmp_path):
 
 
 def test_bad_command_line_values_are_explained(tmp_path):
-    from calibration.cli import parse_size
+    from facescan.station.commands.calibrate import parse_size
 
     with pytest.raises(FacescanError, match="WIDTHxHEIGHT"):
         parse_size("1024by768")
@@ -166,7 +167,7 @@ def test_bad_command_line_values_are_explained(tmp_path):
 
 @pytest.mark.parametrize("tangential", [0.0, 2e-3])
 def test_auto_model_keeps_tangential_terms_only_when_the_corners_ask_for_them(tangential):
-    from calibration.calibrate import choose_model
+    from facescan.calibration.calibrate import choose_model
 
     rng = np.random.default_rng(7)
     K = np.array([[960.0, 0, 319.5], [0, 960.0, 239.5], [0, 0, 1]])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from calibration.projector import projector_corners
+from facescan.calibration.projector import projector_corners
 from facescan.errors import FacescanError
 
 # Camera -> projector homography of a tilted plane: scale ~0.6 projector px per camera px, a rotation and

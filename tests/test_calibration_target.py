@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from calibration.boards import detect_board, parse_board
-from sim.calibration_target import (DEFAULT_BOARD, WHITE_LEVEL, board_mesh, board_texture, exposed_for_white,
+from facescan.calibration.boards import detect_board, parse_board
+from facescan.sim.calibration_target import (DEFAULT_BOARD, WHITE_LEVEL, board_mesh, board_texture, exposed_for_white,
                                     target_poses)
-from sim.camera_model import CameraModel
-from sim.mitsuba_rig import RigGeometry, SimulatedRig
+from facescan.sim.camera_model import CameraModel
+from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig
 
 BOARD = parse_board(DEFAULT_BOARD)
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from sim.camera_model import CameraModel, ProjectorResponse, gaussian_blur
+from facescan.sim.camera_model import CameraModel, ProjectorResponse, gaussian_blur
 
 
 @pytest.mark.parametrize("level", [0.05, 0.3, 0.7])

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from recognition import canonize as cz
+from facescan.recognition import canonize as cz
 
 
 def test_stage_timer_accumulates_per_stage():
@@ -59,11 +59,11 @@ def test_not_a_surface_is_refused():
 @pytest.fixture(scope="module")
 def scan(data_dir):
     """One virtual-scanner scan of a mildly smiling simulated subject."""
-    from sim.dataset import plan_subjects, scan_expression
-    from sim.face_model import FaceModel
-    from sim.range_scanner import ScannerConfig
-    from sim.subjects import standard_expressions
-    from sim.albedo import subject_albedo
+    from facescan.sim.dataset import plan_subjects, scan_expression
+    from facescan.sim.face_model import FaceModel
+    from facescan.sim.range_scanner import ScannerConfig
+    from facescan.sim.subjects import standard_expressions
+    from facescan.sim.albedo import subject_albedo
     model = FaceModel.load()
     planned = plan_subjects(1, 0, 5)[0]
     expression = standard_expressions()[1]

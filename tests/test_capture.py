@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from acquisition.capture import (CAPTURE_JSON, example_calibration, read_capture, simulate_capture,
+from facescan.acquisition.capture import (CAPTURE_JSON, example_calibration, read_capture, simulate_capture,
                                  write_capture)
-from acquisition.patterns import default_spec, generate_patterns, opencv_graycode_spec
-from calibration.model import save_calibration
+from facescan.acquisition.patterns import default_spec, generate_patterns, opencv_graycode_spec
+from facescan.calibration.model import save_calibration
 from facescan.errors import FacescanError
 
 SPEC = default_spec(1024, 768, stripe=8, phase_steps=4)

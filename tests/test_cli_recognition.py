@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.surface import Surface, read_ply, write_ply
-from facescan.cli import main
-from recognition.canonical import CanonicalForm
+from facescan.geometry.surface import Surface, read_ply, write_ply
+from facescan.station.cli import main
+from facescan.recognition.canonical import CanonicalForm
 
 PROJECT = Path(__file__).resolve().parents[1]
 POINTS = 1000  # a coarser crop than the default 2500 keeps the suite fast; the pipeline is the same
@@ -20,7 +20,7 @@ POINTS = 1000  # a coarser crop than the default 2500 keeps the suite fast; the 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory, data_dir):
     """2 subjects x (neutral + 1 expression), scanned by the virtual scanner, evaluated once (forms cached)."""
-    from sim.dataset import generate_dataset
+    from facescan.sim.dataset import generate_dataset
     root = tmp_path_factory.mktemp("tiny")
     dataset = root / "dataset"
     generate_dataset(dataset, subjects=2, twins=0, expressions=1, seed=3, progress=False)
@@ -37,7 +37,7 @@ def run(argv, capsys):
 def evaluated(tiny):
     root, dataset = tiny
     plots = root / "plots"
-    from recognition.cli import run_eval
+    from facescan.station.commands.recognition import run_eval
     result = run_eval(dataset, method="r3", cache=root / "forms", processes=2, plots=plots, progress=False,
                       n_points=POINTS)
     return root, dataset, result

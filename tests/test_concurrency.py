@@ -4,9 +4,9 @@ import threading
 
 import numpy as np
 
-from acquisition.surface import RangeGrid
-from recognition.geodesics import all_pairs
-from recognition.smacof import embed_euclidean
+from facescan.geometry.surface import RangeGrid
+from facescan.recognition.geodesics import all_pairs
+from facescan.recognition.smacof import embed_euclidean
 
 
 def sheet(n=24, curl=0.0):

@@ -4,10 +4,10 @@ import asyncio
 
 import pytest
 
-from acquisition.console import CaptureConsole, ascii_preview
-from acquisition.rig import SimRig
-from acquisition.station import ScanStation
-from sim.world import SimWorld
+from facescan.station.console import CaptureConsole, ascii_preview
+from facescan.sim.rigs import SimRig
+from facescan.station.station import ScanStation
+from facescan.sim.world import SimWorld
 
 
 @pytest.fixture(scope="module")

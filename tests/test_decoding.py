@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
-from acquisition.capture import read_capture
-from acquisition.decoding import (REASON_CONTRAST, REASON_MODULATION, REASON_OUTLIER, REASON_SHADOW, decode)
-from acquisition.patterns import PatternSpec, default_spec, generate_patterns, opencv_graycode_spec
+from facescan.acquisition.capture import read_capture
+from facescan.acquisition.decoding import (REASON_CONTRAST, REASON_MODULATION, REASON_OUTLIER, REASON_SHADOW, decode)
+from facescan.acquisition.patterns import PatternSpec, default_spec, generate_patterns, opencv_graycode_spec
 from facescan.errors import FacescanError
 
 

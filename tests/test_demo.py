@@ -2,8 +2,8 @@
 
 import json
 
-from acquisition.demo import run_demo
-from acquisition.timing_report import read_log
+from facescan.station.demo import run_demo
+from facescan.station.timing_report import read_log
 
 
 def test_demo_summary_report_and_log(data_dir, tmp_path):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition import evaluation as ev
-from recognition.evaluation import ScanLabel
+from facescan.evaluation import metrics as ev
+from facescan.evaluation.metrics import ScanLabel
 
 
 def test_eer_discrete_known_answer():
@@ -118,7 +118,7 @@ def test_plots_are_written(tmp_path):
 
 def test_pinned_cache_uses_forms_of_other_code_only_when_asked(tmp_path):
     """check_code_version=False (a pinned cache) takes a readable form of older code as it is; the default remakes it."""
-    from recognition.canonical import CanonicalForm
+    from facescan.recognition.canonical import CanonicalForm
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(10, 3)) * 20
     form = CanonicalForm(points=pts, faces=np.array([[0, 1, 2], [2, 3, 4]]), space="r3", radius=np.inf,

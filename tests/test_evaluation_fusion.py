@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition.evaluation import ScanLabel, cross_validated_fusion, normalize_rows, summarize
+from facescan.evaluation.metrics import ScanLabel, cross_validated_fusion, summarize
+from facescan.recognition.scores import normalize_rows
 
 
 def synthetic(n_subjects=12, per_subject=4, seed=0):

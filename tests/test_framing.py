@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from acquisition import framing as fr
+from facescan.acquisition import framing as fr
 
 PROTOCOL = Path(fr.__file__).with_name("PROTOCOL.md").read_text()
 

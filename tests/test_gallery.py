@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition.canonical import Signature
-from recognition.gallery import Gallery
+from facescan.recognition.canonical import Signature
+from facescan.recognition.gallery import Gallery
 
 PROJECT = Path(__file__).resolve().parents[1]
 
@@ -113,8 +113,8 @@ def test_killed_enroll_leaves_gallery_as_it_was(gallery_path):
         import sys, time
         sys.path.insert(0, {str(PROJECT)!r})
         import numpy as np
-        from recognition.canonical import Signature
-        from recognition.gallery import Gallery
+        from facescan.recognition.canonical import Signature
+        from facescan.recognition.gallery import Gallery
         def slow():
             for i in range(1000):
                 yield Signature("test", np.full(3, float(i)))
@@ -195,7 +195,7 @@ def test_missing_gallery_without_create(tmp_path):
 
 def test_verify_against_the_gallery_as_cohort(gallery_path):
     """With matrix=, the claimed person's score is their entry of the probe's row over every enrolled signature."""
-    from recognition.evaluation import normalize_rows
+    from facescan.recognition.scores import normalize_rows
     seen = []
 
     def normalized(probes, gallery):

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from recognition import geodesics
+from facescan.recognition import geodesics
 
 
 def _sheet(n=14, spacing=2.0):

@@ -7,9 +7,9 @@ import pytest
 from scipy.special import sph_harm_y
 
 from facescan.errors import FacescanError
-from recognition.canonical import CanonicalForm
-from recognition.canonical_image import canonical_image, rasterize_on_sphere
-from recognition.harmonics import (alm_magnitudes, band_energies, evaluate, gauss_legendre_grid, legendre_table,
+from facescan.recognition.canonical import CanonicalForm
+from facescan.recognition.canonical_image import canonical_image, rasterize_on_sphere
+from facescan.recognition.harmonics import (alm_magnitudes, band_energies, evaluate, gauss_legendre_grid, legendre_table,
                                    sh_dissimilarity, sh_transform)
 
 
@@ -177,7 +177,7 @@ def test_rasterize_on_sphere_against_slow_reference():
 
 
 def test_sh_signatures_of_a_rotated_or_mirrored_canonical_image():
-    from recognition.matchers import get_matcher
+    from facescan.recognition.matchers import get_matcher
     texture = lambda p: 0.5 + 0.3 * np.sin(7 * p[:, 0]) * np.cos(5 * p[:, 1]) + 0.2 * p[:, 0]
     form = cap_form(n_rings=22, values=texture)
     for name in ("sh-alm", "sh-band"):

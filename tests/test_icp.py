@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition.alignment import random_isometry
-from recognition.icp import (IcpTarget, icp, icp_batch, multi_start_icp, rotation_from_vector, rotations_about_axes,
+from facescan.recognition.icp import (IcpTarget, icp, icp_batch, multi_start_icp, rotation_from_vector, rotations_about_axes,
                              subsample_indices, vertex_normals)
 
 

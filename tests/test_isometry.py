@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from recognition import isometry_check as ic
-from sim.subjects import Expression
+from facescan.evaluation import isometry as ic
+from facescan.sim.subjects import Expression
 
 
 def grid_with_hole(n=6):

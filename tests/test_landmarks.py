@@ -1,11 +1,11 @@
-"""Tests of recognition.landmarks on scans of model faces (H1's virtual scanner, pose and defects included)."""
+"""Tests of facescan.recognition.landmarks on scans of model faces (H1's virtual scanner, pose and defects included)."""
 
 import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition import preprocess as pp
-from recognition.landmarks import Landmarks, find_landmarks
+from facescan.recognition import preprocess as pp
+from facescan.recognition.landmarks import Landmarks, find_landmarks
 from test_preprocess_support import model_scan, prepared
 
 CASES = [("neutral", (0.0, 0.0, 0.0)), ("open", (4.0, -3.0, 3.0)), ("smile", (-4.0, 2.0, -3.0))]

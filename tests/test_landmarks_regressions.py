@@ -1,4 +1,4 @@
-"""Regression tests of recognition.landmarks for defects measured on db30 (H9, H12 notes): each failed on the old code.
+"""Regression tests of facescan.recognition.landmarks for defects measured on db30 (H9, H12 notes): each failed on the old code.
 
 - a closed mouth whose lip groove lost its steep pixels (grazing-angle
   dropout of the virtual scanner) was read as an opening: short slit, short lip cut;
@@ -9,18 +9,18 @@
 import numpy as np
 import pytest
 
-from recognition.landmarks import face_frame, find_landmarks
-from recognition.preprocess import clean, view_frame
-from sim.range_scanner import ScannerConfig, make_pose
+from facescan.recognition.landmarks import face_frame, find_landmarks
+from facescan.recognition.preprocess import clean, view_frame
+from facescan.sim.range_scanner import ScannerConfig, make_pose
 from test_preprocess_support import prepared
 
 
 @pytest.fixture(scope="module")
 def h9_scan(face_model):
     """Virtual scan of plan_subjects(5, 0, 0)[3] neutral (H9's regression case: groove dropout, cut 13 vs 30)."""
-    from sim.albedo import subject_albedo
-    from sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks, plan_subjects
-    from sim.range_scanner import random_pose, scan_face
+    from facescan.sim.albedo import subject_albedo
+    from facescan.sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks, plan_subjects
+    from facescan.sim.range_scanner import random_pose, scan_face
 
     plan = plan_subjects(5, 0, 0)[3]
     vertices = face_model.shape(plan.subject.identity, {})
@@ -47,7 +47,7 @@ def test_groove_dropout_is_not_an_opening_and_the_slit_spans_the_mouth(h9_scan):
 
 
 def test_groove_dropout_gives_a_full_width_lip_cut(h9_scan):
-    from recognition.mask import crop_face
+    from facescan.recognition.mask import crop_face
 
     cleaned, lm, truth = h9_scan
     crop = crop_face(cleaned, lm, n_points=1000)

@@ -1,14 +1,14 @@
-"""Tests of recognition.mask: geodesic crop with the lip cut on scans of model faces."""
+"""Tests of facescan.recognition.mask: geodesic crop with the lip cut on scans of model faces."""
 
 import numpy as np
 import potpourri3d as pp3d
 import pytest
 from scipy.spatial import cKDTree
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from recognition import preprocess as pp
-from recognition.mask import FaceCrop, check_connected, crop_face
+from facescan.recognition import preprocess as pp
+from facescan.recognition.mask import FaceCrop, check_connected, crop_face
 from test_landmarks import CASES
 from test_preprocess_support import prepared
 

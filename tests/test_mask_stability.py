@@ -1,11 +1,11 @@
-"""Tests of recognition.mask's border stability: the crop region must not follow the resampling (H12 notes)."""
+"""Tests of facescan.recognition.mask's border stability: the crop region must not follow the resampling (H12 notes)."""
 
 import cv2
 import numpy as np
 
-from acquisition.surface import Surface
-from recognition.mask import crop_face, drop_nonmanifold
-from recognition.preprocess import boundary_loops
+from facescan.geometry.surface import Surface
+from facescan.recognition.mask import crop_face, drop_nonmanifold
+from facescan.recognition.preprocess import boundary_loops
 from test_preprocess_support import prepared
 
 

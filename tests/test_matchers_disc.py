@@ -5,13 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from recognition.alignment import random_isometry
-from recognition.canonical import CanonicalForm
-from recognition.geodesics import all_pairs
-from recognition.matchers import disc_form, geodesic_disc, get_matcher
-from recognition.smacof import embed_euclidean
+from facescan.recognition.alignment import random_isometry
+from facescan.recognition.canonical import CanonicalForm
+from facescan.recognition.geodesics import all_pairs
+from facescan.recognition.matchers import disc_form, geodesic_disc, get_matcher
+from facescan.recognition.smacof import embed_euclidean
 
 
 def bump_surface(half_width=70.0, spacing=4.0, height=20.0, skew=0.0):
@@ -134,8 +134,8 @@ def test_rigid_matchers_use_every_point_of_a_dense_crop():
 
 
 def test_fusion_rigid_normalizes_each_probe_over_the_gallery(bumps):
-    from recognition.evaluation import normalize_rows
-    from recognition.matchers import dissimilarity_matrix
+    from facescan.recognition.scores import normalize_rows
+    from facescan.recognition.matchers import dissimilarity_matrix
     forms = [bumps["small"], moved(bumps["small"], 5, reflect=False), bumps["other"], bumps["large"]]
     fusion = get_matcher("fusion-rigid", points=300)
     assert not fusion.trainable and fusion.name == "fusion-rigid"
@@ -154,8 +154,8 @@ def test_fusion_rigid_normalizes_each_probe_over_the_gallery(bumps):
 
 
 def test_rerank_rigid_reorders_the_first_stage_candidates(bumps):
-    from recognition.evaluation import normalize_rows, rerank, top_candidates
-    from recognition.matchers import dissimilarity_matrix
+    from facescan.recognition.scores import normalize_rows, rerank, top_candidates
+    from facescan.recognition.matchers import dissimilarity_matrix
     forms = [bumps["small"], moved(bumps["small"], 5, reflect=False), bumps["other"], bumps["large"]]
     m = get_matcher("rerank-rigid", points=300, top=2)
     sigs = [m.signature(f) for f in forms]

@@ -4,7 +4,7 @@ The same face under rigid motion (rotation + translation + reflection), resampli
 different N) and scan-like noise (0.2 mm) must give nearly the same signature, compared with the
 distance to other subjects; a flat sheet rolled onto cylinders of several radii must give nearly
 the same canonical form. Forms are built here from the ICT model with a small pipeline
-(geodesic crop, isotropic remesh, heat-method geodesics, recognition.smacof), at N ~ 500 for speed.
+(geodesic crop, isotropic remesh, heat-method geodesics, facescan.recognition.smacof), at N ~ 500 for speed.
 
 Measured on these forms (dissimilarity to face A: resampled = remeshed to another N, noisy =
 0.2 mm noise, vs other subjects B / C): moments (order 3) 18 / 0.11 vs 264 / 310 (at order 4 point
@@ -22,10 +22,10 @@ import potpourri3d as pp
 import pytest
 from scipy.spatial import cKDTree
 
-from recognition.alignment import random_isometry
-from recognition.canonical import CanonicalForm
-from recognition.matchers import get_matcher
-from recognition.smacof import embed_euclidean
+from facescan.recognition.alignment import random_isometry
+from facescan.recognition.canonical import CanonicalForm
+from facescan.recognition.matchers import get_matcher
+from facescan.recognition.smacof import embed_euclidean
 
 CROP_RADIUS = 80.0   # mm, geodesic from the nose tip
 NOISE = 0.2          # mm, scan-like depth noise
@@ -130,7 +130,7 @@ def test_rigid_icp_on_the_surfaces(faces, name):
 
 
 def test_s3_moments_invariant_under_o4(faces):
-    from recognition.spherical import exp_map_at_pole
+    from facescan.recognition.spherical import exp_map_at_pole
     R = 90.0
     forms = {k: CanonicalForm(points=R * exp_map_at_pole(f.points, radius=R), faces=f.faces, space="s3", radius=R,
                               surface_points=f.surface_points, landmarks=f.landmarks)

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from sim.mitsuba_rig import GroundTruth, RigGeometry, SimulatedRig
+from facescan.sim.mitsuba_rig import GroundTruth, RigGeometry, SimulatedRig
 
 # Small and fast: a 160x120 camera and a 256x192 projector with the default field of view.
 CAMERA = (160, 120)
@@ -174,7 +174,7 @@ def test_radiance_scale_white_plane_at_convergence(rig):
 
 def test_single_frames_equal_the_batch(rig):
     """Frames captured one at a time (streaming) equal the batch render of the same sequence."""
-    from sim.camera_model import CameraModel
+    from facescan.sim.camera_model import CameraModel
 
     rig.set_mesh(plane(650.0, tilt_deg=10.0))
     rng = np.random.default_rng(5)
@@ -186,7 +186,7 @@ def test_single_frames_equal_the_batch(rig):
     np.testing.assert_allclose(singles, batch, atol=1.5 / camera.max_code)
     assert not np.array_equal(batch[0], batch[1])
     # The same through a pattern spec, frame by frame.
-    from acquisition.patterns import PatternSpec
+    from facescan.acquisition.patterns import PatternSpec
     spec = PatternSpec(*PROJECTOR, stripe=8, rows=False, phase_steps=4)
     full = rig.capture(spec, camera=camera, seed=4)
     for k in (0, spec.white_index, spec.n_frames - 1):
@@ -198,10 +198,10 @@ def test_single_frames_equal_the_batch(rig):
 
 def test_gray_code_plane_decodes_to_the_right_depth(rig):
     """A real render of a tilted plane under Gray code, through H6's decoder and triangulation."""
-    from acquisition.decoding import decode
-    from acquisition.patterns import PatternSpec
-    from acquisition.triangulation import triangulate
-    from sim.camera_model import CameraModel
+    from facescan.acquisition.decoding import decode
+    from facescan.acquisition.patterns import PatternSpec
+    from facescan.acquisition.triangulation import triangulate
+    from facescan.sim.camera_model import CameraModel
 
     spec = PatternSpec(*PROJECTOR, stripe=1, phase_steps=0)
     rig.set_mesh(plane(680.0, tilt_deg=20.0))
@@ -264,7 +264,7 @@ def test_bad_input_is_refused(rig):
         rig.render_pattern(np.zeros((768, 1024)))
     with pytest.raises(FacescanError, match="NaN"):
         rig.render_pattern(np.full(PROJECTOR[::-1], np.nan))
-    from acquisition.patterns import default_spec
+    from facescan.acquisition.patterns import default_spec
     with pytest.raises(FacescanError, match="the pattern spec is for a 1024x768 projector"):
         rig.render_frames(None, default_spec(1024, 768))
     for spp in (0, 3, 8, 2.5):
@@ -306,7 +306,7 @@ def test_ground_truth_saves_loadable_arrays(rig, tmp_path):
 
 def test_thin_projector_textures_render_as_the_full_bitmap(rig):
     """Column/row patterns go through 2-texel-thin textures: the same image as the full bitmap, mixed chunks too."""
-    from acquisition.patterns import PatternSpec, generate_patterns
+    from facescan.acquisition.patterns import PatternSpec, generate_patterns
 
     rig.set_mesh(plane(650.0, tilt_deg=20.0))
     spec = PatternSpec(*PROJECTOR, stripe=8, phase_steps=4)
@@ -359,7 +359,7 @@ def test_lights_sharing_one_scene_render_as_alone(rig):
 
 def test_one_sample_direct_light_frames_are_lookups_equal_to_real_renders():
     """At spp 1 with direct light, thin-layout frames come from one render per layout plus texture lookups."""
-    from acquisition.patterns import PatternSpec, generate_patterns
+    from facescan.acquisition.patterns import PatternSpec, generate_patterns
 
     fast = SimulatedRig(RigGeometry(camera_size=CAMERA, projector_size=PROJECTOR), spp=1)
     fast.set_mesh(plane(650.0, tilt_deg=25.0, half_mm=150.0))  # lit plane, unlit background

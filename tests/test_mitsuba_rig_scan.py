@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from facescan.cli import main
+from facescan.station.cli import main
 from facescan.errors import FacescanError
 
 SMALL = ["--resolution", "160x120", "--projector", "256x192", "--spp", "1"]
@@ -21,9 +21,9 @@ def capture_dir(tmp_path_factory, data_dir):
 
 
 def test_cli_writes_a_capture_that_reads_back(capture_dir):
-    from acquisition.capture import read_capture
-    from acquisition.patterns import default_spec
-    from sim.mitsuba_rig import RigGeometry
+    from facescan.acquisition.capture import read_capture
+    from facescan.acquisition.patterns import default_spec
+    from facescan.sim.mitsuba_rig import RigGeometry
 
     capture = read_capture(capture_dir)
     spec = default_spec(256, 192)
@@ -49,7 +49,7 @@ def test_cli_writes_a_capture_that_reads_back(capture_dir):
 
 
 def test_capture_reconstructs_to_its_ground_truth(capture_dir):
-    from acquisition.reconstruct import reconstruct
+    from facescan.acquisition.reconstruct import reconstruct
 
     surface, report = reconstruct(capture_dir)
     # A coarse check at 160x120 and 1 spp (the accuracy targets are measured by benchmarks/bench_sim_scan.py).
@@ -60,9 +60,9 @@ def test_capture_reconstructs_to_its_ground_truth(capture_dir):
 
 
 def test_same_seed_same_frames(tmp_path, data_dir):
-    from acquisition.capture import read_capture
-    from acquisition.patterns import PatternSpec
-    from sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject
+    from facescan.acquisition.capture import read_capture
+    from facescan.acquisition.patterns import PatternSpec
+    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject
 
     spec = PatternSpec(256, 192, stripe=8, rows=False, phase_steps=4)
     rig = SimulatedRig(RigGeometry(camera_size=(160, 120), projector_size=(256, 192)), spp=1)
@@ -72,7 +72,7 @@ def test_same_seed_same_frames(tmp_path, data_dir):
     c = read_capture(scan_subject(tmp_path / "c", seed=6, **kw)).frames
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     # A gamma-encoding camera is recorded in capture.json, so the reader gets the same linear frames back.
-    from sim.camera_model import CameraModel
+    from facescan.sim.camera_model import CameraModel
     d = read_capture(scan_subject(tmp_path / "d", seed=5, camera=CameraModel(gamma=2.2), **kw)).frames
     assert json.loads((tmp_path / "d" / "capture.json").read_text())["camera"]["gamma"] == 2.2
     assert np.abs(d - a).max() < 0.01 and np.abs(d - a).mean() < 1e-3
@@ -111,12 +111,12 @@ def test_existing_capture_is_not_overwritten(capture_dir, capsys):
 
 
 def test_scan_subject_checks_its_rig(tmp_path, data_dir):
-    from sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject
+    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject
 
     rig = SimulatedRig(RigGeometry(camera_size=(160, 120), projector_size=(256, 192)), spp=1)
     with pytest.raises(FacescanError, match="the rig given"):
         scan_subject(tmp_path / "x", subject_seed=1, resolution=(320, 240), projector=(256, 192), rig=rig)
-    from acquisition.patterns import default_spec
+    from facescan.acquisition.patterns import default_spec
     with pytest.raises(FacescanError, match="pattern spec"):
         scan_subject(tmp_path / "x", subject_seed=1, resolution=(160, 120), projector=(256, 192), rig=rig,
                      patterns=default_spec(1024, 768))

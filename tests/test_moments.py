@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition.alignment import random_isometry, signed_permutations
-from recognition.moments import (MomentOptions, exponents, mesh_moments, moment_dissimilarity, moment_orbit,
+from facescan.recognition.alignment import random_isometry, signed_permutations
+from facescan.recognition.moments import (MomentOptions, exponents, mesh_moments, moment_dissimilarity, moment_orbit,
                                  moment_signature, point_moments)
 
 

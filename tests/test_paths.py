@@ -1,10 +1,10 @@
 """The two acquisition paths agree: a Mitsuba coded-light scan is identified against a virtual-scanner gallery.
 
-Subjects A and B (`sim.subjects.draw_subject`) are scanned neutral by the virtual range scanner
-(`sim.dataset.scan_expression`, its default 640x480 camera, random small head pose, defects) to
-form the gallery, and by the Mitsuba rig (`sim.mitsuba_rig.scan_subject` at 320x240, 1 spp, its
+Subjects A and B (`facescan.sim.subjects.draw_subject`) are scanned neutral by the virtual range scanner
+(`facescan.sim.dataset.scan_expression`, its default 640x480 camera, random small head pose, defects) to
+form the gallery, and by the Mitsuba rig (`facescan.sim.mitsuba_rig.scan_subject` at 320x240, 1 spp, its
 own camera and frontal pose), reconstructed from the rendered frames
-(`acquisition.reconstruct.reconstruct`). Both go through `recognition.canonize.canonize`.
+(`facescan.acquisition.reconstruct.reconstruct`). Both go through `facescan.recognition.canonize.canonize`.
 Different intrinsics, distance, pose and sampling must not matter; units, frames or a
 distorted reconstruction would: with the Mitsuba surface scaled by 1.05 (a calibration scale
 slip) every test here fails (own-subject rigid distance 1.0 mm against 0.3 mm, ICP RMS 0.9 mm).
@@ -24,12 +24,12 @@ MARGIN_RIGID = 0.5  # own-subject rigid ICP distance must be below half the othe
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory, face_model):
     """{(path, seed): (Surface, pose dict)} for both subjects on both paths (neutral)."""
-    from acquisition.reconstruct import reconstruct
-    from sim.albedo import subject_albedo
-    from sim.dataset import PlannedSubject, scan_expression
-    from sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject
-    from sim.range_scanner import ScannerConfig
-    from sim.subjects import draw_subject, standard_expressions
+    from facescan.acquisition.reconstruct import reconstruct
+    from facescan.sim.albedo import subject_albedo
+    from facescan.sim.dataset import PlannedSubject, scan_expression
+    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig, scan_subject
+    from facescan.sim.range_scanner import ScannerConfig
+    from facescan.sim.subjects import draw_subject, standard_expressions
 
     neutral = standard_expressions()[0]
     rig = SimulatedRig(RigGeometry(camera_size=(320, 240)), spp=1)
@@ -57,7 +57,7 @@ def forms(scans):
     benchmarks/bench_paths.py's output and notes/h9-findings.md), so a rank-1 test of it would test
     the matcher, not whether the acquisition paths agree.
     """
-    from recognition.canonize import canonize
+    from facescan.recognition.canonize import canonize
 
     return {(path, seed, method): canonize(surface, space=method, n_points=POINTS)
             for (path, seed), (surface, _) in scans.items() for method in ("rigid",)}
@@ -65,7 +65,7 @@ def forms(scans):
 
 def _matrix(forms, method, matcher_name, probe_path, gallery_path):
     """(2, 2) dissimilarities: rows probes A, B from `probe_path`, columns gallery A, B from `gallery_path`."""
-    from recognition.matchers import dissimilarity_matrix, get_matcher
+    from facescan.recognition.matchers import dissimilarity_matrix, get_matcher
 
     matcher = get_matcher(matcher_name)
     probes = [matcher.signature(forms[probe_path, s, method]) for s in SUBJECT_SEEDS]
@@ -74,7 +74,7 @@ def _matrix(forms, method, matcher_name, probe_path, gallery_path):
 
 
 def test_mitsuba_probe_rigidly_matches_its_virtual_gallery_entry_with_margin(forms):
-    from recognition.matchers import default_matcher
+    from facescan.recognition.matchers import default_matcher
 
     D = _matrix(forms, "rigid", default_matcher("rigid"), "mitsuba", "virtual")
     for i in range(2):
@@ -85,7 +85,7 @@ def test_mitsuba_probe_rigidly_matches_its_virtual_gallery_entry_with_margin(for
 
 def test_virtual_probe_rigidly_matches_its_mitsuba_gallery_entry_with_margin(forms):
     """The reverse direction: a Mitsuba-rig gallery identifies virtual-scanner probes."""
-    from recognition.matchers import default_matcher
+    from facescan.recognition.matchers import default_matcher
 
     D = _matrix(forms, "rigid", default_matcher("rigid"), "virtual", "mitsuba")
     for i in range(2):
@@ -94,7 +94,7 @@ def test_virtual_probe_rigidly_matches_its_mitsuba_gallery_entry_with_margin(for
 
 def test_paths_share_units_and_frames(forms, scans):
     """ICP of the Mitsuba crop onto the virtual one recovers the known relative head pose, at sub-mm RMS."""
-    from recognition.icp import IcpTarget, icp, vertex_normals
+    from facescan.recognition.icp import IcpTarget, icp, vertex_normals
 
     seed = SUBJECT_SEEDS[0]
     src_form, dst_form = forms["mitsuba", seed, "rigid"], forms["virtual", seed, "rigid"]

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from acquisition.patterns import (PatternSpec, default_spec, generate_patterns, gray_decode, gray_encode,
+from facescan.acquisition.patterns import (PatternSpec, default_spec, generate_patterns, gray_decode, gray_encode,
                                   opencv_graycode_spec, parse_patterns)
 from facescan.errors import FacescanError
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from acquisition.pipeline import Stage, StreamingPipeline, TimingLog
+from facescan.station.pipeline import Stage, StreamingPipeline, TimingLog
 
 
 def sleeper(seconds, tag):
@@ -144,7 +144,7 @@ def test_isolated_stages_run_in_their_own_processes_in_order():
 
 def test_big_arrays_cross_through_shared_memory_and_are_freed():
     import numpy as np
-    from acquisition.pipeline import pack, release, unpack
+    from facescan.station.pipeline import pack, release, unpack
 
     big = np.arange(400_000, dtype=np.float64).reshape(-1, 4)  # 3.2 MB
     packed = pack({"big": big, "small": np.ones(3)})
@@ -192,7 +192,7 @@ def test_a_scan_that_cannot_travel_to_a_worker_fails_clearly():
 
 
 def test_workers_can_be_kept_across_runs_and_threads_mode_uses_none():
-    from acquisition.pipeline import StageWorkers
+    from facescan.station.pipeline import StageWorkers
     stages = [Stage("src", lambda v: v, 1.0), Stage("a", add_pid, 1.0, isolate=True)]
     with StageWorkers(stages) as workers:
         first = StreamingPipeline(stages, workers=workers).run([[0]])
@@ -207,14 +207,14 @@ def test_workers_can_be_kept_across_runs_and_threads_mode_uses_none():
 
 def test_workers_yield_the_cpu_to_the_capture():
     import os
-    from acquisition.pipeline import WORKER_NICENESS
+    from facescan.station.pipeline import WORKER_NICENESS
     done = StreamingPipeline([Stage("capture", lambda v: v, 1.0), Stage("mask", niceness, 1.0, isolate=True)]).run([[0]])
     assert WORKER_NICENESS > 0 and done[0].value[1] == min(os.nice(0) + WORKER_NICENESS, 19)
 
 
 def test_a_stage_with_time_to_spare_yields_to_the_other_workers():
     import os
-    from acquisition.pipeline import StageWorkers
+    from facescan.station.pipeline import StageWorkers
     stages = [Stage("capture", lambda v: v, 1.0), Stage("mask", niceness, 1.0, isolate=True),
               Stage("geodesics", niceness, 1.0, isolate=True, yield_steps=3)]
     with StageWorkers(stages, niceness=2) as workers:
@@ -236,7 +236,7 @@ def test_latency_runs_from_the_start_of_the_capture_not_from_the_queue():
 def test_workers_run_blas_on_one_thread_and_let_idle_openmp_threads_sleep(monkeypatch):
     """Workers get WORKER_ENVIRONMENT (no spinning BLAS/OpenMP threads); a user's own setting wins; ours is not left behind."""
     import os
-    from acquisition.pipeline import WORKER_ENVIRONMENT
+    from facescan.station.pipeline import WORKER_ENVIRONMENT
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")  # the user asked for spinning: kept
     stages = [Stage("capture", lambda v: v, 1.0), Stage("mask", thread_environment, 1.0, isolate=True)]

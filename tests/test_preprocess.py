@@ -1,11 +1,11 @@
-"""Tests of recognition.preprocess: input checks, spikes, holes, smoothing, pieces and the isotropic resampling."""
+"""Tests of facescan.recognition.preprocess: input checks, spikes, holes, smoothing, pieces and the isotropic resampling."""
 
 import numpy as np
 import pytest
 
-from acquisition.surface import RangeGrid
+from facescan.geometry.surface import RangeGrid
 from facescan.errors import FacescanError
-from recognition import preprocess as pp
+from facescan.recognition import preprocess as pp
 from test_preprocess_support import model_scan
 
 

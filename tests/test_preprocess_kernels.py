@@ -1,12 +1,12 @@
-"""The compiled mesh kernels of recognition.preprocess against plain numpy / scipy references."""
+"""The compiled mesh kernels of facescan.recognition.preprocess against plain numpy / scipy references."""
 
 import numpy as np
 import pytest
 from scipy import sparse
 from scipy.spatial import Delaunay
 
-from acquisition.surface import Surface
-from recognition import preprocess as pp
+from facescan.geometry.surface import Surface
+from facescan.recognition import preprocess as pp
 
 
 def _bumpy_patch(n=18, seed=0, holes=True):

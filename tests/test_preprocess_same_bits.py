@@ -1,4 +1,4 @@
-"""Speed rewrites of recognition.preprocess / mask / landmarks give the same bits as the code they replaced.
+"""Speed rewrites of facescan.recognition.preprocess / mask / landmarks give the same bits as the code they replaced.
 
 Each rewrite (numba kernels, per-column reductions, labelling instead of hole
 filling, windowed searches) is checked against the previous implementation or
@@ -14,10 +14,10 @@ import pytest
 from scipy import ndimage
 from scipy.spatial import Delaunay, cKDTree
 
-from acquisition.surface import Surface
-from recognition import landmarks as lm
-from recognition import mask as mk
-from recognition import preprocess as pp
+from facescan.geometry.surface import Surface
+from facescan.recognition import landmarks as lm
+from facescan.recognition import mask as mk
+from facescan.recognition import preprocess as pp
 from test_preprocess_kernels import _bumpy_patch
 
 

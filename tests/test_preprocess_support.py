@@ -1,9 +1,9 @@
 """Test support for the preprocessing tests: scans of model faces through H1's virtual range scanner.
 
 `model_scan` shapes an ICT face (identity + expression), scans it with
-`sim.range_scanner.scan_face` (camera frame, head pose, depth noise, spikes,
+`facescan.sim.range_scanner.scan_face` (camera frame, head pose, depth noise, spikes,
 holes, no return from the mouth cavity) and gives the surface with its
-ground-truth landmarks from `sim.dataset.ground_truth_landmarks`. The single
+ground-truth landmarks from `facescan.sim.dataset.ground_truth_landmarks`. The single
 test here checks that the support itself gives what the other tests assume.
 """
 
@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from acquisition.surface import Surface
-from sim.albedo import subject_albedo
-from sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks
-from sim.range_scanner import ScannerConfig, make_pose, scan_face
+from facescan.geometry.surface import Surface
+from facescan.sim.albedo import subject_albedo
+from facescan.sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks
+from facescan.sim.range_scanner import ScannerConfig, make_pose, scan_face
 
 EXPRESSIONS = {
     "neutral": {},
@@ -55,8 +55,8 @@ _PREPARED = {}
 
 def prepared(model, *, seed=5, expression="neutral", pose=(0.0, 0.0, 0.0)):
     """(cleaned Surface, Landmarks, truth, camera-frame model vertices), cached per session (tests share scans)."""
-    from recognition.landmarks import find_landmarks
-    from recognition.preprocess import clean
+    from facescan.recognition.landmarks import find_landmarks
+    from facescan.recognition.preprocess import clean
 
     key = (seed, expression, tuple(pose))
     if key not in _PREPARED:

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from acquisition.capture import Capture, example_calibration, simulate_capture, write_capture
-from acquisition.patterns import default_spec
-from acquisition.reconstruct import reconstruct
-from acquisition.surface import read_ply
-from calibration.model import save_calibration
-from facescan.cli import main
+from facescan.acquisition.capture import Capture, example_calibration, simulate_capture, write_capture
+from facescan.acquisition.patterns import default_spec
+from facescan.acquisition.reconstruct import reconstruct
+from facescan.geometry.surface import read_ply
+from facescan.calibration.model import save_calibration
+from facescan.station.cli import main
 from facescan.errors import FacescanError
 
 SPEC = default_spec(1024, 768, stripe=8, phase_steps=4)
@@ -77,7 +77,7 @@ def test_too_few_valid_pixels(sphere_capture):
 
 def test_gray_code_only_capture_keeps_its_quantized_surface():
     """Gray code alone quantizes depth by whole stripes; the flying-pixel test must not take those steps for edges."""
-    from acquisition.patterns import opencv_graycode_spec
+    from facescan.acquisition.patterns import opencv_graycode_spec
 
     from dataclasses import replace
 

@@ -3,14 +3,15 @@
 import numpy as np
 import pytest
 
-from acquisition.capture import check_frames
-from acquisition.patterns import default_spec
-from acquisition.reconstruct import reconstruct
-from acquisition.rig import FrameSpool, OpenCVCamera, SerialScanRig, SimRig, SimulatedCamera
-from acquisition.serial_rig import RigError
+from facescan.acquisition.capture import check_frames
+from facescan.acquisition.patterns import default_spec
+from facescan.acquisition.reconstruct import reconstruct
+from facescan.acquisition.rig import FrameSpool, OpenCVCamera, SerialScanRig, SimulatedCamera
+from facescan.sim.rigs import SimRig
+from facescan.acquisition.serial_rig import RigError
 from facescan.errors import FacescanError
-from sim.firmware import FaultPlan, FirmwareServer, FirmwareState
-from sim.world import FirmwareCamera, SimWorld
+from facescan.sim.firmware import FaultPlan, FirmwareServer, FirmwareState
+from facescan.sim.world import FirmwareCamera, SimWorld
 
 PROJECTOR = (256, 192)
 

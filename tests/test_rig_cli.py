@@ -4,7 +4,7 @@ import json
 import subprocess
 import sys
 
-from facescan.cli import main
+from facescan.station.cli import main
 
 
 def test_probe_a_firmware_process_over_its_pty(capsys):

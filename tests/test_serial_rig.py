@@ -4,8 +4,8 @@ import time
 
 import pytest
 
-from acquisition.serial_rig import RigError, SerialRig, probe
-from sim.firmware import FaultPlan, FirmwareServer, FirmwareState
+from facescan.acquisition.serial_rig import RigError, SerialRig, probe
+from facescan.sim.firmware import FaultPlan, FirmwareServer, FirmwareState
 
 
 def run_sequence(rig, count=6):
@@ -79,7 +79,7 @@ def test_show_before_load_is_refused_with_the_firmware_reason():
 
 
 def test_resent_command_is_not_executed_twice():
-    from acquisition import framing as fr
+    from facescan.acquisition import framing as fr
     state = FirmwareState()
     state.handle(fr.Frame(0, fr.LOAD, fr.load_payload(2, "{}")))
     trigger = fr.Frame(1, fr.TRIGGER, fr.trigger_payload(100))

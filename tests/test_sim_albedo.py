@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sim.albedo import brow_weight, lip_weight, shared_albedo, subject_albedo
+from facescan.sim.albedo import brow_weight, lip_weight, shared_albedo, subject_albedo
 
 
 def _cheek(model):

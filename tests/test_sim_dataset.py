@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from acquisition.surface import read_ply
+from facescan.geometry.surface import read_ply
 from facescan import settings
-from facescan.cli import main
+from facescan.station.cli import main
 from facescan.errors import FacescanError
-from sim.dataset import generate_dataset, load_manifest, plan_subjects, sellion_vertex
-from sim.range_scanner import ScannerConfig
+from facescan.sim.dataset import generate_dataset, load_manifest, plan_subjects, sellion_vertex
+from facescan.sim.range_scanner import ScannerConfig
 
 TINY = ScannerConfig().with_resolution(160, 120)
 

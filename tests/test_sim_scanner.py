@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks
-from sim.range_scanner import NOSE_TIP_MODEL, ScannerConfig, make_pose, random_pose, scan_face
+from facescan.sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks
+from facescan.sim.range_scanner import NOSE_TIP_MODEL, ScannerConfig, make_pose, random_pose, scan_face
 
 CONFIG = ScannerConfig().with_resolution(320, 240)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from sim.subjects import (MOUTH_OPEN_JAW, N_PROBE_EXPRESSIONS, STRENGTHS, draw_subject, expression_displacement_mm,
+from facescan.sim.subjects import (MOUTH_OPEN_JAW, N_PROBE_EXPRESSIONS, STRENGTHS, draw_subject, expression_displacement_mm,
                           select_expressions, standard_expressions, twin_of)
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition import smacof
+from facescan.recognition import smacof
 
 
 def _distances(P):

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from facescan.cli import main
+from facescan.station.cli import main
 from facescan.errors import FacescanError
-from recognition import sphere_cli
+from facescan.station.commands import sweep as sphere_cli
 
 POINTS = 500  # a coarse crop keeps the test fast; the pipeline is the one the db30 sweep runs
 
@@ -16,7 +16,7 @@ POINTS = 500  # a coarse crop keeps the test fast; the pipeline is the one the d
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory, data_dir):
     """3 subjects x (neutral + 1 expression), plus the same scans with one shared albedo."""
-    from sim.dataset import generate_dataset
+    from facescan.sim.dataset import generate_dataset
     root = tmp_path_factory.mktemp("sweep")
     generate_dataset(root / "own", subjects=3, twins=0, expressions=1, seed=5, progress=False)
     generate_dataset(root / "shared", subjects=3, twins=0, expressions=1, seed=5, albedo="shared", progress=False)
@@ -60,8 +60,8 @@ def test_sweep_cache_is_reused(s3_result, tiny):
 
 def test_forms_made_by_other_code_are_recomputed(s3_result, tiny):
     """Cached forms carry a hash of the canonization code: another hash (or a broken file) is not reused."""
-    from recognition import evaluation
-    from recognition.canonical import CanonicalForm
+    from facescan.evaluation import metrics as evaluation
+    from facescan.recognition.canonical import CanonicalForm
     crops = sorted((tiny / "forms").glob(f"*.r3_n{POINTS}.npz"))
     sweeps = sorted((tiny / "forms").glob(f"*.sweep-s3_R60_conv_n{POINTS}.npz"))
     assert crops and sweeps
@@ -128,7 +128,7 @@ def test_confidence_interval():
 
 
 def _sweep_forms(tiny, radius):
-    from recognition.canonical import CanonicalForm
+    from facescan.recognition.canonical import CanonicalForm
     files = sorted((tiny / "forms").glob(f"*.sweep-s3_R{radius}_conv_n{POINTS}.npz"))
     return [CanonicalForm.load(f) for f in files]
 
@@ -138,7 +138,7 @@ def test_s3_tangent_matchers_see_through_sphere_isometries(s3_result, tiny, name
     """An O(4) rotation-reflection of an S^3 form is the same face; another subject's form is not."""
     from dataclasses import replace
 
-    from recognition.matchers import get_matcher
+    from facescan.recognition.matchers import get_matcher
     forms = _sweep_forms(tiny, 60)
     assert len(forms) == 6
     a, other = forms[0], forms[2]                      # s000_e00, s001_e00
@@ -153,12 +153,12 @@ def test_s3_tangent_matchers_see_through_sphere_isometries(s3_result, tiny, name
 
 
 def _r3_form(tiny):
-    from recognition.canonical import CanonicalForm
+    from facescan.recognition.canonical import CanonicalForm
     return CanonicalForm.load(sorted((tiny / "forms").glob(f"*.r3_n{POINTS}.npz"))[0])
 
 
 def test_log_map_keeps_arcs_from_the_anchor():
-    from recognition.sphere_matchers import log_map
+    from facescan.recognition.sphere_matchers import log_map
     rng = np.random.default_rng(4)
     U = rng.normal(size=(50, 4)) * 0.3 + np.array([0, 0, 0, 1.0])
     U /= np.linalg.norm(U, axis=1, keepdims=True)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from recognition import spherical
+from facescan.recognition import spherical
 
 
 def _unit(rng, n, m):
@@ -198,7 +198,7 @@ def test_s3_recovers_points_on_the_sphere():
 
 
 def test_s3_large_radius_matches_r3():
-    from recognition.smacof import embed_euclidean
+    from facescan.recognition.smacof import embed_euclidean
     rng = np.random.default_rng(9)
     P = rng.normal(size=(70, 3)) * 20
     D = np.linalg.norm(P[:, None] - P[None], axis=2) * (1 + 0.05 * rng.random((70, 70)))

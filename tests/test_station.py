@@ -5,14 +5,14 @@ import time
 import numpy as np
 import pytest
 
-from acquisition.pipeline import TimingLog
-from acquisition.rig import EmulatedSerialRig
-from acquisition.rig_cli import stream_jobs
-from acquisition.station import ISOLATED_STAGES, STAGES, ScanStation
+from facescan.station.pipeline import TimingLog
+from facescan.sim.rigs import EmulatedSerialRig
+from facescan.station.station import stream_jobs
+from facescan.station.station import ISOLATED_STAGES, STAGES, ScanStation
 from facescan.errors import FacescanError
-from recognition.gallery import Gallery
-from sim.firmware import FaultPlan
-from sim.world import SimWorld
+from facescan.recognition.gallery import Gallery
+from facescan.sim.firmware import FaultPlan
+from facescan.sim.world import SimWorld
 
 
 @pytest.fixture(scope="module")
@@ -54,14 +54,14 @@ def test_stall_fails_within_the_configured_timeout(world, tmp_path):
 
 
 def test_budgets_must_name_real_stages(world, tmp_path):
-    from acquisition.rig import SimRig
+    from facescan.sim.rigs import SimRig
     with pytest.raises(FacescanError, match="unknown stages"):
         ScanStation(SimRig(world), tmp_path / "g.sqlite", budgets={"geodesic": 1.0})
     assert len(STAGES) == 8
 
 
 def test_station_refuses_a_file_that_is_not_a_gallery(world, tmp_path):
-    from acquisition.rig import SimRig
+    from facescan.sim.rigs import SimRig
     path = tmp_path / "notes.sqlite"
     path.write_bytes(b"this is not a gallery" * 100)
     with pytest.raises(FacescanError):
@@ -71,9 +71,9 @@ def test_station_refuses_a_file_that_is_not_a_gallery(world, tmp_path):
 
 def test_stages_drop_what_later_stages_do_not_need_and_keep_previews(world):
     """A scan that travels between worker processes carries megabytes, not the frames (the demo test streams one)."""
-    from acquisition.patterns import default_spec
-    from acquisition.rig import SimRig
-    from acquisition.station import ScanJob, decode_stage, mask_stage, surface_stage
+    from facescan.acquisition.patterns import default_spec
+    from facescan.sim.rigs import SimRig
+    from facescan.station.station import ScanJob, decode_stage, mask_stage, surface_stage
     rig = SimRig(world)
     world.place(6)
     job = ScanJob(action="identify", capture=rig.capture(default_spec(*rig.calibration.projector_size)))
@@ -91,7 +91,7 @@ def test_stages_drop_what_later_stages_do_not_need_and_keep_previews(world):
 
 def test_isolated_stage_functions_can_travel_to_worker_processes(world, tmp_path):
     import pickle
-    from acquisition.rig import SimRig
+    from facescan.sim.rigs import SimRig
     station = ScanStation(SimRig(world), tmp_path / "g.sqlite")
     for stage in station.stages():
         if stage.isolate:
@@ -100,15 +100,15 @@ def test_isolated_stage_functions_can_travel_to_worker_processes(world, tmp_path
 
 
 def test_default_budgets_add_up_to_the_per_scan_target():
-    from acquisition.station import DEFAULT_BUDGETS, PER_SCAN_TARGET_S
+    from facescan.station.station import DEFAULT_BUDGETS, PER_SCAN_TARGET_S
     processing = sum(v for k, v in DEFAULT_BUDGETS.items() if k != "capture")
     assert processing == pytest.approx(PER_SCAN_TARGET_S)
     assert set(DEFAULT_BUDGETS) == set(STAGES)
 
 
 def test_stages_far_inside_their_budgets_yield_to_those_near_theirs(world, tmp_path):
-    from acquisition.rig import SimRig
-    from acquisition.station import DEFAULT_BUDGETS, YIELDING_STAGES
+    from facescan.sim.rigs import SimRig
+    from facescan.station.station import DEFAULT_BUDGETS, YIELDING_STAGES
     stages = {s.name: s for s in ScanStation(SimRig(world), tmp_path / "g.sqlite").stages()}
     assert set(YIELDING_STAGES) <= set(ISOLATED_STAGES)
     yielding = [n for n in ISOLATED_STAGES if stages[n].yield_steps > 0]
@@ -121,11 +121,11 @@ def test_stages_far_inside_their_budgets_yield_to_those_near_theirs(world, tmp_p
 @pytest.fixture(scope="module")
 def decision_signatures(tmp_path_factory, data_dir):
     """Decision-matcher signatures of 4 subjects' neutral and expressive scans (virtual scanner, real crops)."""
-    from acquisition.station import DECISION_MATCHER
-    from acquisition.surface import read_ply
-    from recognition.canonize import canonize
-    from recognition.matchers import get_matcher
-    from sim.dataset import generate_dataset
+    from facescan.station.station import DECISION_MATCHER
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition.canonize import canonize
+    from facescan.recognition.matchers import get_matcher
+    from facescan.sim.dataset import generate_dataset
 
     dataset = tmp_path_factory.mktemp("decision")
     manifest = generate_dataset(dataset, subjects=4, twins=0, expressions=1, seed=11, progress=False)
@@ -137,9 +137,9 @@ def decision_signatures(tmp_path_factory, data_dir):
 
 def test_identify_below_a_cohort_ranks_by_the_first_stage_then_by_the_decision_matcher(world, tmp_path,
                                                                                        decision_signatures):
-    from acquisition.rig import SimRig
-    from acquisition.station import DECISION_MATCHER
-    from recognition.matchers import MIN_COHORT
+    from facescan.sim.rigs import SimRig
+    from facescan.station.station import DECISION_MATCHER
+    from facescan.recognition.matchers import MIN_COHORT
 
     signatures = decision_signatures
     with ScanStation(SimRig(world), tmp_path / "g.sqlite", threshold=0.0) as station:
@@ -158,7 +158,7 @@ def test_identify_below_a_cohort_ranks_by_the_first_stage_then_by_the_decision_m
 
 
 def test_verify_with_a_cohort_matcher_refuses_a_gallery_too_small_to_normalize(world, tmp_path, decision_signatures):
-    from acquisition.rig import SimRig
+    from facescan.sim.rigs import SimRig
 
     with ScanStation(SimRig(world), tmp_path / "g.sqlite", threshold=0.0) as station:
         station.decide("enroll", decision_signatures[(0, True)], name="p0")

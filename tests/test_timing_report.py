@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from acquisition.pipeline import Stage, StreamingPipeline, TimingLog
-from acquisition.timing_report import read_log, summarize, write_report
+from facescan.station.pipeline import Stage, StreamingPipeline, TimingLog
+from facescan.station.timing_report import read_log, summarize, write_report
 from facescan.errors import FacescanError
 
 

@@ -4,10 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
-from acquisition.capture import example_calibration
-from acquisition.decoding import Decoded
-from acquisition.patterns import default_spec, opencv_graycode_spec, PatternSpec
-from acquisition.triangulation import (camera_rays, intersect_column, intersect_rays, normalize_pixels,
+from facescan.acquisition.capture import example_calibration
+from facescan.acquisition.decoding import Decoded
+from facescan.acquisition.patterns import default_spec, PatternSpec
+from facescan.acquisition.triangulation import (camera_rays, intersect_column, intersect_rays, normalize_pixels,
                                        reject_depth_edges, triangulate)
 from facescan.errors import FacescanError
 

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.surface import RangeGrid, Surface, read_ply, write_ply
-from calibration.model import RigCalibration, load_calibration, save_calibration
+from facescan.geometry.surface import RangeGrid, Surface, read_ply, write_ply
+from facescan.calibration.model import RigCalibration, load_calibration, save_calibration
 from facescan.errors import FacescanError
-from recognition.canonical import CanonicalForm, Signature
+from facescan.recognition.canonical import CanonicalForm, Signature
 
 
 def plane_grid(h=20, w=30, z=500.0, spacing=0.5):

@@ -39,7 +39,7 @@ Every stage execution writes one timing record (JSON lines, monotonic clock):
 thread's for a thread stage), `transfer_s` the time spent moving the scan in
 and out of a worker. A scan's latency runs from the start of its first stage
 (the capture) to the end of its last: the time the subject waits for the answer,
-not the time its request queued behind earlier scans. `acquisition.timing_report`
+not the time its request queued behind earlier scans. `facescan.station.timing_report`
 turns a log into tables and plots.
 """
 

@@ -18,15 +18,15 @@ from facescan.errors import FacescanError
 # Importing is deferred to `build_parser` so `facescan --help` stays fast and a
 # broken optional subsystem names itself instead of breaking every command.
 COMMAND_MODULES = (
-    "sim.dataset_cli",          # sim dataset
-    "sim.rig_cli",              # sim scan
-    "sim.calibration_target_cli",  # sim calib-target
-    "recognition.cli",          # canonize, enroll, identify, verify, eval, demo
-    "recognition.sphere_cli",   # sweep
-    "acquisition.cli",          # reconstruct
-    "calibration.cli",          # calibrate
-    "acquisition.rig_cli",      # rig probe, report timing
-    "sim.firmware_cli",         # sim firmware
+    "facescan.station.commands.sim_dataset",          # sim dataset
+    "facescan.station.commands.sim_scan",              # sim scan
+    "facescan.station.commands.sim_calib_target",  # sim calib-target
+    "facescan.station.commands.recognition",          # canonize, enroll, identify, verify, eval, demo
+    "facescan.station.commands.sweep",   # sweep
+    "facescan.station.commands.reconstruct",          # reconstruct
+    "facescan.station.commands.calibrate",          # calibrate
+    "facescan.station.commands.rig",      # rig probe, report timing
+    "facescan.station.commands.sim_firmware",         # sim firmware
 )
 
 GROUPS = {

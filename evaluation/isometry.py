@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from acquisition.surface import Surface
+from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
 
 PAPER = {"geodesic": {"abs_std_mm": 5.89, "rel_std_pct": 15.85},
@@ -115,7 +115,7 @@ def pair_distances(surface: Surface, samples: np.ndarray, *, geodesic: bool) -> 
     """(p*(p-1)/2,) float64 mm: distances between all sample pairs (upper triangle, row-major)."""
     iu = np.triu_indices(len(samples), k=1)
     if geodesic:
-        from recognition.geodesics import distances_from
+        from facescan.recognition.geodesics import distances_from
         d = distances_from(surface, samples)[:, samples]
         d = 0.5 * (d + d.T)
     else:
@@ -133,7 +133,7 @@ def run_check(model, *, subject_seeds=(0, 1, 2), n_samples: int = 130, expressio
     dict: {'cut'|'no_cut': {'geodesic'|'euclidean': {abs_std_mm, rel_std_pct, abs_mean_mm, rel_mean_pct,
     'open'|'closed' splits}}}, plus 'changes' (raw arrays for the histogram, not JSON) and the setup.
     """
-    from sim.subjects import draw_subject, standard_expressions
+    from facescan.sim.subjects import draw_subject, standard_expressions
     expressions = expressions or standard_expressions()[1:]
     area = face_area(model, n_samples=n_samples)
     changes = {(t, kind): {"abs": [], "rel": [], "open": []} for t in ("cut", "no_cut") for kind in ("geodesic", "euclidean")}
@@ -174,7 +174,7 @@ def run_check(model, *, subject_seeds=(0, 1, 2), n_samples: int = 130, expressio
         g, e = table[topo]["geodesic"], table[topo]["euclidean"]
         table[topo]["ratio_rel_std"] = g["rel_std_pct"] / e["rel_std_pct"]
     return dict(expression_model="ict-linear", subjects=list(subject_seeds), n_expressions=len(expressions),
-                n_points=int(n_samples), n_pairs=int(n_samples * (n_samples - 1) // 2), geodesics="recognition.geodesics (FMM)",
+                n_points=int(n_samples), n_pairs=int(n_samples * (n_samples - 1) // 2), geodesics="facescan.recognition.geodesics (FMM)",
                 table=table, paper=PAPER, paper_ratio_rel_std=PAPER["geodesic"]["rel_std_pct"] / PAPER["euclidean"]["rel_std_pct"],
                 changes=raw)
 
@@ -198,7 +198,7 @@ def format_table(result: dict) -> str:
 
 def plot_histograms(result: dict, path) -> None:
     """Fig. 3 style: normalized histograms of absolute and relative changes, geodesic solid, Euclidean dotted."""
-    from recognition.evaluation import _pyplot, _save
+    from facescan.evaluation.metrics import _pyplot, _save
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
     for row, topo in enumerate(("cut", "no_cut")):

@@ -17,8 +17,8 @@ def _rig_options(parser, *, default="sim"):
 
 
 def _open_rig(args):
-    from acquisition.rig import open_rig
-    from sim.firmware_cli import parse_size
+    from facescan.station.rigs import open_rig
+    from facescan.station.commands.sim_firmware import parse_size
 
     return open_rig(args.rig, camera=args.camera, calib=args.calib, spp=args.spp,
                     resolution=parse_size(args.resolution, "--resolution"),
@@ -69,7 +69,7 @@ def register(tree):
 
 
 def _probe(args) -> int:
-    from acquisition.serial_rig import probe
+    from facescan.acquisition.serial_rig import probe
 
     info = probe(args.port, reply_timeout=args.timeout, retries=args.retries)
     if args.json:
@@ -83,7 +83,7 @@ def _probe(args) -> int:
 
 
 def _timing(args) -> int:
-    from acquisition.timing_report import write_report
+    from facescan.station.timing_report import write_report
 
     summary = write_report(args.log, args.out)
     width = max(len(name) for name in summary["stages"])
@@ -101,8 +101,8 @@ def _scan(args) -> int:
 
     from tqdm import tqdm
 
-    from acquisition.capture import write_capture
-    from acquisition.patterns import default_spec
+    from facescan.acquisition.capture import write_capture
+    from facescan.acquisition.patterns import default_spec
     from facescan.errors import FacescanError
 
     out = Path(args.out)
@@ -124,25 +124,9 @@ def _scan(args) -> int:
     return 0
 
 
-def stream_jobs(world, *, runs: int, action: str, name: str | None, subject_seeds, expressions):
-    """The scan jobs of a stream: simulated rigs cycle through subjects x expressions."""
-    from acquisition.station import ScanJob
-
-    jobs = []
-    for k in range(runs):
-        seed = subject_seeds[k % len(subject_seeds)]
-        expression = expressions[(k // len(subject_seeds)) % len(expressions)]
-        expression = None if expression == "neutral" else expression
-        job_name = name if world is None or name is None else f"{name}-{seed}"
-        place = None if world is None else (lambda s=seed, e=expression: world.place(s, expression=e))
-        jobs.append(ScanJob(action=action, name=job_name, before_capture=place,
-                            label={"subject_seed": seed, "expression": expression or "neutral"}))
-    return jobs
-
-
 def _stream(args) -> int:
-    from acquisition.pipeline import TimingLog
-    from acquisition.station import ScanStation
+    from facescan.station.pipeline import TimingLog
+    from facescan.station.station import ScanStation, stream_jobs
 
     def on_record(record):
         if record.get("type") == "stage" and record.get("overrun"):
@@ -188,8 +172,8 @@ def _stream(args) -> int:
 
 
 def _console(args) -> int:
-    from acquisition.console import CaptureConsole
-    from acquisition.station import ScanStation
+    from facescan.station.console import CaptureConsole
+    from facescan.station.station import ScanStation
 
     rig, world = _open_rig(args)
     try:

@@ -11,7 +11,7 @@ Two data types live here, with the one conversion between them:
 `Surface`
     A triangle mesh in millimetres with an optional per-vertex albedo. It is
     what `RangeGrid.to_surface` gives, what PLY files hold and what
-    `recognition.preprocess` starts from.
+    `facescan.recognition.preprocess` starts from.
 
 PLY files are binary little-endian with vertex properties x, y, z (float32),
 red, green, blue (uchar: the albedo as gray, for viewers) and `albedo`

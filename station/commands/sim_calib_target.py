@@ -7,7 +7,7 @@ import json
 
 def register(tree):
     """Add `facescan sim calib-target`."""
-    from sim.calibration_target import DEFAULT_BOARD
+    from facescan.sim.calibration_target import DEFAULT_BOARD
 
     p = tree.add("calib-target", group="sim",
                  help="render a calibration board in N poses with the Mitsuba rig, as capture directories plus the "
@@ -25,8 +25,8 @@ def register(tree):
 
 
 def _run(args) -> int:
-    from calibration.cli import parse_size
-    from sim.calibration_target import render_target
+    from facescan.station.commands.calibrate import parse_size
+    from facescan.sim.calibration_target import render_target
 
     resolution, projector = parse_size(args.resolution), parse_size(args.projector)
     bar = None

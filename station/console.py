@@ -6,7 +6,7 @@ its budget, and the result (identity, score, accept/reject). Keys: c capture,
 e enroll, i identify, v verify, s stream on/off, n next subject (simulated
 rigs only: who steps in front of the scanner), q quit.
 
-The console drives a station object (`acquisition.station.ScanStation`) and
+The console drives a station object (`facescan.station.station.ScanStation`) and
 does no scanning itself: every action runs in a worker thread and reports back
 through `call_from_thread`, so the screen never freezes during a 5-second scan.
 """

@@ -99,7 +99,7 @@ def _add_form_options(p) -> None:
 def load_form(path: str | Path, *, space: str = "r3", radius: float | None = None, n_points: int = 2500,
               iterations: int | None = None):
     """A CanonicalForm from a .npz form file or by canonizing a .ply scan."""
-    from recognition.canonical import CanonicalForm
+    from facescan.recognition.canonical import CanonicalForm
     path = Path(path)
     if not path.is_file():
         raise FacescanError(f"no file at {path}")
@@ -107,8 +107,8 @@ def load_form(path: str | Path, *, space: str = "r3", radius: float | None = Non
         return CanonicalForm.load(path)
     if path.suffix.lower() != ".ply":
         raise FacescanError(f"{path}: expected a face scan (.ply) or a canonical form (.npz)")
-    from acquisition.surface import read_ply
-    from recognition.canonize import canonize
+    from facescan.geometry.surface import read_ply
+    from facescan.recognition.canonize import canonize
     return canonize(read_ply(path), space=space, radius=radius, n_points=n_points, iterations=iterations)
 
 
@@ -117,13 +117,13 @@ def _form_method(form) -> str:
 
 
 def _matcher(name: str | None, form):
-    from recognition.matchers import default_matcher, get_matcher
+    from facescan.recognition.matchers import default_matcher, get_matcher
     return get_matcher(name or default_matcher(_form_method(form)))
 
 
 def _matrix_of(matcher):
     """The matcher's batch scoring, (probes, gallery) -> (P, G)."""
-    from recognition.matchers import dissimilarity_matrix
+    from facescan.recognition.matchers import dissimilarity_matrix
     return lambda probes, gallery: dissimilarity_matrix(matcher, probes, gallery)
 
 
@@ -165,7 +165,7 @@ def cmd_canonize(args) -> int:
 
 
 def cmd_enroll(args) -> int:
-    from recognition.gallery import Gallery
+    from facescan.recognition.gallery import Gallery
     form = load_form(args.input, **_form_args(args))
     names = args.matcher or [None]
     matchers = [_matcher(name, form) for name in names]
@@ -179,7 +179,7 @@ def cmd_enroll(args) -> int:
 
 
 def cmd_identify(args) -> int:
-    from recognition.gallery import Gallery
+    from facescan.recognition.gallery import Gallery
     with Gallery.open(args.gallery) as gallery:  # open first: a bad gallery fails before the slow part
         form = load_form(args.input, **_form_args(args))
         matcher = _matcher(args.matcher, form)
@@ -195,7 +195,7 @@ def cmd_identify(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from recognition.gallery import Gallery
+    from facescan.recognition.gallery import Gallery
     with Gallery.open(args.gallery) as gallery:
         if args.name not in gallery:
             raise FacescanError(f"{args.name!r} is not enrolled in {args.gallery}")
@@ -219,9 +219,9 @@ def run_eval(dataset: str | Path, *, method: str = "r3", matcher: str | None = N
              n_points: int = 2500, cache=None, limit_subjects=None, limit_expressions=None, processes: int = 2,
              plots=None, progress: bool = True) -> dict:
     """Evaluate one method/matcher on a dataset; returns the JSON-ready result dict."""
-    from recognition import evaluation
-    from recognition.canonize import DEFAULT_RADIUS
-    from recognition.matchers import default_matcher, get_matcher
+    from facescan.evaluation import metrics as evaluation
+    from facescan.recognition.canonize import DEFAULT_RADIUS
+    from facescan.recognition.matchers import default_matcher, get_matcher
     if method not in EVAL_METHODS:
         raise FacescanError(f"unknown method {method!r}; expected one of {', '.join(EVAL_METHODS)}")
     if radius is None:
@@ -246,7 +246,7 @@ def cmd_eval(args) -> int:
                       cache=args.cache, limit_subjects=args.limit_subjects, limit_expressions=args.limit_expressions,
                       processes=args.processes, plots=args.plots)
     if args.set_threshold:
-        from recognition.gallery import Gallery
+        from facescan.recognition.gallery import Gallery
         with Gallery.open(args.set_threshold) as gallery:
             gallery.set_threshold(result["matcher"], result["eer_threshold"])
     if args.json:
@@ -278,8 +278,8 @@ DEMO_EXPRESSIONS = 3  # the first three of the standard set: a mild smile, a fro
 
 def build_demo_dataset(out_dir: str | Path, *, n_subjects: int = 3, n_expressions: int = DEMO_EXPRESSIONS,
                        seed: int = 7) -> Path:
-    """A tiny virtual-scanner dataset (neutral + `n_expressions` per subject), via `sim.dataset`."""
-    from sim.dataset import generate_dataset
+    """A tiny virtual-scanner dataset (neutral + `n_expressions` per subject), via `facescan.sim.dataset`."""
+    from facescan.sim.dataset import generate_dataset
     generate_dataset(out_dir, subjects=n_subjects, twins=0, expressions=n_expressions, seed=seed, force=True)
     return Path(out_dir)
 
@@ -290,11 +290,11 @@ def run_demo(out_dir: str | Path, *, n_subjects: int = 3, method: str = "r3", ma
 
     Returns {'gallery': path, 'rows': [{file, subject, expression, identified, correct, score}], 'rank1_error'}.
     """
-    from recognition.gallery import Gallery
+    from facescan.recognition.gallery import Gallery
     out_dir = Path(out_dir)
     dataset = build_demo_dataset(out_dir / "dataset", n_subjects=n_subjects)
     echo(f"simulated {n_subjects} subjects x {1 + DEMO_EXPRESSIONS} scans in {dataset}")
-    from recognition import evaluation
+    from facescan.evaluation import metrics as evaluation
     manifest = evaluation.load_dataset_manifest(dataset)
     forms, failures = evaluation.canonize_dataset(dataset, manifest["scans"], method=method, radius=math.inf,
                                                   cache_dir=out_dir / "forms", processes=2, progress=True)
@@ -334,7 +334,7 @@ def cmd_demo(args) -> int:
     if args.virtual:
         demo = lambda out: run_demo(out, n_subjects=args.subjects, echo=echo)  # noqa: E731
     else:
-        from acquisition.demo import SUBJECTS, run_demo as run_scanner_demo
+        from facescan.station.demo import SUBJECTS, run_demo as run_scanner_demo
         seeds = (SUBJECTS + tuple(range(40, 40 + max(args.subjects - len(SUBJECTS), 0))))[: args.subjects]
         demo = lambda out: run_scanner_demo(out, subjects=seeds, echo=echo)  # noqa: E731
     if args.out:

@@ -40,10 +40,10 @@ def parse_size(text: str, what: str) -> tuple[int, int]:
 
 
 def _run(args) -> int:
-    from acquisition.rig import FrameSpool
-    from calibration.model import save_calibration
+    from facescan.acquisition.rig import FrameSpool
+    from facescan.calibration.model import save_calibration
     from facescan.errors import FacescanError
-    from sim.firmware import FaultPlan, FirmwareServer, FirmwareState
+    from facescan.sim.firmware import FaultPlan, FirmwareServer, FirmwareState
 
     width, height = parse_size(args.projector, "--projector")
     try:
@@ -53,7 +53,7 @@ def _run(args) -> int:
     state = FirmwareState(projector_width=width, projector_height=height)
     spool_dir = args.spool or tempfile.mkdtemp(prefix="facescan-spool-")
     if not args.no_camera:
-        from sim.world import FirmwareCamera, SimWorld
+        from facescan.sim.world import FirmwareCamera, SimWorld
 
         world = SimWorld(resolution=parse_size(args.resolution, "--resolution"), projector=(width, height), spp=args.spp)
         world.place(args.subject_seed, expression=args.expression)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from facescan.errors import FacescanError
+from facescan.recognition.scores import genuine_impostor, normalize_rows, rerank, robust_impostor_scale, top_candidates  # noqa: F401  (re-exported)
 
 STRENGTHS = ("neutral", "mild", "moderate", "strong", "extreme")
 
@@ -87,13 +88,6 @@ def equal_error_rate(genuine: np.ndarray, impostor: np.ndarray) -> tuple[float, 
     alpha = d0 / (d0 - d1) if d1 != d0 else 1.0
     eer = far[i - 1] + alpha * (far[i] - far[i - 1])
     return float(eer), float(thresholds[i])
-
-
-def genuine_impostor(scores: np.ndarray, probe_subjects: np.ndarray, gallery_subjects: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Split a (P, G) dissimilarity matrix into genuine and impostor score vectors."""
-    same = np.asarray(probe_subjects)[:, None] == np.asarray(gallery_subjects)[None, :]
-    return scores[same], scores[~same]
 
 
 # ---------------------------------------------------------------------------- identification
@@ -330,8 +324,8 @@ def finite_or_none(value: float) -> float | None:
 
 # ---------------------------------------------------------------------------- a whole dataset
 def load_dataset_manifest(dataset_dir) -> dict:
-    """The dataset's manifest.json, validated by `sim.dataset.load_manifest` (FacescanError if it is not one)."""
-    from sim.dataset import load_manifest
+    """The dataset's manifest.json, validated by `facescan.sim.dataset.load_manifest` (FacescanError if it is not one)."""
+    from facescan.sim.dataset import load_manifest
     return load_manifest(dataset_dir)
 
 
@@ -370,7 +364,9 @@ FORM_CODE_MODULES = ("preprocess", "landmarks", "mask", "geodesics", "smacof", "
 def form_code_version() -> str:
     """12 hex digits of SHA-1 over the source of `FORM_CODE_MODULES` (stored as ``meta['code_version']``)."""
     digest = hashlib.sha1()
-    folder = Path(__file__).resolve().parent
+    import facescan.recognition
+
+    folder = Path(facescan.recognition.__file__).resolve().parent
     for name in FORM_CODE_MODULES:
         digest.update((folder / f"{name}.py").read_bytes())
     return digest.hexdigest()[:12]
@@ -383,7 +379,7 @@ def load_current_form(path, *, check_code_version: bool = True):
     one fixed code snapshot, kept while the canonization code changes; its version is in
     ``form.meta['code_version']`` for the caller to report).
     """
-    from recognition.canonical import CanonicalForm
+    from facescan.recognition.canonical import CanonicalForm
     path = Path(path)
     if not path.is_file():
         return None
@@ -419,8 +415,8 @@ def _canonize_job(job: tuple) -> tuple:
         return index, str(cache_path), None
     cache_path.unlink(missing_ok=True)  # a stale, broken or older-code entry is recomputed
     try:
-        from acquisition.surface import read_ply
-        from recognition.canonize import canonize
+        from facescan.geometry.surface import read_ply
+        from facescan.recognition.canonize import canonize
         form = canonize(read_ply(scan_path), space=method, radius=radius, n_points=n_points)
         form.meta["scan_file"] = Path(scan_path).name
         form.meta["code_version"] = form_code_version()
@@ -451,7 +447,7 @@ def canonize_dataset(dataset_dir, scans: list[dict], *, method: str, radius: flo
     forms : list of CanonicalForm or None (None where canonization failed)
     failures : list of {file, error}
     """
-    from recognition.canonical import CanonicalForm
+    from facescan.recognition.canonical import CanonicalForm
     dataset_dir = Path(dataset_dir)
     cache_dir = Path(cache_dir) if cache_dir else dataset_dir / ".forms"
     cache_dir.mkdir(parents=True, exist_ok=True)
@@ -488,7 +484,7 @@ def cross_validated_scores(matcher_name: str, signatures: dict, labels: list[Sca
     Subjects are split into `folds` groups; for each group a fresh matcher is fitted on every scan
     of the other groups' subjects, then scores that group's probes against the whole gallery.
     """
-    from recognition.matchers import dissimilarity_matrix, get_matcher
+    from facescan.recognition.matchers import dissimilarity_matrix, get_matcher
     subjects = np.unique([labels[i].subject for i in probe_idx + gallery_idx])
     if subjects.size < folds + 1:
         raise FacescanError(f"a trained matcher needs more subjects than folds ({subjects.size} subjects, {folds} folds)")
@@ -504,44 +500,6 @@ def cross_validated_scores(matcher_name: str, signatures: dict, labels: list[Sca
         matcher.fit([signatures[i] for i in train], [labels[i].subject for i in train])
         scores[rows] = dissimilarity_matrix(matcher, [signatures[probe_idx[r]] for r in rows], gallery_signatures)
     return scores
-
-
-def normalize_rows(scores: np.ndarray, *, eps: float = 1e-12) -> np.ndarray:
-    """Per-probe score normalization: each row minus its median, divided by its scaled MAD.
-
-    Label-free and training-free (the gallery is the cohort), and robust: a few failed matches
-    (an ICP that diverged, a misplaced landmark) do not move a probe's median or MAD, whereas
-    they blow up a mean and a standard deviation. It removes what differs between probes, not
-    between subjects (a puffed-cheek probe is far from everybody), so one threshold serves every
-    probe: verification (EER) improves while each row's ranking, hence rank-1, is unchanged.
-
-    Parameters
-    ----------
-    scores : (P, G) float64 dissimilarities (G >= 3 to be meaningful)
-
-    Returns
-    -------
-    (P, G) float64, dimensionless; about 0 for a typical impostor, negative = closer than usual
-    """
-    scores = np.asarray(scores, dtype=np.float64)
-    if scores.ndim != 2 or scores.shape[1] < 3:
-        raise FacescanError(f"per-probe normalization needs a (P, G >= 3) score matrix, got {scores.shape}")
-    median = np.median(scores, axis=1, keepdims=True)
-    mad = 1.4826 * np.median(np.abs(scores - median), axis=1, keepdims=True)
-    # a row of near-constant scores falls back to its mean absolute deviation, then to 1
-    fallback = np.abs(scores - median).mean(axis=1, keepdims=True)
-    scale = np.where(mad > eps, mad, np.where(fallback > eps, fallback, 1.0))
-    return (scores - median) / scale
-
-
-def robust_impostor_scale(scores: np.ndarray, probe_subjects, gallery_subjects) -> tuple[float, float]:
-    """(median, scaled MAD) of a score block's impostor entries: a z-normalization learned on training subjects."""
-    _, impostor = genuine_impostor(scores, np.asarray(probe_subjects), np.asarray(gallery_subjects))
-    if impostor.size == 0:
-        raise FacescanError("no impostor pairs in the training block: fusion needs training scans of >= 2 subjects")
-    median = float(np.median(impostor))
-    mad = 1.4826 * float(np.median(np.abs(impostor - median)))
-    return median, (mad if mad > 0 else float(impostor.std()) or 1.0)
 
 
 FUSION_NORMALIZATIONS = ("probe", "training")
@@ -631,54 +589,6 @@ def cross_validated_fusion(score_matrices: list[np.ndarray], probes: list[ScanLa
     return fused, per_fold
 
 
-def top_candidates(scores: np.ndarray, top: int) -> np.ndarray:
-    """(P, min(top, G)) int64 gallery columns of each probe's `top` lowest scores, best first."""
-    scores = np.asarray(scores, dtype=np.float64)
-    if scores.ndim != 2 or scores.shape[1] < 1:
-        raise FacescanError(f"re-ranking needs a (P, G >= 1) score matrix, got {scores.shape}")
-    if int(top) < 1:
-        raise FacescanError(f"re-ranking needs top >= 1 candidates, got {top}")
-    top = min(int(top), scores.shape[1])
-    return np.argsort(scores, axis=1, kind="stable")[:, :top]
-
-
-def rerank(scores: np.ndarray, refined: np.ndarray, candidates: np.ndarray) -> np.ndarray:
-    """Re-rank each probe's candidates by a finer (costlier) dissimilarity, keeping the score scale.
-
-    The first stage (`scores`, e.g. per-probe normalized fused scores) picks `candidates` per probe;
-    only those pairs are scored again (`refined`). The candidates' first-stage scores, sorted, are
-    handed out in the refined order: the candidate the finer matcher finds closest gets the best
-    first-stage score, and so on. So the order within the short list is the refined one while the
-    set of score values, and everything outside the list, stays as it was: a verification threshold
-    set on the first stage's scale still applies, and the EER moves only through which candidate gets
-    which value.
-
-    Parameters
-    ----------
-    scores : (P, G) float64, first-stage dissimilarities (small = same face)
-    refined : (P, k) float64, finer dissimilarities of the candidate pairs (any scale; small = same face)
-    candidates : (P, k) int64, gallery columns (from `top_candidates`)
-
-    Returns
-    -------
-    (P, G) float64
-    """
-    scores = np.asarray(scores, dtype=np.float64)
-    refined = np.asarray(refined, dtype=np.float64)
-    candidates = np.asarray(candidates)
-    if candidates.ndim != 2 or candidates.shape[0] != scores.shape[0] or refined.shape != candidates.shape:
-        raise FacescanError(f"re-ranking needs candidates and refined scores of shape (P={scores.shape[0]}, k), "
-                            f"got {candidates.shape} and {refined.shape}")
-    if not np.isfinite(refined).all():
-        raise FacescanError("a refined score is not finite: the finer matcher failed on a candidate pair")
-    rows = np.arange(len(scores))[:, None]
-    values = np.sort(scores[rows, candidates], axis=1)
-    order = np.argsort(refined, axis=1, kind="stable")
-    out = scores.copy()
-    out[rows, candidates[rows, order]] = values
-    return out
-
-
 def _simplex_grid(k: int, steps: int) -> np.ndarray:
     """(c, k) weight vectors >= 0 summing to 1 on a grid of `steps` values per weight (coarser for k >= 3)."""
     import itertools
@@ -710,7 +620,7 @@ def parallel_signatures(matcher, forms: list, *, processes: int = 2) -> list:
 
 
 def _matrix_chunk(matcher, probes: list, gallery: list) -> np.ndarray:
-    from recognition.matchers import dissimilarity_matrix
+    from facescan.recognition.matchers import dissimilarity_matrix
     return dissimilarity_matrix(matcher, probes, gallery)
 
 
@@ -723,7 +633,7 @@ def parallel_dissimilarity_matrix(matcher, probes: list, gallery: list, *, proce
     Vectorized matchers (those with a ``matrix`` method) and small matrices run in this process, except
     matchers marked ``parallel_rows`` (a costly matrix whose rows are independent, e.g. a cohort fusion of ICPs).
     """
-    from recognition.matchers import dissimilarity_matrix
+    from facescan.recognition.matchers import dissimilarity_matrix
     vectorized = hasattr(matcher, "matrix") and not getattr(matcher, "parallel_rows", False)
     if processes <= 1 or vectorized or len(probes) * len(gallery) < 200 or len(probes) < 2:
         return dissimilarity_matrix(matcher, probes, gallery)

@@ -34,8 +34,8 @@ def _clean(value):
 
 
 def _run_reconstruct(args) -> int:
-    from acquisition.reconstruct import reconstruct
-    from acquisition.surface import write_ply
+    from facescan.acquisition.reconstruct import reconstruct
+    from facescan.geometry.surface import write_ply
 
     surface, report = reconstruct(args.capture, args.calib, patterns=args.patterns, method=args.method)
     report["out"] = str(write_ply(surface, args.out))

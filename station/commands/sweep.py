@@ -110,11 +110,11 @@ def euclidean_space(method: str) -> str:
 def _sweep_job(job: tuple) -> tuple:
     """Worker: geodesics and start point of one scan's crop once, then one embedding per radius."""
     index, r3_path, out_paths, method, radii, iterations, tol = job
-    from acquisition.surface import Surface
-    from recognition.canonical import CanonicalForm
-    from recognition.canonize import StageTimer, embed_stage, geodesics_stage
-    from recognition.evaluation import cached_form_is_current, form_code_version
-    from recognition.spherical import default_init
+    from facescan.geometry.surface import Surface
+    from facescan.recognition.canonical import CanonicalForm
+    from facescan.recognition.canonize import StageTimer, embed_stage, geodesics_stage
+    from facescan.evaluation.metrics import cached_form_is_current, form_code_version
+    from facescan.recognition.spherical import default_init
     try:
         fresh = [cached_form_is_current(p) for p in out_paths]
         if all(fresh):
@@ -169,7 +169,7 @@ def select_sweep_scans(manifest: dict, *, limit_subjects=None, limit_expressions
 
     The order is the manifest's, as in benchmarks/bench_recognition.py, so score matrices line up.
     """
-    from recognition import evaluation
+    from facescan.evaluation import metrics as evaluation
     scans = evaluation.select_scans(manifest, max_subjects=limit_subjects,
                                     max_expressions=None if expressions else limit_expressions)
     if expressions:
@@ -216,7 +216,7 @@ def transfer_albedo(scan_surface, crop_points: np.ndarray, *, neighbours: int = 
 
 def _retextured(forms: list, scans: list[dict], texture_from) -> list:
     """The forms with albedo warped from `texture_from`'s copy of each scan (one transfer per scan)."""
-    from acquisition.surface import read_ply
+    from facescan.geometry.surface import read_ply
     out = []
     for scan, form in zip(scans, forms):
         if form is None:
@@ -242,9 +242,9 @@ def run_sweep(dataset, *, method: str = "s3", radii=(75.0, math.inf), matcher: s
               n_points: int = 2500, cache=None, limit_subjects=None, limit_expressions=None, expressions=None,
               texture_from=None, scores=None, processes: int = 2, plots=None, progress: bool = True) -> dict:
     """Embedding error and recognition for each radius; returns the JSON-ready result (see the module doc)."""
-    from recognition import evaluation
-    from recognition.canonical import CanonicalForm
-    from recognition.matchers import get_matcher
+    from facescan.evaluation import metrics as evaluation
+    from facescan.recognition.canonical import CanonicalForm
+    from facescan.recognition.matchers import get_matcher
     if method not in ("s3", "s2"):
         raise FacescanError(f"the sweep embeds into 's3' or 's2', got {method!r}")
     radii = [float(r) for r in radii]
@@ -345,7 +345,7 @@ def _with_albedo(form, albedo):
 
 def plot_sweep(result: dict, folder: Path) -> Path:
     """The paper's two rows: embedding error vs R per subject (both normalizations); EER and rank-1 error vs R."""
-    from recognition.evaluation import _pyplot, _save
+    from facescan.evaluation.metrics import _pyplot, _save
     plt = _pyplot()
     rows = result["radii"]
     finite = [r for r in rows if r["radius"] is not None]

@@ -37,8 +37,8 @@ def register(tree):
 
 
 def run(args) -> int:
-    from sim.dataset import check_counts, generate_dataset
-    from sim.range_scanner import ScannerConfig
+    from facescan.sim.dataset import check_counts, generate_dataset
+    from facescan.sim.range_scanner import ScannerConfig
 
     check_counts(args.subjects, args.twins, args.expressions)
     width, height = parse_resolution(args.resolution)

@@ -1,6 +1,6 @@
 """The timing report: where a streamed run's time went, per stage, against budget and against the paper.
 
-`summarize(records)` turns the JSON-lines records of `acquisition.pipeline`
+`summarize(records)` turns the JSON-lines records of `facescan.station.pipeline`
 into numbers (per-stage median and p95, overruns, throughput, latency);
 `write_report(log_path, out_dir)` adds a bar chart (PNG), an HTML page and a
 JSON file. `facescan report timing RUN.jsonl --out DIR` calls it.

@@ -51,8 +51,8 @@ def parse_expression(items: list[str]):
         raise FacescanError(f"give at most one standard expression name, got {', '.join(names)}")
     weights = {}
     if names:
-        from sim.face_model import FaceModel
-        from sim.mitsuba_rig import resolve_expression
+        from facescan.sim.face_model import FaceModel
+        from facescan.sim.mitsuba_rig import resolve_expression
 
         weights.update(resolve_expression(FaceModel.load(), names[0])[1])
     for item in pairs:
@@ -78,8 +78,8 @@ def parse_pose(text: str) -> tuple[float, float, float]:
 
 
 def run_scan(args) -> int:
-    from sim.camera_model import CameraModel
-    from sim.mitsuba_rig import (DEFAULT_AMBIENT, DEFAULT_DISTANCE_MM, RigGeometry, SimulatedRig,
+    from facescan.sim.camera_model import CameraModel
+    from facescan.sim.mitsuba_rig import (DEFAULT_AMBIENT, DEFAULT_DISTANCE_MM, RigGeometry, SimulatedRig,
                                  scan_subject)
 
     resolution = parse_size(args.resolution, "--resolution")
@@ -91,7 +91,7 @@ def run_scan(args) -> int:
     camera = CameraModel(bit_depth=args.bit_depth)
     rig = SimulatedRig(RigGeometry(camera_size=resolution, projector_size=projector), spp=args.spp, skin=args.skin)
     t0 = time.perf_counter()
-    from acquisition.patterns import default_spec
+    from facescan.acquisition.patterns import default_spec
 
     spec = default_spec(*projector)
     progress = _progress_bar(spec.n_frames)

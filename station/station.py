@@ -17,7 +17,7 @@ match       `ScanStation.decide`                            decision dict (enrol
 =========== =============================================== ================================
 
 `ScanStation.scan()` runs them one after another for the console;
-`ScanStation.stream()` runs them as a `acquisition.pipeline.StreamingPipeline`,
+`ScanStation.stream()` runs them as a `facescan.station.pipeline.StreamingPipeline`,
 capture of scan k+1 overlapping the processing of scan k. There the capture
 (it holds the rig), the decoder (numba, GIL-free, and it reads the 56 MB of
 frames where they already are) and the match (a few ms against the gallery)
@@ -40,10 +40,10 @@ from typing import Callable
 
 import numpy as np
 
-from acquisition.capture import Capture
-from acquisition.patterns import PatternSpec, default_spec
-from acquisition.pipeline import WORKER_NICENESS, Stage, StageWorkers, StreamingPipeline, TimingLog
-from acquisition.surface import RangeGrid, Surface
+from facescan.acquisition.capture import Capture
+from facescan.acquisition.patterns import PatternSpec, default_spec
+from facescan.station.pipeline import WORKER_NICENESS, Stage, StageWorkers, StreamingPipeline, TimingLog
+from facescan.geometry.surface import RangeGrid, Surface
 from facescan.errors import FacescanError
 
 # The decision matcher, measured on the simulated database (db30, all 780 expressive probes, crops of
@@ -52,7 +52,7 @@ from facescan.errors import FacescanError
 # rank-1 error 0.77 % (every error a twin), against 2.69 % for the disc alone; about 0.2 CPU-s per
 # probe against 6-10 enrolled (the fully fused 'fusion-rigid' costs 0.3-0.5 s for the same rank-1).
 # Its scores are normalized over the gallery, which needs 3 enrolled people: below that the station
-# ranks by the first stage alone (`recognition.matchers.MIN_COHORT`). The best canonical-form signature ('disc', the nose
+# ranks by the first stage alone (`facescan.recognition.matchers.MIN_COHORT`). The best canonical-form signature ('disc', the nose
 # disc re-embedded in R^3) is computed and enrolled beside it.
 DECISION_MATCHER = "rerank-rigid"
 FORM_MATCHER = "disc"
@@ -93,8 +93,8 @@ YIELDING_STAGES = {"geodesics": 3, "embedding": 3}
 
 def decode_and_triangulate(capture: Capture) -> RangeGrid:
     """Frames -> projector coordinates -> points: the range grid of one capture (needs its calibration)."""
-    from acquisition.decoding import decode
-    from acquisition.triangulation import triangulate
+    from facescan.acquisition.decoding import decode
+    from facescan.acquisition.triangulation import triangulate
 
     if capture.calibration is None:
         raise FacescanError("the capture has no calibration: give the rig's calibration file (--calib)")
@@ -104,14 +104,14 @@ def decode_and_triangulate(capture: Capture) -> RangeGrid:
 
 def surface_from_grid(grid: RangeGrid) -> Surface:
     """Range grid -> triangle mesh -> spike removal, hole filling, smoothing."""
-    from recognition.preprocess import clean
+    from facescan.recognition.preprocess import clean
 
     return clean(grid.to_surface())
 
 
 def landmarks_and_mask(surface: Surface):
     """Nose tip, sellion, lips; the geodesic mask crop with its lip cut: (FaceCrop, Landmarks)."""
-    from recognition.canonize import crop_stage, landmarks_stage
+    from facescan.recognition.canonize import crop_stage, landmarks_stage
 
     landmarks = landmarks_stage(surface)
     return crop_stage(surface, landmarks), landmarks
@@ -119,7 +119,7 @@ def landmarks_and_mask(surface: Surface):
 
 def embed_crop(crop, landmarks, distances: np.ndarray, *, space: str = "r3", radius: float = math.inf):
     """Geodesic distances of the crop -> canonical form in `space` (R^3 with the paper's 40 SMACOF iterations)."""
-    from recognition.canonize import assemble_form, embed_stage
+    from facescan.recognition.canonize import assemble_form, embed_stage
 
     anchor = dict(crop.landmarks).get("nose_tip")
     # The distances come straight from the geodesics stage (symmetric, finite, zero diagonal by
@@ -160,7 +160,7 @@ def mask_stage(job: "ScanJob") -> "ScanJob":
 
 def geodesics_stage(job: "ScanJob") -> "ScanJob":
     """crop -> all-pairs geodesic distances, (n, n) float64 mm."""
-    from recognition.geodesics import all_pairs
+    from facescan.recognition.geodesics import all_pairs
 
     job.distances = all_pairs(job.crop.surface)
     return job
@@ -188,7 +188,7 @@ def signature_stage(job: "ScanJob", *, matcher: str, form_matcher: str | None = 
 @lru_cache(maxsize=None)
 def _matcher(name: str):
     """One matcher object per name and process (they keep per-signature caches)."""
-    from recognition.matchers import get_matcher
+    from facescan.recognition.matchers import get_matcher
 
     return get_matcher(name)
 
@@ -235,7 +235,7 @@ class ScanStation:
 
     Parameters
     ----------
-    rig : acquisition.rig.Rig
+    rig : facescan.acquisition.rig.Rig
     gallery_path : path
         SQLite gallery (created if missing).
     spec : PatternSpec, optional
@@ -250,14 +250,14 @@ class ScanStation:
         Seconds per stage (defaults: `DEFAULT_BUDGETS`).
     worker_niceness : int, optional
         Scheduling priority of the stage worker processes below this one's
-        (default `acquisition.pipeline.WORKER_NICENESS`: the capture comes first).
+        (default `facescan.station.pipeline.WORKER_NICENESS`: the capture comes first).
     """
 
     def __init__(self, rig, gallery_path: str | Path, *, spec: PatternSpec | None = None, matcher: str | None = None,
                  form_matcher: str | None = None, threshold: float | None = None, budgets: dict | None = None,
                  space: str = "r3", radius: float = math.inf, worker_niceness: int = WORKER_NICENESS):
-        from recognition.gallery import Gallery
-        from recognition.matchers import get_matcher
+        from facescan.recognition.gallery import Gallery
+        from facescan.recognition.matchers import get_matcher
 
         self.rig = rig
         self.gallery_path = Path(gallery_path)
@@ -306,8 +306,8 @@ class ScanStation:
 
         `extra` signatures (other matchers' of the same scan) are enrolled beside it.
         """
-        from recognition.gallery import Gallery
-        from recognition.matchers import dissimilarity_matrix
+        from facescan.recognition.gallery import Gallery
+        from facescan.recognition.matchers import dissimilarity_matrix
 
         if action == "capture":
             return None
@@ -346,7 +346,7 @@ class ScanStation:
         by its first component alone (raw dissimilarities of the same enrolled signatures), so an
         operator's first enrollments can already be identified.
         """
-        from recognition.matchers import MIN_COHORT, dissimilarity_matrix
+        from facescan.recognition.matchers import MIN_COHORT, dissimilarity_matrix
 
         matcher = self.matcher
         if getattr(matcher, "cohort_normalized", False) and enrolled < MIN_COHORT:
@@ -357,7 +357,7 @@ class ScanStation:
 
     # ------------------------------------------------------------------ the console's entry points
     def rig_status(self) -> dict:
-        from recognition.gallery import Gallery
+        from facescan.recognition.gallery import Gallery
 
         status = dict(self.rig.status())
         try:
@@ -432,3 +432,17 @@ class ScanStation:
         if depth is None and job.grid is not None:
             depth = np.where(job.grid.valid, job.grid.points[..., 2], np.nan)
         return ScanResult(frame=frame, depth=depth, timings=dict(job.timings), decision=job.decision, job=job)
+
+
+def stream_jobs(world, *, runs: int, action: str, name: str | None, subject_seeds, expressions):
+    """The scan jobs of a stream: simulated rigs cycle through subjects x expressions."""
+    jobs = []
+    for k in range(runs):
+        seed = subject_seeds[k % len(subject_seeds)]
+        expression = expressions[(k // len(subject_seeds)) % len(expressions)]
+        expression = None if expression == "neutral" else expression
+        job_name = name if world is None or name is None else f"{name}-{seed}"
+        place = None if world is None else (lambda s=seed, e=expression: world.place(s, expression=e))
+        jobs.append(ScanJob(action=action, name=job_name, before_capture=place,
+                            label={"subject_seed": seed, "expression": expression or "neutral"}))
+    return jobs

@@ -18,9 +18,9 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def register(tree):
     """Add `facescan calibrate`."""
-    from calibration.calibrate import (AUTO_CANDIDATES, AUTO_FEW_VIEWS_MODEL, AUTO_FEW_VIEWS_PROJECTOR_MODEL,
+    from facescan.calibration.calibrate import (AUTO_CANDIDATES, AUTO_FEW_VIEWS_MODEL, AUTO_FEW_VIEWS_PROJECTOR_MODEL,
                                        AUTO_FULL_VIEWS, AUTO_MODEL, DISTORTION_MODELS, MIN_VIEWS)
-    from calibration.projector import HALF_WINDOW_PX
+    from facescan.calibration.projector import HALF_WINDOW_PX
 
     p = tree.add("calibrate", help="calibrate camera, projector and their pose from board captures under "
                                    "structured light (Moreno & Taubin local homographies)")
@@ -54,8 +54,8 @@ def register(tree):
 
 
 def _calibrate(args) -> int:
-    from calibration.boards import parse_board
-    from calibration.calibrate import run_calibration
+    from facescan.calibration.boards import parse_board
+    from facescan.acquisition.rig_calibration import run_calibration
 
     board = parse_board(args.board)
     projector = parse_size(args.projector)

@@ -21,12 +21,12 @@ PROBE_EXPRESSIONS = ("smile_broad", "jaw_open_half")
 def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRESSIONS, resolution=(640, 480),
              spp: int = 4, echo=print) -> dict:
     """Enroll `subjects` from neutral scans, identify them in `expressions`; returns the results and paths."""
-    from acquisition.pipeline import TimingLog
-    from acquisition.rig import open_rig
-    from acquisition.rig_cli import stream_jobs
-    from acquisition.station import ScanStation
-    from acquisition.timing_report import write_report
-    from sim.face_model import FaceModel
+    from facescan.station.pipeline import TimingLog
+    from facescan.station.rigs import open_rig
+    from facescan.station.station import stream_jobs
+    from facescan.station.station import ScanStation
+    from facescan.station.timing_report import write_report
+    from facescan.sim.face_model import FaceModel
 
     FaceModel.load()  # fail now, naming FACESCAN_DATA, rather than inside every scan
     out_dir = Path(out_dir)

@@ -1,0 +1,1 @@
+"""The `facescan` subcommands, one module per group; `facescan.station.cli` assembles them."""
