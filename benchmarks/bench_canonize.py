@@ -59,7 +59,7 @@ TARGET_TOTAL_S = 1.0
 
 def choose_scans(dataset: Path, count: int) -> list[str]:
     """`count` scan files spread over the dataset's subjects and expressions (every k-th, offset per pick)."""
-    from facescan.evaluation.metrics import load_dataset_manifest
+    from facescan.evaluation.datasets import load_dataset_manifest
 
     scans = load_dataset_manifest(dataset)["scans"]
     step = max(1, len(scans) // count)
@@ -69,7 +69,7 @@ def choose_scans(dataset: Path, count: int) -> list[str]:
 
 def measure(dataset: Path, files: list[str], *, repeats: int, points: int, space: str) -> dict:
     """Per-stage wall times of `canonize` (all faces x repeats) and CPU seconds per canonization."""
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition import canonize as canonize_module
     from facescan.recognition.canonize import canonize
 
@@ -123,7 +123,7 @@ def stage_cpu_seconds(surface, *, points: int, space: str) -> dict:
 
 def measure_matching(dataset: Path, files: list[str], *, points: int, space: str, names: list[str]) -> dict:
     """Signature time per face and time per comparison for each matcher (paper: matching < 5 ms)."""
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition.canonize import canonize
     from facescan.recognition.matchers import default_matcher, get_matcher
 
@@ -155,7 +155,7 @@ def measure_accuracy(dataset: Path, files: list[str], *, points: int, sources: i
     import numpy as np
     import pygeodesic.geodesic as pyg
 
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition.canonize import crop_scan
     from facescan.recognition.geodesics import all_pairs
     from facescan.recognition.smacof import embed_euclidean
@@ -189,10 +189,10 @@ def measure_accuracy(dataset: Path, files: list[str], *, points: int, sources: i
 
 def profile_crop(dataset: Path, file: str, *, points: int, top: int = 14) -> dict:
     """Cumulative seconds of the heaviest calls inside one `crop_face` (cProfile; inflates small calls)."""
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition.landmarks import find_landmarks
     from facescan.recognition.mask import crop_face
-    from facescan.recognition.preprocess import clean
+    from facescan.recognition.clean import clean
 
     cleaned = clean(read_ply(dataset / file))
     landmarks = find_landmarks(cleaned)

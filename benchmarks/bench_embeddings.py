@@ -53,7 +53,7 @@ def make_crop(model, row, expression, target_n):
     """(vertices (n, 3) mm, faces (m, 3), nose-tip index) of an isotropically remeshed face crop."""
     import gpytoolbox as gp
 
-    from facescan.recognition.preprocess import face_components
+    from facescan.geometry.topology import face_components
 
     w = np.random.default_rng(0).normal(size=(3, 20))[row]
     V = model.shape(w, expression)
@@ -223,7 +223,7 @@ def compare_versions(surface, versions, *, exact_rows=None, sources=None, radius
 
 def real_crops(dataset: Path, count: int):
     """`count` db30 scans (different subjects, varied expressions) cropped by the project's pipeline at N = 2500."""
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition.canonize import crop_scan
     manifest = json.loads((dataset / "manifest.json").read_text())
     scans = manifest["scans"]

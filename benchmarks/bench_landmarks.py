@@ -43,7 +43,7 @@ def _model(pose: dict, X) -> np.ndarray:
 
 
 def _outer_border(surface) -> np.ndarray:
-    from facescan.recognition.preprocess import boundary_loops
+    from facescan.geometry.topology import boundary_loops
 
     loops = boundary_loops(surface)
     return max(loops, key=len) if loops else np.zeros(0, np.int64)
@@ -52,10 +52,10 @@ def _outer_border(surface) -> np.ndarray:
 def _one(job: tuple) -> dict:
     """clean, landmarks (and crops) of one scan; numbers in model coordinates."""
     path, scan, crop, points_list = job
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition.landmarks import find_landmarks
     from facescan.recognition.mask import crop_face
-    from facescan.recognition.preprocess import clean
+    from facescan.recognition.clean import clean
 
     out = {"file": scan["file"], "subject": scan["subject"], "expression": scan["expression"],
            "mouth_open_truth": bool(scan["mouth_open"]), "yaw_deg": scan["pose"]["yaw_deg"]}
@@ -211,7 +211,7 @@ def main() -> int:
     parser.add_argument("--raw", help="write per-scan numbers (no meshes) to this JSON file")
     args = parser.parse_args()
     require_dataset(args.dataset)
-    from facescan.evaluation.metrics import map_jobs
+    from facescan.evaluation.parallel import map_jobs
     from facescan.sim.dataset import load_manifest
 
     manifest = load_manifest(args.dataset)

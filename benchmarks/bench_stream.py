@@ -22,9 +22,9 @@ The first enrollment scan runs sequentially and the others streamed, so this
 process and the worker processes have paid their imports and kernel loads
 before anything is measured.
 
-    python benchmarks/bench_stream.py --spp 1 --subjects 4 --runs 12 --out /tmp/stream
+    python benchmarks/bench_stream.py --spp 1 --subjects 4 --runs 12 --out out/bench/stream
 
-Measured (session 3, 640x480, spp 1, 12 scans per mode, 12/12 identified in every run; the
+Measured (640x480, spp 1, 12 scans per mode, 12/12 identified in every run; the
 machine shared with other work): CPU per scan, all processes, 5.1 (streaming) / 4.9 (sequential)
 CPU-s before the renderer's thin textures and lookup shading, 2.5-2.7 after (the main process,
 which captures and renders, 3.2 -> 1.0). Throughput ratio streaming/sequential 1.52 at load 3.4-4

@@ -2,16 +2,16 @@
 
 The stages (paper Sec. III, each a plain function of its own module, each callable alone):
 
-=========== ======================================== ==========================================
-stage       function                                 gives
-=========== ======================================== ==========================================
-clean       ``facescan.recognition.preprocess.clean``         Surface without spikes/holes, smoothed
+=========== ================================================= ==========================================
+stage       function                                          gives
+=========== ================================================= ==========================================
+clean       ``facescan.recognition.clean.clean``              Surface without spikes/holes, smoothed
 landmarks   ``facescan.recognition.landmarks.find_landmarks`` nose tip, sellion, lip contour
 crop        ``facescan.recognition.mask.crop_face``           geodesic-mask crop, remeshed to ~N points,
-                                                     cut along the lips
+                                                              cut along the lips
 geodesics   ``facescan.recognition.geodesics.all_pairs``      (n, n) geodesic distances, mm
 embed       ``facescan.recognition.smacof`` / ``spherical``   points in R^3, S^3, S^2 or R^2
-=========== ======================================== ==========================================
+=========== ================================================= ==========================================
 
 `canonize` composes them and records each stage's wall time (``time.perf_counter``) in
 ``form.meta['timings']`` (seconds). ``method='rigid'`` stops after the crop: its
@@ -51,7 +51,7 @@ class StageTimer:
 # ------------------------------------------------------------------------------------- stages
 def clean_stage(surface: Surface, **options) -> Surface:
     """Spike removal, hole filling and smoothing (validates the scan: NaNs, units, size)."""
-    from facescan.recognition.preprocess import clean
+    from facescan.recognition.clean import clean
     return clean(surface, **options)
 
 

@@ -44,7 +44,8 @@ Implementation: per-vertex stencils in CSR form (edges v -> x, each with its one
 triangles' unfolded geometry, computed once per mesh), a 4-ary min-heap with decrease-key
 holding only the front, division-free ray/edge test, and the second square root only when
 the candidate improves. Cost: one march is O(n log n); n = 2500 took 1.25 CPU-seconds for
-all pairs (0.5 ms per source; 2.0 before these changes) on a heavily shared 2-core machine.
+all pairs (0.5 ms per source), measured on 2 cores shared with other work
+(`python3 benchmarks/bench_canonize.py`).
 """
 
 from __future__ import annotations
@@ -146,7 +147,7 @@ def _checked_mesh(surface):
         raise FacescanError(f"geodesics need a triangle mesh; got {n} vertices and {len(faces)} triangles")
     if not np.isfinite(vertices).all():
         raise FacescanError("surface vertices contain NaN or infinite coordinates; clean the surface first "
-                            "(facescan.recognition.preprocess.clean)")
+                            "(facescan.recognition.clean.clean)")
     used = np.zeros(n, dtype=bool)
     used[faces.ravel()] = True
     if not used.all():

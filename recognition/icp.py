@@ -76,20 +76,6 @@ def _check_points(points, name: str) -> np.ndarray:
     return points
 
 
-def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3) of a triangle mesh (points (n, 3), faces (m, 3)).
-
-    Vertices in no triangle get a zero normal (they then never pull in point-to-plane ICP).
-    """
-    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
-    face_normals = np.cross(b - a, c - a)  # length = 2 * area: area weighting for free
-    normals = np.zeros_like(points)
-    for k in range(3):
-        np.add.at(normals, faces[:, k], face_normals)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
-
-
 def rotation_from_vector(w: np.ndarray) -> np.ndarray:
     """Rodrigues: the rotation (3, 3) by angle |w| (rad) about axis w / |w|."""
     angle = float(np.linalg.norm(w))
@@ -138,6 +124,26 @@ def _trimmed_pairs(moved: np.ndarray, target: IcpTarget, keep: int):
     return dist[rows, sel], idx[rows, sel], sel
 
 
+def _solve_steps(ata: np.ndarray, atb: np.ndarray) -> np.ndarray:
+    """(s, 6) solutions of the (s, 6, 6) point-to-plane normal equations.
+
+    A start whose equations are exactly singular in floating point (pairs on one plane leave a motion along it
+    free, and the small ridge term is lost beside entries of 1e7) takes its least-squares step instead of
+    stopping the whole batch; every other start's step is the plain solve's.
+    """
+    try:
+        return np.linalg.solve(ata, atb[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return np.stack([_solve_or_least_squares(m, v) for m, v in zip(ata, atb)])
+
+
+def _solve_or_least_squares(m: np.ndarray, v: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.solve(m, v)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(m, v, rcond=None)[0]
+
+
 def icp_batch(source: np.ndarray, target: IcpTarget, rotations: np.ndarray, translations: np.ndarray, *,
               iterations: int = 30, trim: float = 0.9, tolerance: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Trimmed point-to-plane ICP from several starts at once (one KD-tree query per iteration for all).
@@ -178,7 +184,7 @@ def icp_batch(source: np.ndarray, target: IcpTarget, rotations: np.ndarray, tran
         a = np.concatenate([_cross(p, n), n], axis=-1)  # d(residual)/d(w, t) for p -> p + w x p + t
         ata = np.einsum("ski,skj->sij", a, a) + 1e-9 * np.eye(6)
         atb = np.einsum("ski,sk->si", a, residual)
-        x = np.linalg.solve(ata, atb[..., None])[..., 0]
+        x = _solve_steps(ata, atb)
         x[~active] = 0.0
         step = _rotations_from_vectors(x[:, :3])
         r = step @ r

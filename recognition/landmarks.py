@@ -7,7 +7,7 @@ so the frame turns with the head's yaw instead of staying the camera's):
 
 - nose tip: the point that stands out most of both a 12-18 mm and a 30-42 mm
   ring around it (the upper of the strong peaks: puckered lips can compete),
-  refined to the centroid of the top 1 mm of the nose's cap;
+  refined to the centroid of the top 1 mm of the nose's cap (`facescan.recognition.nose`);
 - face midline: a line fitted through the nasal ridge (handles head roll);
 - sellion: the deepest point of the midline profile below its upper convex
   hull (nose to brow), moved up to where the model's sellion lies;
@@ -33,17 +33,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 from scipy import ndimage
 
-from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
-from facescan.recognition.preprocess import (NOSE_PROTRUSION_MM, HeightMap, fill_enclosed, height_map, nose_protrusion,
-                                    view_frame)
+from facescan.geometry.heightmap import HeightMap, fill_enclosed, height_map, view_frame
+from facescan.geometry.surface import Surface
+from facescan.recognition.nose import (NOSE_PROTRUSION_MM, NOSE_SEARCH_PIXEL_MM, find_nose_tip, nose_peak,
+                                       nose_score)
 
 PIXEL_MM = 0.5                  # height-map resolution for landmarks
-NOSE_SEARCH_PIXEL_MM = 2.0      # coarse map for the nose search
 MOUTH_WINDOW_MM = ((-42.0, 42.0), (-82.0, -20.0))  # lateral, vertical (below the nose tip) extent searched
 CAVITY_DEPTH_MM = 8.0           # a pixel this far behind the closed-over lip surface is inside the mouth
 OPEN_GAP_MM = 9.0               # lips this far apart: mouth open (db30: closed-groove dropouts 2.5-7.5, open >= 10.5)
@@ -57,8 +56,6 @@ SELLION_ABOVE_DEEPEST_MM = 4.0     # the model's sellion lies this far above it 
 MAX_SLIT_GAP_MM = 8.0          # gaps in the traced mouth line up to this wide are bridged
 LIP_CONTRAST = 0.03             # texture difference (0..1) lips vs skin below which texture is not used
 SLIT_FADE = 0.15                # the slit ends where its concavity falls below this fraction of the centre's
-NOSE_HIGH_SECTORS = 3           # the nose's far-ring bar: the 3rd highest of 8 sector means (puffed cheeks)
-NOSE_CAP_MM = 1.0               # the nose tip: centroid of the top this-many mm of the nose's cap
 FACE_FRAME_RADIUS_MM = 60.0     # the face plane (out axis of the landmark frame) is fitted within this of the nose
 MAX_FRAME_TILT_DEG = 30.0       # a face plane tilted more than this from the view is not trusted
 SLIT_STEP_MM = 1.0              # the slit moves at most this much vertically per mm sideways
@@ -93,102 +90,6 @@ class Landmarks:
                 "lip_contour": [int(i) for i in self.lip_contour], "mouth_open": bool(self.mouth_open),
                 "mouth_gap_mm": float(self.mouth_gap_mm), "frame": self.frame.tolist(),
                 "positions": {k: np.asarray(v).tolist() for k, v in self.positions.items()}}
-
-
-def _nearest_vertex(hm: HeightMap, surface: Surface, points: np.ndarray) -> np.ndarray:
-    """(k,) vertex indices nearest the given points, looked up through the height map's vertex image."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    rc = np.rint(hm.to_pixel(points)).astype(np.int64)
-    return _nearest_in_windows(hm.vertex, surface.vertices, points, rc, 4)
-
-
-@numba.njit(cache=True, nogil=True)
-def _nearest_in_windows(vertex_image, vertices, points, rc, half):
-    """Per point: of the vertices seen in the (2 half + 1)^2 pixels around its pixel `rc`, the nearest
-    (first in row-major pixel order among equals); all vertices if the window sees none."""
-    R, C = vertex_image.shape
-    out = np.empty(len(points), np.int64)
-    for k in range(len(points)):
-        r, c = rc[k, 0], rc[k, 1]
-        best, best_d = -1, np.inf
-        for rr in range(max(r - half, 0), min(r + half + 1, R)):
-            for cc in range(max(c - half, 0), min(c + half + 1, C)):
-                v = vertex_image[rr, cc]
-                if v < 0:
-                    continue
-                d = _distance(vertices, v, points, k)
-                if best < 0 or d < best_d:
-                    best, best_d = v, d
-        if best < 0:
-            for v in range(len(vertices)):
-                d = _distance(vertices, v, points, k)
-                if best < 0 or d < best_d:
-                    best, best_d = v, d
-        out[k] = best
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _distance(vertices, v, points, k):
-    d0 = vertices[v, 0] - points[k, 0]
-    d1 = vertices[v, 1] - points[k, 1]
-    d2 = vertices[v, 2] - points[k, 2]
-    return np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-
-
-def nose_score(hm: HeightMap, *, high_sectors: int = NOSE_HIGH_SECTORS, min_sectors: int = 6) -> np.ndarray:
-    """(R, C) float64 nose score (mm, -inf where unmeasurable): `preprocess.nose_protrusion` made puff-proof.
-
-    As there, the smaller of the height above a 30-42 mm ring and the
-    (scaled) height above a 12-18 mm ring; but the far ring's bar is its
-    highest sector above (the forehead), or else its `high_sectors`-th highest of
-    8: puffed cheeks stand as high as the nose in two or so lateral sectors,
-    and with the highest sector as the bar the nose scored below the puckered
-    lips (db30 puff_cheeks: 5 of 30 tips at the mouth), while the bridge,
-    with the forehead above it, must not score.
-    """
-    def far_bar(means):
-        # Sectors 5, 6 of `sector_means` look up: a nasal bridge has the forehead there, a nose tip has not.
-        return np.maximum(np.sort(means, axis=0)[-high_sectors], means[[5, 6]].max(axis=0))
-
-    return nose_protrusion(hm, min_sectors=min_sectors, far_bar=far_bar)
-
-
-def _nose_peak(protrusion: np.ndarray, pixel_mm: float) -> tuple[int, int]:
-    """(row, col) of the nose in a protrusion map: of the strong local peaks, the upper one.
-
-    Puckered lips, a chin or puffed cheeks can score close to the nose.
-    """
-    best = np.nanmax(protrusion)
-    peaks = (protrusion == ndimage.maximum_filter(protrusion, size=int(30.0 / pixel_mm) | 1)) & \
-        (protrusion >= max(0.5 * best, 0.75 * NOSE_PROTRUSION_MM))
-    rows, cols = np.nonzero(peaks)
-    if rows.size:
-        k = int(np.argmax(rows))      # rows grow with the view frame's up axis
-        return int(rows[k]), int(cols[k])
-    r, c = np.unravel_index(np.nanargmax(protrusion), protrusion.shape)
-    return int(r), int(c)
-
-
-def _find_nose_tip(surface: Surface, hm: HeightMap, smooth_h: np.ndarray) -> np.ndarray:
-    """(row, col) float pixel of the nose tip in `hm`."""
-    coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=hm.frame)
-    protrusion = nose_score(coarse)
-    r, c = _nose_peak(protrusion, coarse.pixel_mm)
-    if not protrusion[r, c] >= 0.75 * NOSE_PROTRUSION_MM:
-        raise FacescanError("no nose found: no point stands out of its surroundings on every side; "
-                            "is a face in view?")
-    peak = hm.to_pixel(coarse.to_points(np.array([[r, c]], dtype=float), height=coarse.height[r, c][None]))[0]
-    # Refine: the highest (smoothed) point within 8 mm of the protrusion peak.
-    k = int(8.0 / hm.pixel_mm)
-    r, c = np.rint(peak).astype(int)
-    r0, c0 = max(r - k, 0), max(c - k, 0)
-    window = smooth_h[r0:r + k + 1, c0:c + k + 1]
-    # The tip is a rounded cap: its single highest pixel wanders by ~2 mm with noise and pose, the centroid of
-    # the cap's top NOSE_CAP_MM does not.
-    weight = np.nan_to_num(window - (np.nanmax(window) - NOSE_CAP_MM), nan=0.0).clip(min=0.0)
-    rr, cc = np.mgrid[0:window.shape[0], 0:window.shape[1]]
-    return np.array([r0 + (weight * rr).sum() / weight.sum(), c0 + (weight * cc).sum() / weight.sum()])
 
 
 def _midline(hm: HeightMap, smooth_h: np.ndarray, tip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -280,7 +181,7 @@ def _mouth(hm, smooth_h, tip, up, lateral) -> _Mouth:
                             "mouth should be was scanned; is the lower face in view?")
     # Cavity: no return, or far behind the surface closed over it (teeth, tongue seen through the lips).
     floor = np.nanmin(h) if valid.any() else 0.0
-    closed_over = _grey_closing(np.where(valid, h, floor - 30.0), _disk(6.0 / px))
+    closed_over = grey_closing(np.where(valid, h, floor - 30.0), _disk(6.0 / px))
     cavity = ~valid | (np.nan_to_num(closed_over - h, nan=0.0) > CAVITY_DEPTH_MM)
     labels, n = ndimage.label(cavity)
     central = (np.abs(s)[None, :] < 12.0) & (t[:, None] < -24.0) & (t[:, None] > -75.0)
@@ -487,7 +388,7 @@ def _track_slit(s, t, concavity, upper, lower, cols_open, lip_like=None, texture
             j += step
 
 
-def _grey_closing(image: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+def grey_closing(image: np.ndarray, footprint: np.ndarray) -> np.ndarray:
     """Grey closing of a float64 image by a symmetric footprint, mirrored borders: ``ndimage.grey_closing``'s
     values (max and min are exact) from OpenCV's morphology, ~7x faster on the mouth window."""
     import cv2
@@ -516,8 +417,8 @@ def face_frame(surface: Surface, *, radius_mm: float = FACE_FRAME_RADIUS_MM) -> 
     coarse = height_map(surface, pixel_mm=NOSE_SEARCH_PIXEL_MM, frame=view)
     protrusion = nose_score(coarse)
     if not np.isfinite(protrusion).any() or np.nanmax(protrusion) < 0.75 * NOSE_PROTRUSION_MM:
-        return view  # _find_nose_tip will say what is wrong
-    r, c = _nose_peak(protrusion, coarse.pixel_mm)
+        return view  # find_nose_tip will say what is wrong
+    r, c = nose_peak(protrusion, coarse.pixel_mm)
     tip = coarse.to_points(np.array([[r, c]], dtype=float), height=coarse.height[r, c][None])[0]
     near = surface.vertices[np.linalg.norm(surface.vertices - tip, axis=1) <= radius_mm]
     if len(near) < 100:
@@ -542,7 +443,8 @@ def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks
     Parameters
     ----------
     surface : Surface
-        A cleaned face scan (`preprocess.clean`), mm, seen along `preprocess.view_frame`.
+        A cleaned face scan (`facescan.recognition.clean.clean`), mm, seen along
+        `facescan.geometry.heightmap.view_frame`.
     pixel_mm : float
         Resolution of the height map the search runs on.
 
@@ -560,7 +462,7 @@ def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks
     weight = ndimage.gaussian_filter(hm.valid.astype(float), 1.0 / pixel_mm)
     smooth_h = ndimage.gaussian_filter(filled * hm.valid, 1.0 / pixel_mm) / np.maximum(weight, 1e-6)
     smooth_h[~hm.valid] = np.nan
-    tip = _find_nose_tip(surface, hm, smooth_h)
+    tip = find_nose_tip(surface, hm, smooth_h)
     up, lateral = _midline(hm, smooth_h, tip)
     sellion = _find_sellion(hm, smooth_h, tip, up, lateral)
     mouth = _mouth(hm, smooth_h, tip, up, lateral)
@@ -570,7 +472,7 @@ def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks
         p = hm.to_points(rc)
         bad = ~np.isfinite(p).all(1)
         if bad.any():  # on a hole's rim: fall back to the nearest valid pixel's height
-            near = hm.to_points(rc[bad], height=_nearest_valid_height(hm, rc[bad]))
+            near = hm.to_points(rc[bad], height=hm.nearest_valid_height(rc[bad]))
             p[bad] = near
         return p
 
@@ -584,7 +486,7 @@ def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks
     sel = np.unique(np.r_[np.arange(0, len(s), step), len(s) - 1])
     upper_p, lower_p = upper_p[sel], lower_p[sel]
     contour_p = np.vstack([upper_p, lower_p[::-1][1:-1]]) if len(sel) > 2 else upper_p
-    idx = _nearest_vertex(hm, surface, np.vstack([tip_p, sellion_p, contour_p]))
+    idx = hm.nearest_vertices(surface, np.vstack([tip_p, sellion_p, contour_p]))
     # Face-aligned frame in 3-D: lateral and up from the image directions, out from the view frame.
     up3 = (up[0] * hm.frame[1] + up[1] * hm.frame[0])
     lat3 = np.cross(up3, hm.frame[2])
@@ -594,27 +496,3 @@ def find_landmarks(surface: Surface, *, pixel_mm: float = PIXEL_MM) -> Landmarks
                  "lip_lower": lower_p, "mouth_corners": corners}
     return Landmarks(nose_tip=int(idx[0]), sellion=int(idx[1]), lip_contour=idx[2:], mouth_open=mouth.open,
                      positions=positions, frame=frame, mouth_gap_mm=float(mouth.gap_mm))
-
-
-def _nearest_valid_height(hm: HeightMap, rc: np.ndarray) -> np.ndarray:
-    """Height of the nearest valid pixel to each (row, col).
-
-    The distance transform runs on a window around the queries (grown until every nearest valid pixel lies
-    well inside it, at worst the whole map): the same nearest pixels as on the whole map, ties included (the
-    transform's choice among equally near pixels depends only on their relative positions), for a tenth of
-    the time.
-    """
-    R, C = hm.valid.shape
-    r = np.clip(np.rint(rc[:, 0]).astype(int), 0, R - 1)
-    c = np.clip(np.rint(rc[:, 1]).astype(int), 0, C - 1)
-    margin = 16
-    while True:
-        r0, r1 = max(int(r.min()) - margin, 0), min(int(r.max()) + margin + 1, R)
-        c0, c1 = max(int(c.min()) - margin, 0), min(int(c.max()) + margin + 1, C)
-        whole = r0 == 0 and c0 == 0 and r1 == R and c1 == C
-        missing = ~hm.valid[r0:r1, c0:c1]
-        if not missing.all() or whole:
-            dist, (ri, ci) = ndimage.distance_transform_edt(missing, return_indices=True)
-            if whole or (dist[r - r0, c - c0] <= margin - 2).all():
-                return hm.height[ri[r - r0, c - c0] + r0, ci[r - r0, c - c0] + c0]
-        margin *= 2

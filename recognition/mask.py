@@ -15,7 +15,7 @@
    border <= `lip_radius_mm` (union, as in the paper). Its area sets the
    final spacing for `n_points`; its zero level, interpolated into the
    height map's pixels, is the crop's fixed boundary.
-3. The final isotropic resampling (`preprocess.resample`) inside that
+3. The final isotropic resampling (`facescan.geometry.remesh.resample`) inside that
    boundary: the resampled mesh is the crop (no second threshold on a
    re-triangulated mesh, which moved the border with the resampling).
    Nose tip and sellion are forced vertices 0 and 1.
@@ -35,25 +35,14 @@ import numba
 import numpy as np
 import potpourri3d as pp3d
 
-from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
+from facescan.geometry.heightmap import HeightMap, fill_enclosed, height_map
+from facescan.geometry.measures import surface_area, triangle_angles, triangle_quality
+from facescan.geometry.remesh import POISSON_DENSITY, resample, spacing_for
+from facescan.geometry.surface import Surface
+from facescan.geometry.topology import boundary_half_edges, boundary_loops, euler_characteristic, face_components
+from facescan.recognition.clean import fill_holes
 from facescan.recognition.landmarks import Landmarks
-from facescan.recognition.preprocess import (
-    POISSON_DENSITY,
-    HeightMap,
-    _rasterize_max,
-    boundary_half_edges,
-    fill_holes,
-    boundary_loops,
-    face_components,
-    fill_enclosed,
-    height_map,
-    resample,
-    spacing_for,
-    submesh,
-    surface_area,
-    triangle_quality,
-)
 
 RADIUS_MM = 85.0        # geodesic radius around nose tip and sellion (inside cheeks and forehead)
 LIP_RADIUS_MM = 30.0    # the paper's lip mask radius
@@ -169,7 +158,7 @@ def _geodesic_margin(surface: Surface, n_forced: int, lip_vertices: np.ndarray, 
     n = surface.n_vertices
     _, label = face_components(surface)
     piece = label == label[0]
-    sub = submesh(surface, piece)
+    sub = surface.submesh(piece)
     index = np.full(n, -1)
     index[piece] = np.arange(int(piece.sum()))
     solver = pp3d.MeshHeatMethodDistanceSolver(sub.vertices, sub.faces)
@@ -199,31 +188,6 @@ def _lip_border(surface: Surface, hm: HeightMap, near_mouth: np.ndarray, reach_p
     return border[dist[rc[:, 0], rc[:, 1]] <= reach_px]
 
 
-def _margin_image(hm: HeightMap, mesh: Surface, margin: np.ndarray) -> np.ndarray:
-    """Interpolate a per-vertex field of a mesh lying on the height map into the map's pixels (NaN off it)."""
-    local = mesh.vertices @ hm.frame.T
-    uv = np.stack([(local[:, 0] - hm.u0) / hm.pixel_mm, (local[:, 1] - hm.v0) / hm.pixel_mm], 1)
-    finite = np.isfinite(margin)
-    faces = mesh.faces[finite[mesh.faces].all(1)]
-    _, tri, bary = _rasterize_max(uv, local[:, 2], faces, hm.valid.shape[0], hm.valid.shape[1])
-    return _interpolate_corners(tri, bary, faces, np.where(finite, margin, 0.0))
-
-
-@numba.njit(cache=True, nogil=True)
-def _interpolate_corners(tri, bary, faces, values):
-    """(R, C) sum over the corners of each pixel's triangle of barycentric weight x corner value (NaN off the
-    mesh), added in the order ``np.einsum('rck,rck->rc')`` adds three terms: (first + third) + second."""
-    R, C = tri.shape
-    image = np.full((R, C), np.nan)
-    for r in range(R):
-        for c in range(C):
-            t = tri[r, c]
-            if t >= 0:
-                image[r, c] = ((bary[r, c, 0] * values[faces[t, 0]] + bary[r, c, 2] * values[faces[t, 2]])
-                               + bary[r, c, 1] * values[faces[t, 1]])
-    return image
-
-
 def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, radius_mm: float = RADIUS_MM,
               lip_radius_mm: float = LIP_RADIUS_MM, cut_width_mm: float = CUT_WIDTH_MM,
               pixel_mm: float = PIXEL_MM) -> FaceCrop:
@@ -232,7 +196,7 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     Parameters
     ----------
     surface : Surface
-        The cleaned scan (`preprocess.clean`), mm.
+        The cleaned scan (`facescan.recognition.clean.clean`), mm.
     landmarks : Landmarks
         From `landmarks.find_landmarks(surface)`.
     n_points : int
@@ -289,7 +253,7 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
     # Pass 2: the final resampling inside that fixed boundary (the zero level of the interpolated margin); the
     # mesh is the crop, no per-vertex threshold on a re-triangulated mesh.
     spacing = spacing_for(area, n_points) * POISSON_DENSITY
-    grow = _margin_image(hm, coarse, margin_c)
+    grow = hm.field_image(coarse, margin_c)
     # Holes of the mask mesh (a dropped triangle) must not become holes of the crop: fill them.
     region2 = region & fill_enclosed(np.nan_to_num(grow, nan=-np.inf) >= 0.0)
     mesh = resample(hm, region2, spacing, seeds=anchors, barrier=mouth, relax_iterations=3)
@@ -306,7 +270,7 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
                  "cut_width_mm": float(cut_width_mm), "spacing_mm": float(spacing),
                  "mask_area_mm2": surface_area(crop.surface.vertices, crop.surface.faces),
                  "coarse_mask_area_mm2": area, "mouth_open": bool(landmarks.mouth_open),
-                 "n_boundary_loops": len(loops), "holes_filled": filled, "loops_closed": closed, "euler_characteristic": _euler(crop.surface),
+                 "n_boundary_loops": len(loops), "holes_filled": filled, "loops_closed": closed, "euler_characteristic": euler_characteristic(crop.surface),
                  "quality": triangle_quality(crop.surface)}
     if lip_cut.size == 0:
         raise FacescanError("the crop has no lip cut: the mouth region does not lie inside the mask; "
@@ -334,7 +298,7 @@ def check_connected(surface: Surface, *, anchors=(0, 1), speck_fraction: float =
     if others.max(initial=0) > speck_fraction * surface.n_vertices:
         raise FacescanError(f"the geodesic mask is disconnected: a second piece of {int(others.max())} vertices "
                             f"beside the face's {int(size[main])}; the lip cut or a hole splits the face")
-    return submesh(surface, label == main) if (label != main).any() else surface
+    return surface.submesh(label == main) if (label != main).any() else surface
 
 
 def trim_border_slivers(surface: Surface, *, min_angle_deg: float = SLIVER_DEG, rounds: int = 3) -> Surface:
@@ -343,8 +307,6 @@ def trim_border_slivers(surface: Surface, *, min_angle_deg: float = SLIVER_DEG, 
     Interior triangles are never touched (the resampling keeps them well
     shaped); vertex 0 and 1 stay.
     """
-    from facescan.recognition.preprocess import triangle_angles
-
     for _ in range(rounds):
         edges = boundary_half_edges(surface.faces)
         if len(edges) == 0:
@@ -390,18 +352,18 @@ def remove_pinches(surface: Surface, *, rounds: int = 5) -> Surface:
         pinch[:2] = False
         if not pinch.any():
             break
-        surface = submesh(surface, ~pinch)
+        surface = surface.submesh(~pinch)
     used = np.zeros(surface.n_vertices, bool)
     used[surface.faces.ravel()] = True
     used[:2] = True
-    return submesh(surface, used) if not used.all() else surface
+    return surface.submesh(used) if not used.all() else surface
 
 
 def _crop(mesh: Surface, inside: np.ndarray) -> FaceCrop:
     """Keep the vertices inside the mask, check the result is one piece containing nose and sellion."""
     if not (inside[0] and inside[1]):
         raise FacescanError("the geodesic mask does not contain the nose tip and the sellion")
-    sub = check_connected(submesh(mesh, inside))
+    sub = check_connected(mesh.submesh(inside))
     return FaceCrop(surface=sub, landmarks={"nose_tip": 0, "sellion": 1}, lip_cut=np.zeros(0, np.int64))
 
 
@@ -431,10 +393,3 @@ def _lip_landmarks(surface: Surface, lip_cut: np.ndarray, landmarks: Landmarks) 
     for name, corner in (("mouth_left", corners[0]), ("mouth_right", corners[1])):
         out[name] = int(lip_cut[np.argmin(np.linalg.norm(v[:, :2] - corner[:2], axis=1))])
     return out
-
-
-def _euler(surface: Surface) -> int:
-    """V - E + F of the mesh."""
-    from facescan.recognition.preprocess import unique_edges
-
-    return int(surface.n_vertices - len(unique_edges(surface.faces)) + surface.n_faces)

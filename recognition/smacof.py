@@ -209,7 +209,7 @@ def classical_mds(D, *, dim: int) -> np.ndarray:
     Its matrix-vector product is compiled and never forms the (n, n) matrix:
     -J (D * D) J v / 2 is one pass over the lower triangle of D (D is symmetric), half the
     memory traffic of a dense product (OpenBLAS's threaded gemv also spent more CPU waiting
-    than working on a busy 2-core machine).
+    than working when the cores are busy).
     """
     return _classical_mds(np.ascontiguousarray(D, dtype=np.float64), dim)
 

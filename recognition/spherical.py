@@ -398,12 +398,12 @@ def _lbfgs(objective, y0, f0, g0, last, record, *, iterations, tol, scale, memor
     The objective is scaled by `scale` (1 at the start point), so the stopping rule
     "an iteration lowers f by less than `tol`" is relative to the start value. Every
     accepted step lowers f (the history is monotone). An in-house loop rather than
-    scipy's L-BFGS-B: at n = 2500 on this shared 2-core machine, L-BFGS-B spent about
-    as much CPU time outside the objective as in it. Returns (y, iterations, status, message); status 0 = tolerance
+    scipy's L-BFGS-B: at n = 2500 on 2 cores shared with other work, L-BFGS-B spent about
+    as much CPU time outside the objective as in it (`python3 benchmarks/bench_sphere.py --timing`). Returns (y, iterations, status, message); status 0 = tolerance
     met, 1 = iteration budget used, 2 = no descent found.
     """
     # Dot products by a small compiled loop, not BLAS: OpenBLAS threads a 10^4-long ddot and,
-    # on a busy 2-core machine, its waiting threads cost more CPU than the objective.
+    # with the cores busy, its waiting threads cost more CPU than the objective.
     y = y0.copy()
     f, g = f0, g0.copy()
     # The newest `count` (step, gradient change) pairs in ring buffers, slot `head` next to fill;
@@ -793,7 +793,8 @@ def _sphere_value_grad32(X, Dn, grad_a, grad_b):
     The same arcs and directions, summed per point in float32 and over points in float64.
     grad_a, grad_b : (m, n) float64 outputs (Riemannian, tangent at each x_i). Returns (A, B) as float64.
     Every constant is float32 so no lane is promoted to float64. Differences from the float64
-    kernel, all measured on this machine (N = 2418, one thread: 29.3 -> 20.0 ms per evaluation):
+    kernel, all measured by `python3 benchmarks/bench_sphere.py --timing` (N = 2418, one thread: 29.3 -> 20.0 ms
+    per evaluation):
     no test for j == i (there r2 = 0, so d = 0 and, the diagonal of Dn being 0, e = 0: the pair
     adds nothing; the test cost 8 integer-to-double conversions per 8 pairs); the sums along x_i
     (`ha`, `hb` of the float64 kernel) are not accumulated per pair but removed once per point by

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facescan.geometry.surface import write_ply
+from facescan.geometry.mesh_io import write_ply
 from facescan.errors import FacescanError
 from facescan.settings import data_file
 from facescan.sim.albedo import shared_albedo, subject_albedo

@@ -71,8 +71,9 @@ from dataclasses import asdict, dataclass, replace
 import numba
 import numpy as np
 
-from facescan.geometry.surface import RangeGrid
 from facescan.errors import FacescanError
+from facescan.geometry.measures import vertex_normals
+from facescan.geometry.surface import RangeGrid
 
 # The neck pivot of the head pose, model frame, mm (below and behind the mouth).
 HEAD_PIVOT_MODEL = np.array([0.0, -60.0, 0.0])
@@ -209,17 +210,6 @@ def _rasterize(u, v, z, faces, width, height):
                     depth[r, c] = zz
                     index[r, c] = f
     return index
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3) float64 of a counter-clockwise mesh."""
-    face_n = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    normals = np.zeros_like(vertices)
-    for k in range(3):
-        for axis in range(3):
-            normals[:, axis] += np.bincount(faces[:, k], weights=face_n[:, axis], minlength=len(vertices))
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return normals / np.where(length > 0, length, 1.0)
 
 
 def pixel_rays(config: ScannerConfig) -> np.ndarray:

@@ -64,7 +64,7 @@ _END = object()  # marks the end of the stream in a queue
 
 SHARED_MIN_BYTES = 1 << 20  # arrays at least this big cross processes through shared memory
 WORKER_NICENESS = 5  # worker processes yield the CPU to the capture (see StageWorkers)
-WORKER_START_TIMEOUT_S = 120.0  # a worker imports numpy, scipy, numba caches... on a loaded 2-core machine
+WORKER_START_TIMEOUT_S = 120.0  # a worker imports numpy, scipy, numba caches...; slow when the cores are loaded
 # Environment of the stage worker processes. OpenBLAS and GNU OpenMP (numba's threading layer here) may keep
 # idle threads spinning after a call (OpenBLAS by default), free on an idle core and a loss when five
 # workers and the capture share two. So workers run BLAS on one thread (their matrices are small) and

@@ -29,6 +29,7 @@ async def wait_until_idle(app, pilot, timeout=600):
     raise AssertionError("the console stayed busy")
 
 
+@pytest.mark.slow
 def test_operator_enrolls_then_identifies_by_keyboard(station, tmp_path):
     async def session():
         app = CaptureConsole(station)

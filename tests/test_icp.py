@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
+from facescan.geometry.measures import vertex_normals
 from facescan.recognition.icp import (IcpTarget, icp, icp_batch, multi_start_icp, rotation_from_vector, rotations_about_axes,
-                             subsample_indices, vertex_normals)
+                                      subsample_indices)
 
 
 def bumpy_surface(n=40, size=80.0):

@@ -1,21 +1,19 @@
-"""Tests of facescan.recognition.landmarks on scans of model faces (H1's virtual scanner, pose and defects included)."""
+"""Tests of facescan.recognition.landmarks on scans of model faces (the virtual range scanner, pose and defects included)."""
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from facescan.errors import FacescanError
-from facescan.recognition import preprocess as pp
-from facescan.recognition.landmarks import Landmarks, find_landmarks
-from test_preprocess_support import model_scan, prepared
-
-CASES = [("neutral", (0.0, 0.0, 0.0)), ("open", (4.0, -3.0, 3.0)), ("smile", (-4.0, 2.0, -3.0))]
+from facescan.recognition.clean import clean
+from facescan.recognition.landmarks import Landmarks, find_landmarks, grey_closing
 
 
-@pytest.fixture(scope="module", params=CASES, ids=[c[0] for c in CASES])
-def found(request, face_model):
-    expression, pose = request.param
-    cleaned, landmarks, truth, _ = prepared(face_model, seed=5, expression=expression, pose=pose)
-    return expression, cleaned, landmarks, truth
+@pytest.fixture(scope="module", params=["neutral", "open", "smile"])
+def found(request, prepared):
+    """(expression, cleaned scan, Landmarks, truth) of a model face in the expression's standard pose."""
+    cleaned, landmarks, truth, _ = prepared(expression=request.param)
+    return request.param, cleaned, landmarks, truth
 
 
 def test_nose_tip_and_sellion(found):
@@ -49,10 +47,21 @@ def test_lip_contour_and_corners(found):
     assert lm.lip_contour.max() < surface.n_vertices
 
 
-def test_no_mouth_is_an_error(face_model):
-    surface, truth, _ = model_scan(face_model, seed=5)
-    cleaned = pp.clean(surface)
+def test_no_mouth_is_an_error(model_scan):
+    surface, truth, _ = model_scan(seed=5)
+    cleaned = clean(surface)
     # Cut the scan off just below the nose: nose and bridge present, no mouth.
     chin_side = (cleaned.vertices[:, 1] - truth["nose_tip"][1]) > 15.0
     with pytest.raises(FacescanError, match="mouth"):
         find_landmarks(cleaned.submesh(~chin_side))
+
+
+def test_grey_closing_matches_ndimage():
+    rng = np.random.default_rng(9)
+    image = rng.normal(size=(60, 80)) * 5
+    image[rng.random(image.shape) < 0.2] = -30.0
+    for radius in (3.0, 12.0):
+        k = int(np.ceil(radius))
+        yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+        footprint = yy * yy + xx * xx <= radius * radius
+        assert np.array_equal(grey_closing(image, footprint), ndimage.grey_closing(image, footprint=footprint))

@@ -1,4 +1,4 @@
-"""Regression tests of facescan.recognition.landmarks for defects measured on db30 (H9, H12 notes): each failed on the old code.
+"""Regression tests of facescan.recognition.landmarks for defects measured on db30: each failed on an earlier version.
 
 - a closed mouth whose lip groove lost its steep pixels (grazing-angle
   dropout of the virtual scanner) was read as an opening: short slit, short lip cut;
@@ -9,15 +9,15 @@
 import numpy as np
 import pytest
 
+from facescan.geometry.heightmap import view_frame
+from facescan.recognition.clean import clean
 from facescan.recognition.landmarks import face_frame, find_landmarks
-from facescan.recognition.preprocess import clean, view_frame
 from facescan.sim.range_scanner import ScannerConfig, make_pose
-from test_preprocess_support import prepared
 
 
 @pytest.fixture(scope="module")
 def h9_scan(face_model):
-    """Virtual scan of plan_subjects(5, 0, 0)[3] neutral (H9's regression case: groove dropout, cut 13 vs 30)."""
+    """Virtual scan of plan_subjects(5, 0, 0)[3] neutral (the regression case: groove dropout, lip cut 13 vs 30 vertices)."""
     from facescan.sim.albedo import subject_albedo
     from facescan.sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks, plan_subjects
     from facescan.sim.range_scanner import random_pose, scan_face
@@ -57,8 +57,8 @@ def test_groove_dropout_gives_a_full_width_lip_cut(h9_scan):
     assert np.ptp(lateral) > 0.8 * width      # old: 13 vertices over ~20 mm
 
 
-def test_small_hole_in_a_closed_mouth_is_not_open(face_model):
-    cleaned, lm, truth, _ = prepared(face_model, seed=5, expression="neutral", pose=(0.0, 0.0, 0.0))
+def test_small_hole_in_a_closed_mouth_is_not_open(prepared):
+    cleaned, lm, truth, _ = prepared(expression="neutral")
     # Punch a 14 x 5 mm hole on the lip line at the middle of the mouth (what grazing dropout does).
     middle = 0.5 * (truth["mouth_left"] + truth["mouth_right"])
     d = cleaned.vertices - middle
@@ -70,20 +70,20 @@ def test_small_hole_in_a_closed_mouth_is_not_open(face_model):
     assert span > 0.8 * np.linalg.norm(truth["mouth_left"] - truth["mouth_right"])
 
 
-def _model_error(face_model, yaw, name):
-    _, lm, truth, _ = prepared(face_model, seed=5, expression="neutral", pose=(yaw, 0.0, 0.0))
+def _model_error(prepared, yaw, name):
+    _, lm, truth, _ = prepared(expression="neutral", pose=(yaw, 0.0, 0.0))
     pose = make_pose(yaw, 0.0, 0.0, config=ScannerConfig())
     return (lm.positions[name] - truth[name]) @ pose.R      # camera -> model axes (+x lateral, +y up)
 
 
-def test_nose_tip_does_not_follow_head_yaw(face_model):
-    left, right = _model_error(face_model, -10.0, "nose_tip"), _model_error(face_model, 10.0, "nose_tip")
+def test_nose_tip_does_not_follow_head_yaw(prepared):
+    left, right = _model_error(prepared, -10.0, "nose_tip"), _model_error(prepared, 10.0, "nose_tip")
     # Camera frame (old code): the lateral error changes by ~4.5 mm between the two yaws; face frame ~2 mm.
     assert abs(left[0] - right[0]) < 3.0
 
 
-def test_face_frame_turns_with_the_head(face_model):
-    cleaned, _, _, _ = prepared(face_model, seed=5, expression="neutral", pose=(10.0, 0.0, 0.0))
+def test_face_frame_turns_with_the_head(prepared):
+    cleaned, _, _, _ = prepared(expression="neutral", pose=(10.0, 0.0, 0.0))
     frame = face_frame(cleaned)
     pose = make_pose(10.0, 0.0, 0.0, config=ScannerConfig())
     head_out = pose.R @ np.array([0.0, 0.0, 1.0])              # the model's out axis in the camera frame
@@ -95,7 +95,7 @@ def test_face_frame_turns_with_the_head(face_model):
 
 @pytest.mark.parametrize("expression,pose", [("neutral", (0.0, 0.0, 0.0)), ("smile", (-4.0, 2.0, -3.0)),
                                              ("open", (4.0, -3.0, 3.0))])
-def test_sellion_near_the_model_sellion(face_model, expression, pose):
-    _, lm, truth, _ = prepared(face_model, seed=5, expression=expression, pose=pose)
+def test_sellion_near_the_model_sellion(prepared, expression, pose):
+    _, lm, truth, _ = prepared(expression=expression, pose=pose)
     # Old code: ~5 mm low on every scan (the first point of the bridge within 1 mm of its deepest).
     assert np.linalg.norm(lm.positions["sellion"] - truth["sellion"]) < 3.5

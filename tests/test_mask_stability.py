@@ -1,12 +1,11 @@
-"""Tests of facescan.recognition.mask's border stability: the crop region must not follow the resampling (H12 notes)."""
+"""Tests of facescan.recognition.mask's border stability: the crop region must not follow the resampling."""
 
 import cv2
 import numpy as np
 
 from facescan.geometry.surface import Surface
+from facescan.geometry.topology import boundary_loops
 from facescan.recognition.mask import crop_face, drop_nonmanifold
-from facescan.recognition.preprocess import boundary_loops
-from test_preprocess_support import prepared
 
 
 def _footprint(surface: Surface, origin: np.ndarray) -> np.ndarray:
@@ -17,8 +16,8 @@ def _footprint(surface: Surface, origin: np.ndarray) -> np.ndarray:
     return image.astype(bool)
 
 
-def test_crop_region_does_not_move_with_n_points(face_model):
-    cleaned, landmarks, _, _ = prepared(face_model, seed=5, expression="neutral", pose=(0.0, 0.0, 0.0))
+def test_crop_region_does_not_move_with_n_points(prepared):
+    cleaned, landmarks, _, _ = prepared(expression="neutral")
     small, large = (crop_face(cleaned, landmarks, n_points=n) for n in (1500, 2500))
     assert abs(small.meta["coarse_mask_area_mm2"] - large.meta["coarse_mask_area_mm2"]) < 1e-6  # one mask
     a = _footprint(small.surface, landmarks.positions["nose_tip"])

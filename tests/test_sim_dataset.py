@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from facescan.geometry.surface import read_ply
+from facescan.geometry.mesh_io import read_ply
 from facescan import settings
 from facescan.station.cli import main
 from facescan.errors import FacescanError

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
+from facescan.geometry.surface import Surface
 from facescan.sim.dataset import CAVITY_REGIONS, SPECULAR_REGIONS, ground_truth_landmarks
 from facescan.sim.range_scanner import NOSE_TIP_MODEL, ScannerConfig, make_pose, random_pose, scan_face
 
@@ -138,3 +139,12 @@ def test_bad_scanner_input_is_refused(face_model, mean_face):
         scan_face(mean_face, face_model.triangles + len(mean_face), np.ones(len(mean_face)), rng=rng, config=CONFIG)
     with pytest.raises(FacescanError, match="resolution"):
         ScannerConfig(width=8, height=8)
+
+
+def test_model_scan_fixture_sees_the_face(model_scan):
+    surface, truth, cam = model_scan(defects=False)
+    assert isinstance(surface, Surface) and surface.n_vertices > 20000
+    assert surface.meta["frame"] == "camera"
+    # Without defects the scan passes within a pixel of the true nose tip, ~600 mm in front of the camera.
+    assert np.linalg.norm(surface.vertices - truth["nose_tip"], axis=1).min() < 1.0
+    assert 590 < truth["nose_tip"][2] < 610

@@ -5,9 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from facescan.geometry.surface import RangeGrid, Surface, read_ply, write_ply
 from facescan.calibration.model import RigCalibration, load_calibration, save_calibration
 from facescan.errors import FacescanError
+from facescan.geometry.mesh_io import read_ply, write_ply
+from facescan.geometry.surface import RangeGrid, Surface
 from facescan.recognition.canonical import CanonicalForm, Signature
 
 
@@ -63,6 +64,21 @@ def test_truncated_ply_is_a_clear_error(tmp_path):
 def test_surface_rejects_faces_of_another_mesh():
     with pytest.raises(FacescanError, match="does not belong"):
         Surface(np.zeros((3, 3)), np.array([[0, 1, 5]]))
+
+
+def test_submesh_keeps_the_triangles_with_three_kept_corners():
+    surface = plane_grid().to_surface()
+    surface.meta["frame"] = "camera"
+    keep = np.random.default_rng(4).random(surface.n_vertices) < 0.7
+    sub = surface.submesh(keep)
+    kept_faces = surface.faces[keep[surface.faces].all(axis=1)]
+    np.testing.assert_array_equal(sub.vertices[sub.faces], surface.vertices[kept_faces])
+    np.testing.assert_array_equal(sub.vertices, surface.vertices[keep])
+    np.testing.assert_array_equal(sub.albedo, surface.albedo[keep])
+    np.testing.assert_array_equal(sub.pixel, surface.pixel[keep])
+    assert sub.meta == surface.meta and sub.meta is not surface.meta
+    with pytest.raises(FacescanError, match="one entry per vertex"):
+        surface.submesh(keep[:-1])
 
 
 def make_calibration():
