@@ -34,13 +34,14 @@ diagnose where the paths would part (scale, crop, landmarks, albedo).
 
 Prints JSON (also written to OUT/paths.json).
 
-Measured (5 subjects x neutral, smile_mild, jaw_open_half, 640x480, spp 4, N = 2500, loaded machine):
+Measured by `python3 benchmarks/bench_paths.py --subjects 5 --out DIR` (neutral, smile_mild, jaw_open_half,
+640x480, spp 4, N = 2500):
 neutral crops of one subject from the two paths are 0.14-0.21 mm ICP RMS apart (tangent-plane median
 0.05 mm), and the ICP recovers the true relative pose within 0.08 deg / 0.13 mm. rigid-icp gets 15/15
 forward and 15/15 reverse (own / nearest-other ratio <= 0.72). The default R^3 matcher gets 12/15 and
 13/15: all misses are one subject whose virtual-scanner closed-mouth lip cut is short (14-19 crop
 vertices against 34-56). The grazing-angle dropout in the lip groove cuts the traced slit short, and
-within the virtual path alone it misses the same way (notes/h9-findings.md).
+within the virtual path alone it misses the same way.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from facescan.acquisition.reconstruct import reconstruct  # noqa: E402
 from facescan.errors import FacescanError  # noqa: E402
 from facescan.recognition.canonize import StageTimer, assemble_form, crop_scan, embed_stage, geodesics_stage  # noqa: E402
-from facescan.recognition.icp import IcpTarget, icp, vertex_normals  # noqa: E402
+from facescan.geometry.measures import vertex_normals  # noqa: E402
+from facescan.recognition.icp import IcpTarget, icp  # noqa: E402
 from facescan.recognition.matchers import default_matcher, dissimilarity_matrix, get_matcher  # noqa: E402
 
 MATCHER_NAMES = (default_matcher("r3"), default_matcher("rigid"))
@@ -193,86 +195,83 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def run(args) -> dict:
-    from facescan.sim.dataset import plan_subjects
-    from facescan.sim.face_model import FaceModel
-    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig
+def checked_expressions(text: str) -> list[str]:
+    """The comma-separated expression names, 'neutral' first; FacescanError unless all are standard and neutral is one."""
     from facescan.sim.subjects import standard_expressions
 
     known = [e.name for e in standard_expressions()]
-    expressions = [e.strip() for e in args.expressions.split(",") if e.strip()]
+    expressions = [e.strip() for e in text.split(",") if e.strip()]
     unknown = [e for e in expressions if e not in known]
     if unknown or "neutral" not in expressions:
         raise FacescanError(f"--expressions must include 'neutral' and name standard expressions; unknown: {unknown}")
-    expressions = ["neutral"] + [e for e in expressions if e != "neutral"]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    model = FaceModel.load()
-    plan = plan_subjects(args.subjects, 0, args.seed)
-    width, height = parse_size(args.resolution)
-    rig = SimulatedRig(RigGeometry(camera_size=(width, height)), spp=args.spp)
-    matchers = {name: get_matcher(name) for name in MATCHER_NAMES}
+    return ["neutral"] + [e for e in expressions if e != "neutral"]
 
-    scans = []  # one record per (path, subject, expression)
-    for planned in plan:
-        for expression in expressions:
-            for path in ("virtual", "mitsuba"):
-                label = f"{path}:s{planned.index}:{expression}"
-                print(f"[bench_paths] {label}", file=sys.stderr, flush=True)
-                rec = {"label": label, "path": path, "subject": planned.index, "subject_seed": planned.subject.seed,
-                       "expression": expression}
-                t = time.perf_counter()
-                if path == "virtual":
-                    surface, record, seconds = virtual_scan(model, planned, expression, seed=args.seed)
-                    pose, weights = record["pose"], record["weights"]
-                    rec["timings"] = {"scan": seconds}
-                else:
-                    cap_dir = out / "captures" / f"s{planned.index:02d}_{expression}"
-                    surface, report, meta = mitsuba_scan(rig, planned.subject.seed, expression, cap_dir, seed=args.seed)
-                    pose, weights = meta["subject"]["pose"], meta["subject"]["weights"]
-                    rec["timings"] = {"render": meta["timings_s"]["render"], **{
-                        k: report["timings"][k] for k in ("read", "decode", "triangulate", "mesh") if k in report["timings"]}}
-                    rec["reconstruction"] = {k: report.get(k) for k in (
-                        "valid_fraction", "object_valid_fraction", "median_error_mm", "rms_error_mm", "bias_mm")}
-                rec["pose"] = pose
-                rec["n_scan_vertices"] = int(surface.n_vertices)
-                edges = np.linalg.norm(surface.vertices[surface.faces[:, 0]] - surface.vertices[surface.faces[:, 1]], axis=1)
-                rec["scan_edge_median_mm"] = float(np.median(edges))
-                rec["scan_albedo"] = {"mean": float(np.mean(surface.albedo)), "std": float(np.std(surface.albedo))}
-                try:
-                    r3, rigid, landmarks, crop, stage_seconds, mean_geodesic = canonical_forms(surface, n_points=args.points)
-                except FacescanError as error:
-                    rec["error"] = str(error)
-                    print(f"[bench_paths] {label}: canonization failed: {error}", file=sys.stderr, flush=True)
-                    scans.append(rec)
-                    continue
-                rec["timings"].update(stage_seconds)
-                signatures = {}
-                for name, matcher in matchers.items():
-                    ts = time.perf_counter()
-                    signatures[name] = matcher.signature(r3 if matcher.space != "rigid" else rigid)
-                    rec["timings"][f"signature:{name}"] = time.perf_counter() - ts
-                rec["timings"]["total"] = time.perf_counter() - t
-                rec["crop"] = {"n_points": int(crop.surface.n_vertices), "area_mm2": crop.meta.get("mask_area_mm2"),
-                               "spacing_mm": crop.meta.get("spacing_mm"),
-                               "mean_geodesic_mm": mean_geodesic,
-                               "albedo_mean": float(np.mean(crop.surface.albedo)),
-                               "mouth_open": bool(landmarks.mouth_open), "mouth_gap_mm": float(landmarks.mouth_gap_mm),
-                               "lip_cut_vertices": int(len(crop.lip_cut)),
-                               "boundary_loops": crop.meta.get("n_boundary_loops"),
-                               "holes_filled": crop.meta.get("holes_filled"), "stress": float(r3.stress)}
-                rec["landmark_error_mm"] = landmark_errors(model, planned.subject.identity, weights, pose, landmarks)
-                rec["_objects"] = (signatures, landmarks, crop)
-                scans.append(rec)
 
-    ok = [s for s in scans if "error" not in s]
+def scan_record(path: str, planned, expression: str, *, model, rig, matchers: dict, out: Path, args) -> dict:
+    """Scan one subject's expression by one path and canonize it: the record of the JSON's `scans`.
+
+    The signatures, landmarks and crop ride along under ``_objects`` (dropped before the JSON is written);
+    a scan that fails to canonize has ``error`` instead.
+    """
+    label = f"{path}:s{planned.index}:{expression}"
+    print(f"[bench_paths] {label}", file=sys.stderr, flush=True)
+    rec = {"label": label, "path": path, "subject": planned.index, "subject_seed": planned.subject.seed,
+           "expression": expression}
+    t = time.perf_counter()
+    if path == "virtual":
+        surface, record, seconds = virtual_scan(model, planned, expression, seed=args.seed)
+        pose, weights = record["pose"], record["weights"]
+        rec["timings"] = {"scan": seconds}
+    else:
+        cap_dir = out / "captures" / f"s{planned.index:02d}_{expression}"
+        surface, report, meta = mitsuba_scan(rig, planned.subject.seed, expression, cap_dir, seed=args.seed)
+        pose, weights = meta["subject"]["pose"], meta["subject"]["weights"]
+        rec["timings"] = {"render": meta["timings_s"]["render"], **{
+            k: report["timings"][k] for k in ("read", "decode", "triangulate", "mesh") if k in report["timings"]}}
+        rec["reconstruction"] = {k: report.get(k) for k in (
+            "valid_fraction", "object_valid_fraction", "median_error_mm", "rms_error_mm", "bias_mm")}
+    rec["pose"] = pose
+    rec["n_scan_vertices"] = int(surface.n_vertices)
+    edges = np.linalg.norm(surface.vertices[surface.faces[:, 0]] - surface.vertices[surface.faces[:, 1]], axis=1)
+    rec["scan_edge_median_mm"] = float(np.median(edges))
+    rec["scan_albedo"] = {"mean": float(np.mean(surface.albedo)), "std": float(np.std(surface.albedo))}
+    try:
+        r3, rigid, landmarks, crop, stage_seconds, mean_geodesic = canonical_forms(surface, n_points=args.points)
+    except FacescanError as error:
+        rec["error"] = str(error)
+        print(f"[bench_paths] {label}: canonization failed: {error}", file=sys.stderr, flush=True)
+        return rec
+    rec["timings"].update(stage_seconds)
+    signatures = {}
+    for name, matcher in matchers.items():
+        ts = time.perf_counter()
+        signatures[name] = matcher.signature(r3 if matcher.space != "rigid" else rigid)
+        rec["timings"][f"signature:{name}"] = time.perf_counter() - ts
+    rec["timings"]["total"] = time.perf_counter() - t
+    rec["crop"] = {"n_points": int(crop.surface.n_vertices), "area_mm2": crop.meta.get("mask_area_mm2"),
+                   "spacing_mm": crop.meta.get("spacing_mm"),
+                   "mean_geodesic_mm": mean_geodesic,
+                   "albedo_mean": float(np.mean(crop.surface.albedo)),
+                   "mouth_open": bool(landmarks.mouth_open), "mouth_gap_mm": float(landmarks.mouth_gap_mm),
+                   "lip_cut_vertices": int(len(crop.lip_cut)),
+                   "boundary_loops": crop.meta.get("n_boundary_loops"),
+                   "holes_filled": crop.meta.get("holes_filled"), "stress": float(r3.stress)}
+    rec["landmark_error_mm"] = landmark_errors(model, planned.subject.identity, weights, pose, landmarks)
+    rec["_objects"] = (signatures, landmarks, crop)
+    return rec
+
+
+COMPARISONS = {"forward": ("mitsuba", "virtual"), "reverse": ("virtual", "mitsuba"),
+               "within_virtual": ("virtual", "virtual"), "within_mitsuba": ("mitsuba", "mitsuba")}
+
+
+def compare_paths(ok: list[dict], matchers: dict) -> dict:
+    """Identification of each comparison's probes (`COMPARISONS`: probe path, gallery path) by every matcher."""
     def select(path, neutral_only=False):
         return [s for s in ok if s["path"] == path and (not neutral_only or s["expression"] == "neutral")]
 
-    comparisons = {"forward": ("mitsuba", "virtual"), "reverse": ("virtual", "mitsuba"),
-                   "within_virtual": ("virtual", "virtual"), "within_mitsuba": ("mitsuba", "mitsuba")}
     results = {}
-    for name, (probe_path, gallery_path) in comparisons.items():
+    for name, (probe_path, gallery_path) in COMPARISONS.items():
         gallery = select(gallery_path, neutral_only=True)
         probes = [s for s in select(probe_path) if not (probe_path == gallery_path and s["expression"] == "neutral")]
         results[name] = {"probes_from": probe_path, "gallery_from": gallery_path}
@@ -285,7 +284,11 @@ def run(args) -> dict:
                                     [p["label"] for p in probes])
             result["seconds_per_pair"] = seconds / max(D.size, 1)
             results[name][mname] = result
+    return results
 
+
+def neutral_differences(plan: list, ok: list[dict]) -> list[dict]:
+    """Per subject with both neutral scans: how far the Mitsuba crop is from the virtual-scanner one."""
     surfaces = []
     for planned in plan:
         pair = {s["path"]: s for s in ok if s["subject"] == planned.index and s["expression"] == "neutral"}
@@ -296,7 +299,28 @@ def run(args) -> dict:
             diff["subject"] = planned.index
             diff["mean_geodesic_ratio_mitsuba_over_virtual"] = m["crop"]["mean_geodesic_mm"] / v["crop"]["mean_geodesic_mm"]
             surfaces.append(diff)
+    return surfaces
 
+
+def run(args) -> dict:
+    from facescan.sim.dataset import plan_subjects
+    from facescan.sim.face_model import FaceModel
+    from facescan.sim.mitsuba_rig import RigGeometry, SimulatedRig
+
+    expressions = checked_expressions(args.expressions)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = FaceModel.load()
+    plan = plan_subjects(args.subjects, 0, args.seed)
+    width, height = parse_size(args.resolution)
+    rig = SimulatedRig(RigGeometry(camera_size=(width, height)), spp=args.spp)
+    matchers = {name: get_matcher(name) for name in MATCHER_NAMES}
+
+    scans = [scan_record(path, planned, expression, model=model, rig=rig, matchers=matchers, out=out, args=args)
+             for planned in plan for expression in expressions for path in ("virtual", "mitsuba")]
+    ok = [s for s in scans if "error" not in s]
+    results = compare_paths(ok, matchers)
+    surfaces = neutral_differences(plan, ok)
     for s in scans:
         s.pop("_objects", None)
     summary = {name: {m: f"{r[m]['rank1_correct']}/{r[m]['n_probes']}" for m in MATCHER_NAMES}

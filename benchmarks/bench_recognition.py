@@ -20,15 +20,16 @@ Systems (one canonization per scan, cached; geometry only: no texture is used by
                    cheaper deployment of fusion-rigid (matcher 'rerank-rigid'; G + 3 pairs per probe, not 2 G)
   (fusion-core, fusion-upper, fusion-wide: other mixtures, see FUSIONS)
 Fusion: every score matrix normalized per probe (median and MAD over the gallery), weights learned by
-subject-disjoint 3-fold cross-validation (evaluation.cross_validated_fusion): no test subject is ever trained on.
+subject-disjoint 3-fold cross-validation (`facescan.evaluation.cross_validation.cross_validated_fusion`): no test subject is ever trained on.
 Each system: rank-1 error, EER of the raw scores and of the per-probe normalized scores (what a verifier
 with the gallery as cohort uses; identical for fusions, which are normalized already), splits by strength and
 open/closed mouth, twin errors (probes taken for their twin) counted apart, ROC/CMC plots (--plots).
 `canonical_forms_help` compares, per split, the canonical-form systems with the surface systems they extend.
 
-Measured (06:16 UTC, db30 = 30 subjects incl. 3 twin pairs, ict-linear, virtual scanner; neutral gallery and the 13
-odd expressions 1, 3, ..., 25 = 390 probes, held out from the matcher tuning; forms canonized afresh at N = 1500 with
-the code of commit eec95a1; `--points 1500 --expressions 1,3,5,7,9,11,13,15,17,19,21,23,25`), rank-1 / EER / EER-pn:
+Measured on db30 (30 subjects incl. 3 twin pairs, ict-linear, virtual scanner), neutral gallery and the 13
+odd expressions 1, 3, ..., 25 = 390 probes, held out from the matcher tuning, forms canonized afresh at N = 1500
+by the code of commit eec95a1, rank-1 / EER / EER-pn:
+    python3 benchmarks/bench_recognition.py --dataset out/datasets/db30 --points 1500 --expressions 1,3,5,7,9,11,13,15,17,19,21,23,25
 rigid 15.4 / 13.7 / 6.0 %, rigid-lts 2.6 / 2.1 / 2.2 %, rigid-core 14.9 / 12.3 / 7.4 %, rigid-upper 4.6 / 5.4 / 3.1 %,
 r3-moments 81.8 / 35.6 / 31.3 %, r3-moments-mesh 73.6 / 32.4 / 30.8 %, r3-best ('disc') 32.6 / 15.9 / 13.5 %,
 fusion-rigid 1.8 / 1.8 % (7 errors, all twins), fusion-all 2.1 / 2.2 % (8, all twins).
@@ -37,13 +38,13 @@ When every system asked for is rigid, only the crops are made (no geodesics, no 
 --pinned-cache DIR uses the forms in DIR whatever canonization code made them (recorded in the JSON's form_cache
 with the code versions used), so matchers can be compared on one fixed set of crops while that code changes.
 
-Measured (session 3, 08:19 UTC; all 780 probes of db30, crops of N = 2500 made by the code of commit 172c7a4
-(canonization code version d596063bb0f7, pinned: `--pinned-cache`), rigid systems only, load 6-11 on 2 cores,
-46.6 min wall, 1248 CPU-s; `--points 2500 --systems rigid-lts,rigid-upper,fusion-rigid,rerank-rigid`),
-rank-1 / EER / EER-pn, twin errors of all errors:
+Measured on all 780 probes of db30, crops of N = 2500 made by the code of commit 172c7a4 (canonization code
+version d596063bb0f7, pinned), rigid systems only, 1248 CPU-s, rank-1 / EER / EER-pn, twin errors of all errors:
+    python3 benchmarks/bench_recognition.py --dataset out/datasets/db30 --points 2500 --pinned-cache DIR --systems rigid-lts,rigid-upper,fusion-rigid,rerank-rigid
 rigid-lts 1.03 / 1.92 / 2.05 % (6 of 8), rigid-upper 2.69 / 4.09 / 2.82 % (11 of 21),
 fusion-rigid 0.77 / 1.50 / 1.50 % (6 of 6; the matcher 'fusion-rigid', fixed equal weights, 0.64 / 1.50 %, 4 of 5),
-rerank-rigid 0.77 / 2.85 % (6 of 6). Same systems on N = 1500 crops (session 2): fusion-rigid 1.15 / 1.54 %.
+rerank-rigid 0.77 / 2.85 % (6 of 6). The same systems on N = 1500 crops of earlier canonization code: fusion-rigid
+1.15 / 1.54 %. The history of which matcher won is in docs/recognition-results.md.
 
 Usage: python benchmarks/bench_recognition.py --dataset DIR [--plots DIR] [--cache DIR] [--points N]
        [--limit-subjects N] [--limit-expressions K | --expressions e01,e05,...] [--systems rigid,...]
@@ -61,8 +62,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facescan.evaluation import metrics as evaluation  # noqa: E402
+from facescan.evaluation.cross_validation import cross_validated_fusion  # noqa: E402
+from facescan.evaluation.datasets import (cache_code_versions, canonize_dataset, form_code_version,  # noqa: E402
+                                          load_dataset_manifest, select_scans)
+from facescan.evaluation.evaluate import count_failed_probes, evaluate_forms  # noqa: E402
+from facescan.evaluation.metrics import ScanLabel, summarize  # noqa: E402
+from facescan.evaluation.plots import plot_cmc, plot_roc  # noqa: E402
 from facescan.recognition.matchers import default_matcher, get_matcher  # noqa: E402
+from facescan.recognition.scores import genuine_impostor, normalize_rows, rerank, top_candidates  # noqa: E402
 
 
 SYSTEM_MATCHERS = {"rigid": "rigid-icp", "rigid-lts": "rigid-lts", "rigid-core": "rigid-core",
@@ -86,8 +93,8 @@ STRENGTHS = ("mild", "moderate", "strong", "extreme")
 
 def pick_scans(manifest: dict, args) -> list[dict]:
     """The scans to run: first subjects / first expressions, or a named list of expression ids (e01,...)."""
-    scans = evaluation.select_scans(manifest, max_subjects=args.limit_subjects,
-                                    max_expressions=None if args.expressions else args.limit_expressions)
+    scans = select_scans(manifest, max_subjects=args.limit_subjects,
+                         max_expressions=None if args.expressions else args.limit_expressions)
     if args.expressions:
         wanted = {f"e{int(e.strip().lstrip('e')):02d}" for e in args.expressions.split(",")} | {"e00"}
         scans = [s for s in scans if Path(s["file"]).stem.split("_")[-1] in wanted or s.get("expression") == "neutral"]
@@ -106,17 +113,14 @@ def _is_rigid(system: str) -> bool:
 
 def fused_system(parts: tuple, extras: dict, results: dict, scans: list[dict], forms: list) -> tuple[dict, dict]:
     """Cross-validated score fusion of several systems' score matrices, summarized like a system."""
-    labels = [evaluation.ScanLabel.from_manifest(s) for s in scans]
+    labels = [ScanLabel.from_manifest(s) for s in scans]
     ok = [i for i, f in enumerate(forms) if f is not None]
     gallery = [labels[i] for i in ok if labels[i].expression == "neutral"]
     probes = [labels[i] for i in ok if labels[i].expression != "neutral"]
-    fused, per_fold = evaluation.cross_validated_fusion([extras[s]["scores"] for s in parts], probes, gallery)
-    summary = evaluation.summarize(fused, probes, gallery)
+    fused, per_fold = cross_validated_fusion([extras[s]["scores"] for s in parts], probes, gallery)
+    summary = summarize(fused, probes, gallery)
     failed = results[parts[0]]["failed_probes"]
-    if failed:  # as in evaluate_forms: a probe that could not be canonized is a rank-1 error
-        n = summary["n_probes"] + len(failed)
-        summary["rank1_error"] = (summary["rank1_error"] * summary["n_probes"] + len(failed)) / n
-        summary["n_probes"] = n
+    count_failed_probes(summary, failed)  # as evaluate_forms does: a probe that could not be canonized is an error
     summary.update(failed_probes=failed, folds=per_fold,
                    training="subject-disjoint 3-fold cross-validation of the weights; per-probe normalization",
                    seconds_per_face=sum(results[s]["seconds_per_face"] for s in parts),
@@ -126,17 +130,17 @@ def fused_system(parts: tuple, extras: dict, results: dict, scans: list[dict], f
 
 
 def reranked_system(spec: dict, extras: dict, results: dict, scans: list[dict], forms: list) -> tuple[dict, dict]:
-    """A first-stage system whose `top` candidates per probe are re-ordered by finer matchers (`evaluation.rerank`)."""
-    labels = [evaluation.ScanLabel.from_manifest(s) for s in scans]
+    """A first-stage system whose `top` candidates per probe are re-ordered by finer matchers (`facescan.recognition.scores.rerank`)."""
+    labels = [ScanLabel.from_manifest(s) for s in scans]
     ok = [i for i, f in enumerate(forms) if f is not None]
     gallery = [labels[i] for i in ok if labels[i].expression == "neutral"]
     probes = [labels[i] for i in ok if labels[i].expression != "neutral"]
-    first = evaluation.normalize_rows(extras[spec["first"]]["scores"])
-    candidates = evaluation.top_candidates(first, spec["top"])
+    first = normalize_rows(extras[spec["first"]]["scores"])
+    candidates = top_candidates(first, spec["top"])
     rows = np.arange(len(first))[:, None]
     refined = sum(extras[s]["scores"][rows, candidates] for s in spec["refine"])
-    scores = evaluation.rerank(first, refined, candidates)
-    summary = evaluation.summarize(scores, probes, gallery)
+    scores = rerank(first, refined, candidates)
+    summary = summarize(scores, probes, gallery)
     g = len(gallery)
     summary.update(failed_probes=results[spec["first"]]["failed_probes"], top=spec["top"],
                    training="none (fixed: first stage per-probe normalized, refined = sum of raw RMS in mm)",
@@ -153,8 +157,8 @@ def _curves(scores: np.ndarray, probes: list, gallery: list, summary: dict) -> d
     """Genuine/impostor scores (raw and per-probe normalized) and the CMC, for the plots."""
     p = np.array([l.subject for l in probes])
     g = np.array([l.subject for l in gallery])
-    genuine, impostor = evaluation.genuine_impostor(scores, p, g)
-    normalized = evaluation.genuine_impostor(evaluation.normalize_rows(scores), p, g)
+    genuine, impostor = genuine_impostor(scores, p, g)
+    normalized = genuine_impostor(normalize_rows(scores), p, g)
     return dict(scores=scores, genuine=genuine, impostor=impostor, normalized=normalized, cmc=np.array(summary["cmc"]))
 
 
@@ -200,7 +204,7 @@ def print_tables(results: dict, helps: list[dict]) -> None:
                   file=sys.stderr)
 
 
-def main() -> int:
+def parse_args() -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", required=True,
                         help="dataset folder with manifest.json (make one with `facescan sim dataset ... --out DIR`)")
@@ -221,8 +225,12 @@ def main() -> int:
     parser.add_argument("--scores", help="also save every system's (P, G) score matrix to this .npz")
     parser.add_argument("--plot-systems", default="rigid,r3-moments,r3-best",
                         help="systems that also get their own ROC/CMC/MDS plots (MDS of ICP matchers is costly)")
-    args = parser.parse_args()
-    wanted = [s.strip() for s in args.systems.split(",") if s.strip()]
+    return parser, parser.parse_args()
+
+
+def systems_to_run(parser: argparse.ArgumentParser, text: str) -> list[str]:
+    """The systems named in `text`, preceded by the parts their fusions and re-rankings need."""
+    wanted = [s.strip() for s in text.split(",") if s.strip()]
     unknown = [s for s in wanted if s not in SYSTEM_MATCHERS and s not in FUSIONS and s not in RERANKS]
     if unknown:
         parser.error(f"unknown systems {unknown}; known: {', '.join(list(SYSTEM_MATCHERS) + list(FUSIONS) + list(RERANKS))}")
@@ -231,39 +239,59 @@ def main() -> int:
     for system in [s for s in wanted if s in RERANKS]:  # so does a re-ranking
         spec = RERANKS[system]
         wanted[:0] = [p for p in (spec["first"], *spec["refine"]) if p not in wanted]
+    return wanted
+
+
+def single_system(system: str, forms: list, scans: list[dict], args, own_plots: set) -> tuple[dict, dict]:
+    """One matcher's system evaluated on the forms: its result (as in the JSON) and its curves."""
+    matcher = get_matcher(SYSTEM_MATCHERS[system])
+    start = time.perf_counter()
+    summary, extra = evaluate_forms(forms, scans, matcher, title=system,
+                                    plots_dir=args.plots if args.plots and system in own_plots else None,
+                                    mds_max_scans=args.mds_max_scans, processes=args.processes)
+    summary["matching_wall_s"] = time.perf_counter() - start
+    result = dict(method="rigid" if system.startswith("rigid") else "r3", matcher=matcher.name, **summary)
+    labels = [ScanLabel.from_manifest(s) for s in scans]
+    ok = [i for i, f in enumerate(forms) if f is not None]
+    curves = _curves(extra["scores"], [labels[i] for i in ok if labels[i].expression != "neutral"],
+                     [labels[i] for i in ok if labels[i].expression == "neutral"], summary)
+    print(f"{system}: rank-1 {summary['rank1_error'] * 100:.2f} %, EER {summary['eer'] * 100:.2f} % "
+          f"(per-probe normalized {summary['eer_probe_normalized'] * 100:.2f} %), twins {summary['twin_errors']} "
+          f"({summary['matching_wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    return result, curves
+
+
+def plot_all(extras: dict, plots: Path, name: str) -> None:
+    """ROC (raw and per-probe normalized) and CMC of every system in one picture each."""
+    plot_roc({s: (e["genuine"], e["impostor"]) for s, e in extras.items()}, plots / "roc_all.png",
+             title=f"ROC, {name}: raw scores")
+    plot_roc({s: e["normalized"] for s, e in extras.items()}, plots / "roc_all_probe_normalized.png",
+             title=f"ROC, {name}: per-probe normalized scores")
+    plot_cmc({s: e["cmc"] for s, e in extras.items()}, plots / "cmc_all.png", title=f"CMC, {name}")
+
+
+def main() -> int:
+    parser, args = parse_args()
+    wanted = systems_to_run(parser, args.systems)
     # rigid systems match the crops only: without a canonical-form system no geodesics or embedding are made
     crops_only = all(_is_rigid(s) for s in wanted)
-    manifest = evaluation.load_dataset_manifest(args.dataset)
+    manifest = load_dataset_manifest(args.dataset)
     scans = pick_scans(manifest, args)
     start = time.perf_counter()
     if args.pinned_cache and args.cache:
         parser.error("give --cache or --pinned-cache, not both")
-    forms, failures = evaluation.canonize_dataset(args.dataset, scans, method="rigid" if crops_only else "r3",
-                                                  radius=math.inf,
-                                                  n_points=args.points, cache_dir=args.pinned_cache or args.cache,
-                                                  processes=args.processes, check_code_version=not args.pinned_cache)
+    forms, failures = canonize_dataset(args.dataset, scans, method="rigid" if crops_only else "r3",
+                                       radius=math.inf,
+                                       n_points=args.points, cache_dir=args.pinned_cache or args.cache,
+                                       processes=args.processes, check_code_version=not args.pinned_cache)
     canonize_wall = time.perf_counter() - start
     form_cache = dict(dir=args.pinned_cache or args.cache or str(Path(args.dataset) / ".forms"),
-                      code_version_checked=not args.pinned_cache, current_code_version=evaluation.form_code_version(),
-                      code_versions_used=evaluation.cache_code_versions(forms))
+                      code_version_checked=not args.pinned_cache, current_code_version=form_code_version(),
+                      code_versions_used=cache_code_versions(forms))
     own_plots = set(args.plot_systems.split(","))
     results, extras = {}, {}
-    singles = [s for s in SYSTEM_MATCHERS if s in wanted]
-    for system in singles:
-        matcher = get_matcher(SYSTEM_MATCHERS[system])
-        start = time.perf_counter()
-        summary, extra = evaluation.evaluate_forms(forms, scans, matcher, title=system,
-                                                  plots_dir=args.plots if args.plots and system in own_plots else None,
-                                                  mds_max_scans=args.mds_max_scans, processes=args.processes)
-        summary["matching_wall_s"] = time.perf_counter() - start
-        results[system] = dict(method="rigid" if system.startswith("rigid") else "r3", matcher=matcher.name, **summary)
-        labels = [evaluation.ScanLabel.from_manifest(s) for s in scans]
-        ok = [i for i, f in enumerate(forms) if f is not None]
-        extras[system] = _curves(extra["scores"], [labels[i] for i in ok if labels[i].expression != "neutral"],
-                                 [labels[i] for i in ok if labels[i].expression == "neutral"], summary)
-        print(f"{system}: rank-1 {summary['rank1_error'] * 100:.2f} %, EER {summary['eer'] * 100:.2f} % "
-              f"(per-probe normalized {summary['eer_probe_normalized'] * 100:.2f} %), twins {summary['twin_errors']} "
-              f"({summary['matching_wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    for system in [s for s in SYSTEM_MATCHERS if s in wanted]:
+        results[system], extras[system] = single_system(system, forms, scans, args, own_plots)
     for system in [s for s in FUSIONS if s in wanted]:
         results[system], extras[system] = fused_system(FUSIONS[system], extras, results, scans, forms)
     for system in [s for s in RERANKS if s in wanted]:
@@ -271,13 +299,7 @@ def main() -> int:
     if args.scores:
         np.savez_compressed(args.scores, **{s.replace("-", "_"): e["scores"] for s, e in extras.items()})
     if args.plots:
-        plots = Path(args.plots)
-        name = Path(args.dataset).name
-        evaluation.plot_roc({s: (e["genuine"], e["impostor"]) for s, e in extras.items()}, plots / "roc_all.png",
-                            title=f"ROC, {name}: raw scores")
-        evaluation.plot_roc({s: e["normalized"] for s, e in extras.items()}, plots / "roc_all_probe_normalized.png",
-                            title=f"ROC, {name}: per-probe normalized scores")
-        evaluation.plot_cmc({s: e["cmc"] for s, e in extras.items()}, plots / "cmc_all.png", title=f"CMC, {name}")
+        plot_all(extras, Path(args.plots), Path(args.dataset).name)
     helps = canonical_forms_help(results)
     print_tables(results, helps)
     # the best system is judged on what it would deploy: rank-1, then the per-probe normalized EER

@@ -3,7 +3,7 @@
 Builds two ICT faces cropped (80 mm geodesic) and remeshed to about N points, with heat-method
 geodesics and SMACOF (facescan.recognition.smacof), then times each matcher's signature and dissimilarity,
 and the spherical harmonic transform alone. Prints a table, or JSON with --json. Wall and CPU
-(process) time are both reported, since this machine is shared.
+(process) time are both reported: wall time alone misleads when other processes share the CPU.
 
     python benchmarks/bench_signatures.py [--points 2500] [--repeat 20] [--json]
 """

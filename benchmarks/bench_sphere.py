@@ -17,16 +17,19 @@ Two parts (either or both):
            geometry in the texture result is visible. --scores saves every (P, G) score matrix (with
            probe_files and gallery_files) for score fusion.
 
-Measured (db30, 30 subjects, neutral gallery, expressions 1,2,3,5,9,13,15 = 210 probes, n = 1500 crops of
-/work/out/H12/cache_db30, S^3 and S^2 at R = 100 mm, the radius of least embedding error; rank-1 / EER):
+Measured on db30, 30 subjects, neutral gallery, expressions 1,2,3,5,9,13,15 = 210 probes, crops of N = 1500,
+S^3 and S^2 at R = 100 mm, the radius of least embedding error (forms from `facescan sweep --dataset DATASET
+--cache DIR --points 1500 --expressions 1,2,3,5,9,13,15`), rank-1 / EER:
+    python3 benchmarks/bench_sphere.py --systems --dataset DATASET --cache DIR --points 1500 --s3-radius 100 --s2-radius 100 --shared DIR2
 rigid 24.29 / 19.52 %, rigid-upper 4.29 / 0.66 %, r3-moments-mesh 82.38 / 38.83 %, r3-best ('disc') 26.19 / 15.24 %,
 s3-moments 79.05 / 35.71 %, s3-aligned 78.10 / 38.92 %, s3-disc 26.67 / 15.24 %, s2-alm 80.00 / 35.71 %,
 s2-band 84.76 / 39.05 %, s2-pca-alm 79.52 / 33.99 %; with the shared albedo s2-alm 83.81 / 40.20 %,
 s2-band 90.00 / 42.92 %, s2-pca-alm 83.33 / 38.10 %; CV fusion rigid-upper + s3-disc 1.90 / 1.90 %,
-rigid-upper + r3-best + s2-alm 2.38 / 2.45 %. Timing (`--timing --timing-radii 100`, N = 2418-2436, the 3 default
-db30 crops, 2 numba threads, load average ~10 on the 2 cores, so compare CPU): S^3 to convergence 0.50-0.88 CPU-s
-(18-34 L-BFGS iterations, 19-37 evaluations; the session-start code on the same distance matrices: 0.71-1.34 CPU-s,
-the same iterations and stresses);
+rigid-upper + r3-best + s2-alm 2.38 / 2.45 %.
+
+Timing, N = 2418-2436, the 3 default db30 crops, 2 numba threads, measured under load, so compare CPU seconds:
+    python3 benchmarks/bench_sphere.py --timing --timing-radii 100
+S^3 to convergence 0.50-0.88 CPU-s (18-34 L-BFGS iterations, 19-37 evaluations);
 one evaluation 20 ms CPU = 3.4 ns per ordered pair per thread; around it, matrix checks 0.03, classical-MDS start
 0.05, float32 scaled copy 0.007 and the float64 reported stress 0.025 CPU-s. S^2 0.23-0.25 CPU-s (6-7 iterations).
 R^3 SMACOF converged 0.7-1.7 CPU-s (98-269 iterations), at 40 iterations within 0.5 %.
@@ -51,9 +54,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.defaults import output_dir, require_dataset, standard_dataset  # noqa: E402
 
-from facescan.evaluation import metrics as evaluation  # noqa: E402
-
-from facescan.station.commands import sweep as sphere_cli  # noqa: E402
+from facescan.evaluation.cross_validation import cross_validated_fusion  # noqa: E402
+from facescan.evaluation.datasets import form_cache_path, load_dataset_manifest  # noqa: E402
+from facescan.evaluation.evaluate import evaluate_forms  # noqa: E402
+from facescan.evaluation.metrics import ScanLabel, summarize  # noqa: E402
+from facescan.evaluation.sweep import retextured, select_sweep_scans, sweep_form_path  # noqa: E402
 
 
 def _timed(function, repeat: int):
@@ -100,7 +105,7 @@ def timing(args) -> dict:
     """Embedding speed and convergence on real crops (see the module docstring)."""
     import numba as nb
 
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition.canonize import crop_scan, geodesics_stage
     from facescan.recognition.smacof import embed_euclidean
     from facescan.recognition.spherical import embed_s2, embed_s3
@@ -150,61 +155,46 @@ SYSTEMS = {  # name: (space of the forms, matcher, albedo source: None | 'own' |
 }
 
 
-def systems(args) -> dict:
-    """Sphere systems beside R^3 and rigid ones on the same probes (see the module docstring)."""
+def cached_forms(scans: list[dict], space: str, args) -> list:
+    """The cached forms of `space` ('r3': the canonization cache; 's3', 's2': the sweep's at the chosen radius), None where absent."""
     from facescan.recognition.canonical import CanonicalForm
-    from facescan.recognition.matchers import get_matcher
-    manifest = evaluation.load_dataset_manifest(args.dataset)
-    scans = sphere_cli.select_sweep_scans(manifest, limit_subjects=args.limit_subjects, expressions=args.expressions)
     cache = Path(args.cache)
+    forms = []
+    for scan in scans:
+        if space == "r3":
+            path = form_cache_path(cache, scan["file"], method="r3", radius=math.inf, n_points=args.points)
+        else:
+            radius = args.s3_radius if space == "s3" else args.s2_radius
+            path = sweep_form_path(cache, scan["file"], method=space, radius=radius, iterations=None,
+                                   n_points=args.points)
+        forms.append(CanonicalForm.load(path) if Path(path).is_file() else None)
+    return forms
 
-    def load(space):
-        forms = []
-        for scan in scans:
-            if space == "r3":
-                path = evaluation.form_cache_path(cache, scan["file"], method="r3", radius=math.inf, n_points=args.points)
-            else:
-                radius = args.s3_radius if space == "s3" else args.s2_radius
-                path = sphere_cli.sweep_form_path(cache, scan["file"], method=space, radius=radius, iterations=None,
-                                                  n_points=args.points)
-            forms.append(CanonicalForm.load(path) if Path(path).is_file() else None)
-        return forms
 
-    forms = {space: load(space) for space in ("r3", "s3", "s2")}
-    shared = None
-    results, matrices = {}, {}
-    for system in args.systems.split(","):
-        space, name, albedo = SYSTEMS[system]
-        chosen = forms[space]
-        if albedo == "shared":
-            if not args.shared:
-                continue
-            if shared is None:
-                shared = sphere_cli._retextured(forms["s2"], scans, args.shared)
-            chosen = shared
-        if all(f is None for f in chosen):
-            print(f"{system}: no {space} forms in {cache}, skipped (run `facescan sweep` first)", file=sys.stderr)
-            continue
-        start = time.perf_counter()
-        summary, extra = evaluation.evaluate_forms(chosen, scans, get_matcher(name), plots_dir=None,
-                                                   processes=args.processes)
-        summary["matching_wall_s"] = time.perf_counter() - start
-        radius = {"s3": args.s3_radius, "s2": args.s2_radius}.get(space)
-        results[system] = dict(space=space, radius=radius, matcher=name, texture=albedo,
-                               **{k: summary[k] for k in ("n_probes", "rank1_error", "eer", "twin_errors",
-                                                          "rank1_error_open", "rank1_error_closed", "failed_probes",
-                                                          "training", "seconds_per_signature")},
-                               by_strength={s: dict(rank1_error=b["rank1_error"], eer=b["eer"])
-                                            for s, b in summary["by_strength"].items()})
-        matrices[system] = extra["scores"]
-        print(f"{system}: rank-1 {summary['rank1_error'] * 100:.2f} %, EER {summary['eer'] * 100:.2f} % "
-              f"({summary['matching_wall_s']:.0f} s)", file=sys.stderr, flush=True)
-    labels = [evaluation.ScanLabel.from_manifest(s) for s in scans]
-    ok = [i for i in range(len(scans)) if all(forms[s][i] is not None for s in ("r3", "s3", "s2"))]
-    gallery = [scans[i]["file"] for i in range(len(scans)) if forms["r3"][i] is not None and labels[i].expression == "neutral"]
-    probes = [scans[i]["file"] for i in range(len(scans)) if forms["r3"][i] is not None and labels[i].expression != "neutral"]
+def system_result(system: str, forms: list, scans: list[dict], args) -> tuple[dict, np.ndarray]:
+    """One system evaluated on its forms: its JSON entry and its (P, G) score matrix."""
+    from facescan.recognition.matchers import get_matcher
+    space, name, albedo = SYSTEMS[system]
+    start = time.perf_counter()
+    summary, extra = evaluate_forms(forms, scans, get_matcher(name), plots_dir=None, processes=args.processes)
+    summary["matching_wall_s"] = time.perf_counter() - start
+    radius = {"s3": args.s3_radius, "s2": args.s2_radius}.get(space)
+    result = dict(space=space, radius=radius, matcher=name, texture=albedo,
+                  **{k: summary[k] for k in ("n_probes", "rank1_error", "eer", "twin_errors",
+                                             "rank1_error_open", "rank1_error_closed", "failed_probes",
+                                             "training", "seconds_per_signature")},
+                  by_strength={s: dict(rank1_error=b["rank1_error"], eer=b["eer"])
+                               for s, b in summary["by_strength"].items()})
+    print(f"{system}: rank-1 {summary['rank1_error'] * 100:.2f} %, EER {summary['eer'] * 100:.2f} % "
+          f"({summary['matching_wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    return result, extra["scores"]
+
+
+def fused_systems(specs: list[str], matrices: dict, labels: list, scans: list[dict], probes: list[str],
+                  gallery: list[str]) -> dict:
+    """Cross-validated fusions of the systems named by each '+'-joined spec; their matrices join `matrices`."""
     fused = {}
-    for spec in (args.fusions.split(";") if args.fusions else []):
+    for spec in specs:
         parts = spec.split("+")
         if not all(p in matrices for p in parts) or len({matrices[p].shape for p in parts}) != 1:
             continue
@@ -212,13 +202,42 @@ def systems(args) -> dict:
         gallery_labels = [labels[i] for i in range(len(scans)) if scans[i]["file"] in set(gallery)]
         if matrices[parts[0]].shape != (len(probe_labels), len(gallery_labels)):
             continue
-        f, folds = evaluation.cross_validated_fusion([matrices[p] for p in parts], probe_labels, gallery_labels)
-        s = evaluation.summarize(f, probe_labels, gallery_labels)
+        f, folds = cross_validated_fusion([matrices[p] for p in parts], probe_labels, gallery_labels)
+        s = summarize(f, probe_labels, gallery_labels)
         fused[spec] = dict(rank1_error=s["rank1_error"], eer=s["eer"], twin_errors=s["twin_errors"],
                            weights=[fold["weights"] for fold in folds],
                            training="subject-disjoint 3-fold cross-validation (weights and z-norm)")
         matrices["fusion:" + spec] = f
         print(f"fusion {spec}: rank-1 {s['rank1_error'] * 100:.2f} %, EER {s['eer'] * 100:.2f} %", file=sys.stderr)
+    return fused
+
+
+def systems(args) -> dict:
+    """Sphere systems beside R^3 and rigid ones on the same probes (see the module docstring)."""
+    manifest = load_dataset_manifest(args.dataset)
+    scans = select_sweep_scans(manifest, limit_subjects=args.limit_subjects, expressions=args.expressions)
+    forms = {space: cached_forms(scans, space, args) for space in ("r3", "s3", "s2")}
+    shared = None
+    results, matrices = {}, {}
+    for system in args.systems.split(","):
+        space, _, albedo = SYSTEMS[system]
+        chosen = forms[space]
+        if albedo == "shared":
+            if not args.shared:
+                continue
+            if shared is None:
+                shared = retextured(forms["s2"], scans, args.shared)
+            chosen = shared
+        if all(f is None for f in chosen):
+            print(f"{system}: no {space} forms in {Path(args.cache)}, skipped (run `facescan sweep` first)",
+                  file=sys.stderr)
+            continue
+        results[system], matrices[system] = system_result(system, chosen, scans, args)
+    labels = [ScanLabel.from_manifest(s) for s in scans]
+    ok = [i for i in range(len(scans)) if all(forms[s][i] is not None for s in ("r3", "s3", "s2"))]
+    gallery = [scans[i]["file"] for i in range(len(scans)) if forms["r3"][i] is not None and labels[i].expression == "neutral"]
+    probes = [scans[i]["file"] for i in range(len(scans)) if forms["r3"][i] is not None and labels[i].expression != "neutral"]
+    fused = fused_systems(args.fusions.split(";") if args.fusions else [], matrices, labels, scans, probes, gallery)
     if args.scores:
         shapes = {m.shape for m in matrices.values()}
         np.savez_compressed(args.scores, probe_files=np.array(probes), gallery_files=np.array(gallery),

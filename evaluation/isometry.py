@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facescan.geometry.surface import Surface
 from facescan.errors import FacescanError
+from facescan.evaluation.plots import pyplot, save_figure
+from facescan.geometry.surface import Surface
 
 PAPER = {"geodesic": {"abs_std_mm": 5.89, "rel_std_pct": 15.85},
          "euclidean": {"abs_std_mm": 12.03, "rel_std_pct": 39.62}}
@@ -198,8 +199,7 @@ def format_table(result: dict) -> str:
 
 def plot_histograms(result: dict, path) -> None:
     """Fig. 3 style: normalized histograms of absolute and relative changes, geodesic solid, Euclidean dotted."""
-    from facescan.evaluation.metrics import _pyplot, _save
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
     for row, topo in enumerate(("cut", "no_cut")):
         for col, (index, unit, limit) in enumerate(((0, "mm", 15.0), (1, "%", 30.0))):
@@ -214,4 +214,4 @@ def plot_histograms(result: dict, path) -> None:
             ax.legend(fontsize=8)
     fig.suptitle(f"distance changes under {result['n_expressions']} expressions, {len(result['subjects'])} subjects, "
                  f"{result['n_points']} points ({result['expression_model']})", fontsize=10)
-    _save(fig, path)
+    save_figure(fig, path)

@@ -159,35 +159,10 @@ def align(points: np.ndarray, *, faces: np.ndarray | None = None, space: str = "
     Alignment
     """
     points = np.asarray(points, dtype=np.float64)
-    if mode not in ALIGNMENT_MODES:
-        raise FacescanError(f"unknown alignment mode {mode!r}; expected one of {ALIGNMENT_MODES}")
-    if space not in ("r3", "s3"):
-        raise FacescanError(f"alignment is defined for 'r3' and 's3' canonical forms, not {space!r}")
-    k = 3 if space == "r3" else 4
-    if points.ndim != 2 or points.shape[1] != k or len(points) < 4:
-        raise FacescanError(f"a {space} form needs (n >= 4, {k}) points, got {points.shape}")
     landmarks = landmarks or {}
-    have_landmarks = "nose_tip" in landmarks and "sellion" in landmarks
-    if mode == "landmarks" and not have_landmarks:
-        raise FacescanError("landmark alignment needs 'nose_tip' and 'sellion' in form.landmarks; "
-                            f"got {sorted(landmarks)} (use mode='pca' for forms without landmarks)")
-    use_landmarks = have_landmarks and mode != "pca"
-    for name in ("nose_tip", "sellion") if use_landmarks else ():
-        if not 0 <= landmarks[name] < len(points):
-            raise FacescanError(f"landmark {name} = {landmarks[name]} is not a point index (form has {len(points)} points)")
-
+    use_landmarks = _use_landmarks(points, space=space, landmarks=landmarks, mode=mode)
     samples, weights = weighted_points(points, faces, area_weighted=area_weighted)
-    if space == "r3":
-        centre = weights @ samples
-        basis = np.eye(3)  # the 3D space the in-face axes live in, as rows in ambient coordinates
-        extra_axis = None
-    else:
-        centre = np.zeros(4)
-        mean = weights @ samples
-        if np.linalg.norm(mean) < 1e-9:
-            raise FacescanError("S^3 form has zero mean direction: it is not a cap on the sphere")
-        extra_axis = mean / np.linalg.norm(mean)
-        basis = np.linalg.svd(np.eye(4) - np.outer(extra_axis, extra_axis))[0][:, :3].T  # (3, 4) complement
+    centre, basis, extra_axis = _face_space(samples, weights, space)
     local = (samples - centre) @ basis.T  # samples in the (3D) space the face frame is chosen in
     mean_local = weights @ local
     axes3, values = principal_axes(local, weights, mean_local)
@@ -208,6 +183,42 @@ def align(points: np.ndarray, *, faces: np.ndarray | None = None, space: str = "
     else:
         group = np.array(group3)
     return Alignment(centre=centre, frame=frame, group=group, mode=used_mode, principal_values=values)
+
+
+def _use_landmarks(points: np.ndarray, *, space: str, landmarks: dict, mode: str) -> bool:
+    """Whether `align` takes the landmark frame, once the points, space, mode and landmarks are checked."""
+    if mode not in ALIGNMENT_MODES:
+        raise FacescanError(f"unknown alignment mode {mode!r}; expected one of {ALIGNMENT_MODES}")
+    if space not in ("r3", "s3"):
+        raise FacescanError(f"alignment is defined for 'r3' and 's3' canonical forms, not {space!r}")
+    k = 3 if space == "r3" else 4
+    if points.ndim != 2 or points.shape[1] != k or len(points) < 4:
+        raise FacescanError(f"a {space} form needs (n >= 4, {k}) points, got {points.shape}")
+    have_landmarks = "nose_tip" in landmarks and "sellion" in landmarks
+    if mode == "landmarks" and not have_landmarks:
+        raise FacescanError("landmark alignment needs 'nose_tip' and 'sellion' in form.landmarks; "
+                            f"got {sorted(landmarks)} (use mode='pca' for forms without landmarks)")
+    use_landmarks = have_landmarks and mode != "pca"
+    for name in ("nose_tip", "sellion") if use_landmarks else ():
+        if not 0 <= landmarks[name] < len(points):
+            raise FacescanError(f"landmark {name} = {landmarks[name]} is not a point index (form has {len(points)} points)")
+    return use_landmarks
+
+
+def _face_space(samples: np.ndarray, weights: np.ndarray, space: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The centre, the (3, k) rows spanning the 3D space the face frame is chosen in, and the 4th axis of an S^3 form.
+
+    R^3: the weighted centroid, the identity, no 4th axis. S^3: the origin (sphere isometries fix it),
+    the orthogonal complement of the mean direction, and that direction.
+    """
+    if space == "r3":
+        return weights @ samples, np.eye(3), None
+    mean = weights @ samples
+    if np.linalg.norm(mean) < 1e-9:
+        raise FacescanError("S^3 form has zero mean direction: it is not a cap on the sphere")
+    extra_axis = mean / np.linalg.norm(mean)
+    basis = np.linalg.svd(np.eye(4) - np.outer(extra_axis, extra_axis))[0][:, :3].T  # (3, 4) complement
+    return np.zeros(4), basis, extra_axis
 
 
 def align_form(form, *, mode: str = "auto", area_weighted: bool = True) -> Alignment:

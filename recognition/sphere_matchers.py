@@ -101,7 +101,7 @@ def s3_disc_form(form: CanonicalForm, radius: float = DISC_RADIUS, *, tol: float
 class TangentMatcher:
     """An R^3 matcher applied to the log map of an S^3 form at its nose tip (see the module docstring).
 
-    Duck-typed like `facescan.recognition.matchers.Matcher` (name, space, trainable, signature, dissimilarity,
+    Duck-typed like `facescan.recognition.matcher_base.Matcher` (name, space, trainable, signature, dissimilarity,
     fit); the R^3 matcher it applies, `base`, is handed in by the registry (`matchers.MATCHERS`), so this
     module sits below the matchers module and imports nothing from it.
     """

@@ -5,7 +5,10 @@ import pytest
 
 from facescan.errors import FacescanError
 from facescan.evaluation import metrics as ev
+from facescan.evaluation.datasets import cache_code_versions, canonize_dataset, form_cache_path
 from facescan.evaluation.metrics import ScanLabel
+from facescan.evaluation.plots import classical_mds, plot_cmc, plot_mds_map, plot_roc
+from facescan.recognition.scores import rerank, top_candidates
 
 
 def test_eer_discrete_known_answer():
@@ -98,7 +101,7 @@ def test_classical_mds_recovers_planar_distances():
     rng = np.random.default_rng(1)
     points = rng.normal(size=(30, 2)) * 10
     d = np.linalg.norm(points[:, None] - points[None], axis=-1)
-    xy = ev.classical_mds(d)
+    xy = classical_mds(d)
     d2 = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
     assert np.abs(d2 - d).max() < 1e-8
 
@@ -107,11 +110,11 @@ def test_plots_are_written(tmp_path):
     probes, gallery = make_labels()
     rng = np.random.default_rng(2)
     genuine, impostor = rng.normal(1, 0.3, 50), rng.normal(2, 0.3, 200)
-    roc = ev.plot_roc({"a": (genuine, impostor)}, tmp_path / "roc.png")
-    cmc = ev.plot_cmc({"a": np.array([0.5, 0.9, 1.0])}, tmp_path / "cmc.png")
+    roc = plot_roc({"a": (genuine, impostor)}, tmp_path / "roc.png")
+    cmc = plot_cmc({"a": np.array([0.5, 0.9, 1.0])}, tmp_path / "cmc.png")
     labels = gallery + probes
     d = rng.uniform(1, 2, (12, 12))
-    mds = ev.plot_mds_map(d + d.T, labels, tmp_path / "mds.png")
+    mds = plot_mds_map(d + d.T, labels, tmp_path / "mds.png")
     for path in (roc, cmc, mds):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000
 
@@ -124,25 +127,25 @@ def test_pinned_cache_uses_forms_of_other_code_only_when_asked(tmp_path):
     form = CanonicalForm(points=pts, faces=np.array([[0, 1, 2], [2, 3, 4]]), space="r3", radius=np.inf,
                          surface_points=pts.copy(), meta=dict(code_version="older-code"))
     scans = [dict(file="s000_e00.ply", subject=0, expression="neutral")]
-    form.save(ev.form_cache_path(tmp_path, "s000_e00.ply", method="r3", radius=np.inf, n_points=10))
-    pinned, failures = ev.canonize_dataset(tmp_path, scans, method="r3", radius=np.inf, n_points=10,
-                                           cache_dir=tmp_path, processes=1, progress=False, check_code_version=False)
+    form.save(form_cache_path(tmp_path, "s000_e00.ply", method="r3", radius=np.inf, n_points=10))
+    pinned, failures = canonize_dataset(tmp_path, scans, method="r3", radius=np.inf, n_points=10,
+                                        cache_dir=tmp_path, processes=1, progress=False, check_code_version=False)
     assert not failures and np.array_equal(pinned[0].points, pts)
-    assert ev.cache_code_versions(pinned + [None]) == {"older-code": 1}
+    assert cache_code_versions(pinned + [None]) == {"older-code": 1}
     # the checked default does not reuse it: it tries to remake the form (the PLY is absent here, so it fails)
-    checked, failures = ev.canonize_dataset(tmp_path, scans, method="r3", radius=np.inf, n_points=10,
-                                            cache_dir=tmp_path, processes=1, progress=False)
+    checked, failures = canonize_dataset(tmp_path, scans, method="r3", radius=np.inf, n_points=10,
+                                         cache_dir=tmp_path, processes=1, progress=False)
     assert checked[0] is None and len(failures) == 1 and failures[0]["file"] == "s000_e00.ply"
 
 
 def test_rerank_reorders_only_the_short_list_and_keeps_the_values():
     scores = np.array([[0.0, 1.0, 2.0, 9.0],      # probe 0: first stage prefers column 0
                        [5.0, 4.0, 3.0, 0.5]])     # probe 1: prefers column 3, then 2
-    candidates = ev.top_candidates(scores, 2)
+    candidates = top_candidates(scores, 2)
     assert candidates.tolist() == [[0, 1], [3, 2]]
     refined = np.array([[7.0, 2.0],               # the finer matcher says column 1 for probe 0
                         [1.0, 8.0]])              # and agrees with the first stage for probe 1
-    out = ev.rerank(scores, refined, candidates)
+    out = rerank(scores, refined, candidates)
     assert out[0].tolist() == [1.0, 0.0, 2.0, 9.0]
     assert out[1].tolist() == scores[1].tolist()
     assert sorted(out.ravel()) == sorted(scores.ravel())   # same values: a threshold keeps its meaning
@@ -153,8 +156,8 @@ def test_rerank_reorders_only_the_short_list_and_keeps_the_values():
 def test_rerank_bad_input():
     scores = np.zeros((2, 3))
     with pytest.raises(FacescanError, match="top >= 1"):
-        ev.top_candidates(scores, 0)
+        top_candidates(scores, 0)
     with pytest.raises(FacescanError, match="shape"):
-        ev.rerank(scores, np.zeros((2, 2)), np.zeros((2, 3), dtype=int))
+        rerank(scores, np.zeros((2, 2)), np.zeros((2, 3), dtype=int))
     with pytest.raises(FacescanError, match="not finite"):
-        ev.rerank(scores, np.array([[0.0, np.nan], [0.0, 1.0]]), np.array([[0, 1], [0, 1]]))
+        rerank(scores, np.array([[0.0, np.nan], [0.0, 1.0]]), np.array([[0, 1], [0, 1]]))

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from facescan.errors import FacescanError
-from facescan.evaluation.metrics import ScanLabel, cross_validated_fusion, summarize
+from facescan.evaluation.cross_validation import cross_validated_fusion
+from facescan.evaluation.metrics import ScanLabel, summarize
 from facescan.recognition.scores import normalize_rows
 
 

@@ -7,8 +7,8 @@ import pytest
 
 from facescan.errors import FacescanError
 from facescan.recognition.canonical import CanonicalForm, Signature
-from facescan.recognition.matchers import (MATCHERS, LearnedMatcher, default_matcher, dissimilarity_matrix,
-                                  get_matcher)
+from facescan.recognition.composite_matchers import LearnedMatcher
+from facescan.recognition.matchers import MATCHERS, default_matcher, dissimilarity_matrix, get_matcher
 
 
 def blob_form(rng, scale=(30.0, 27.0, 9.0), n=300, space="r3"):
@@ -179,7 +179,7 @@ def test_worker_processes_score_with_the_matchers_options():
     """parallel_dissimilarity_matrix sends the matcher itself (not its name) to the workers: options survive."""
     import pickle
 
-    from facescan.evaluation.metrics import parallel_dissimilarity_matrix
+    from facescan.evaluation.parallel import parallel_dissimilarity_matrix
     rng = np.random.default_rng(8)
     forms = [blob_form(rng, n=120) for _ in range(20)]
     m = get_matcher("aligned", points=80, trim=0.5, iterations=4, coarse_iterations=2)

@@ -10,7 +10,8 @@ from facescan.errors import FacescanError
 from facescan.recognition.alignment import random_isometry
 from facescan.recognition.canonical import CanonicalForm
 from facescan.recognition.geodesics import all_pairs
-from facescan.recognition.matchers import disc_form, geodesic_disc, get_matcher
+from facescan.recognition.matchers import get_matcher
+from facescan.recognition.regions import disc_form, geodesic_disc
 from facescan.recognition.smacof import embed_euclidean
 
 

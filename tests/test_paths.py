@@ -20,6 +20,8 @@ SUBJECT_SEEDS = (11, 12)  # A, B
 POINTS = 1000  # canonical-form size: small for speed; the benchmark uses the default 2500
 MARGIN_RIGID = 0.5  # own-subject rigid ICP distance must be below half the other subject's (measured ~0.2)
 
+pytestmark = pytest.mark.slow  # every test shares four scans, two of them rendered by Mitsuba and decoded
+
 
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory, face_model):
@@ -54,8 +56,8 @@ def forms(scans):
 
     The default R^3 matcher is not asserted here: on these scans its own-subject distance varies
     as much between two virtual-scanner scans of one face as between the paths (the numbers are in
-    benchmarks/bench_paths.py's output and notes/h9-findings.md), so a rank-1 test of it would test
-    the matcher, not whether the acquisition paths agree.
+    benchmarks/bench_paths.py's docstring and output), so a rank-1 test of it would test the matcher,
+    not whether the acquisition paths agree.
     """
     from facescan.recognition.canonize import canonize
 
@@ -94,7 +96,8 @@ def test_virtual_probe_rigidly_matches_its_mitsuba_gallery_entry_with_margin(for
 
 def test_paths_share_units_and_frames(forms, scans):
     """ICP of the Mitsuba crop onto the virtual one recovers the known relative head pose, at sub-mm RMS."""
-    from facescan.recognition.icp import IcpTarget, icp, vertex_normals
+    from facescan.geometry.measures import vertex_normals
+    from facescan.recognition.icp import IcpTarget, icp
 
     seed = SUBJECT_SEEDS[0]
     src_form, dst_form = forms["mitsuba", seed, "rigid"], forms["virtual", seed, "rigid"]

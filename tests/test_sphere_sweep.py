@@ -1,4 +1,7 @@
-"""`facescan sweep` end to end on a tiny simulated dataset (real scans, crops, geodesics, S^3/S^2 embeddings)."""
+"""The radius sweep end to end on a tiny simulated dataset (real scans, crops, geodesics, S^3/S^2 embeddings), and `facescan sweep`.
+
+The tests marked slow share one module fixture that simulates two 6-scan datasets and sweeps one.
+"""
 
 import json
 import math
@@ -6,9 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from facescan.station.cli import main
 from facescan.errors import FacescanError
-from facescan.station.commands import sweep as sphere_cli
+from facescan.evaluation import sweep
+from facescan.evaluation.datasets import cached_form_is_current
+from facescan.station.cli import main
+from facescan.station.commands.sweep import parse_radii
 
 POINTS = 500  # a coarse crop keeps the test fast; the pipeline is the one the db30 sweep runs
 
@@ -25,11 +30,12 @@ def tiny(tmp_path_factory, data_dir):
 
 @pytest.fixture(scope="module")
 def s3_result(tiny):
-    return sphere_cli.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
-                                cache=tiny / "forms", processes=1, plots=tiny / "plots", scores=tiny / "s3.npz",
-                                progress=False)
+    return sweep.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
+                           cache=tiny / "forms", processes=1, plots=tiny / "plots", scores=tiny / "s3.npz",
+                           progress=False)
 
 
+@pytest.mark.slow
 def test_s3_sweep_rows_errors_and_recognition(s3_result, tiny):
     r = s3_result
     assert r["n_scans"] == 6 and r["n_probes"] == 3 and r["n_gallery"] == 3 and not r["failures"]
@@ -51,41 +57,43 @@ def test_s3_sweep_rows_errors_and_recognition(s3_result, tiny):
     assert list(z["gallery_files"]) == sorted(z["gallery_files"])     # manifest order: s000, s001, s002
 
 
+@pytest.mark.slow
 def test_sweep_cache_is_reused(s3_result, tiny):
-    again = sphere_cli.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
-                                 cache=tiny / "forms", processes=1, progress=False)
+    again = sweep.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
+                            cache=tiny / "forms", processes=1, progress=False)
     assert [row["embedding_error_mean"] for row in again["radii"]] == \
         [row["embedding_error_mean"] for row in s3_result["radii"]]
 
 
+@pytest.mark.slow
 def test_forms_made_by_other_code_are_recomputed(s3_result, tiny):
     """Cached forms carry a hash of the canonization code: another hash (or a broken file) is not reused."""
-    from facescan.evaluation import metrics as evaluation
     from facescan.recognition.canonical import CanonicalForm
     crops = sorted((tiny / "forms").glob(f"*.r3_n{POINTS}.npz"))
     sweeps = sorted((tiny / "forms").glob(f"*.sweep-s3_R60_conv_n{POINTS}.npz"))
     assert crops and sweeps
-    assert all(evaluation.cached_form_is_current(p) for p in crops + sweeps)
+    assert all(cached_form_is_current(p) for p in crops + sweeps)
     for path in (crops[0], sweeps[0]):
         form = CanonicalForm.load(path)
         form.meta["code_version"] = "older-code"
         form.save(path)
-        assert not evaluation.cached_form_is_current(path)
+        assert not cached_form_is_current(path)
     crops[1].write_bytes(b"not an npz file")
-    assert not evaluation.cached_form_is_current(crops[1])
-    again = sphere_cli.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
-                                 cache=tiny / "forms", processes=1, progress=False)
-    assert all(evaluation.cached_form_is_current(p) for p in (crops[0], crops[1], sweeps[0]))
+    assert not cached_form_is_current(crops[1])
+    again = sweep.run_sweep(tiny / "own", method="s3", radii=[60.0, 150.0, math.inf], n_points=POINTS,
+                            cache=tiny / "forms", processes=1, progress=False)
+    assert all(cached_form_is_current(p) for p in (crops[0], crops[1], sweeps[0]))
     assert not again["failures"]
     assert [row["embedding_error_mean"] for row in again["radii"]] == \
         pytest.approx([row["embedding_error_mean"] for row in s3_result["radii"]], rel=1e-9)
 
 
+@pytest.mark.slow
 def test_s2_sweep_with_shared_texture(tiny):
-    own = sphere_cli.run_sweep(tiny / "own", method="s2", radii=[90.0, math.inf], n_points=POINTS,
-                               cache=tiny / "forms", processes=1, progress=False)
-    shared = sphere_cli.run_sweep(tiny / "own", method="s2", radii=[90.0, math.inf], n_points=POINTS,
-                                  cache=tiny / "forms", processes=1, progress=False, texture_from=tiny / "shared")
+    own = sweep.run_sweep(tiny / "own", method="s2", radii=[90.0, math.inf], n_points=POINTS,
+                          cache=tiny / "forms", processes=1, progress=False)
+    shared = sweep.run_sweep(tiny / "own", method="s2", radii=[90.0, math.inf], n_points=POINTS,
+                             cache=tiny / "forms", processes=1, progress=False, texture_from=tiny / "shared")
     for r in (own, shared):
         assert r["radii"][0]["space"] == "s2" and r["radii"][1]["space"] == "r2"
         assert r["radii"][1]["rank1_error"] is None and 0 <= r["radii"][0]["eer"] <= 1
@@ -94,6 +102,7 @@ def test_s2_sweep_with_shared_texture(tiny):
     assert shared["texture_from"].endswith("shared")
 
 
+@pytest.mark.slow
 def test_sweep_cli_json(tiny, capsys):
     code = main(["sweep", "--dataset", str(tiny / "own"), "--method", "s3", "--radii", "60,inf", "--points",
                  str(POINTS), "--cache", str(tiny / "forms"), "--processes", "1", "--json"])
@@ -103,28 +112,33 @@ def test_sweep_cli_json(tiny, capsys):
     assert data["method"] == "s3" and len(data["radii"]) == 2
 
 
+def test_parse_radii():
+    assert parse_radii("50, 75.5,inf") == [50.0, 75.5, math.inf]
+    with pytest.raises(FacescanError, match="> 0 mm"):
+        parse_radii("50,-3,inf")
+    with pytest.raises(FacescanError, match="not a number"):
+        parse_radii("50,abc")
+    with pytest.raises(FacescanError, match="empty"):
+        parse_radii(" , ")
+
+
+@pytest.mark.slow
 def test_sweep_bad_input(tiny):
     with pytest.raises(FacescanError, match="> 0 mm"):
-        sphere_cli.parse_radii("50,-3,inf")
-    with pytest.raises(FacescanError, match="not a number"):
-        sphere_cli.parse_radii("50,abc")
-    with pytest.raises(FacescanError, match="empty"):
-        sphere_cli.parse_radii(" , ")
-    with pytest.raises(FacescanError, match="> 0 mm"):
-        sphere_cli.run_sweep(tiny / "own", radii=[0.0], cache=tiny / "forms", progress=False)
+        sweep.run_sweep(tiny / "own", radii=[0.0], cache=tiny / "forms", progress=False)
     with pytest.raises(FacescanError, match="iterations"):
-        sphere_cli.run_sweep(tiny / "own", radii=[60.0], iterations=0, cache=tiny / "forms", progress=False)
+        sweep.run_sweep(tiny / "own", radii=[60.0], iterations=0, cache=tiny / "forms", progress=False)
     with pytest.raises(FacescanError, match="texture-from"):
-        sphere_cli.run_sweep(tiny / "own", radii=[60.0], texture_from=tiny / "nowhere", cache=tiny / "forms",
-                             progress=False)
+        sweep.run_sweep(tiny / "own", radii=[60.0], texture_from=tiny / "nowhere", cache=tiny / "forms",
+                        progress=False)
     with pytest.raises(FacescanError, match="expressions"):
-        sphere_cli.select_sweep_scans({"scans": []}, expressions="x,y")
+        sweep.select_sweep_scans({"scans": []}, expressions="x,y")
 
 
 def test_confidence_interval():
-    mean, half = sphere_cli.confidence_interval_95([1.0, 2.0, 3.0])
+    mean, half = sweep.confidence_interval_95([1.0, 2.0, 3.0])
     assert mean == 2.0 and half == pytest.approx(4.302653 * 1.0 / math.sqrt(3), rel=1e-5)
-    assert math.isnan(sphere_cli.confidence_interval_95([4.0])[1])
+    assert math.isnan(sweep.confidence_interval_95([4.0])[1])
 
 
 def _sweep_forms(tiny, radius):
@@ -133,6 +147,7 @@ def _sweep_forms(tiny, radius):
     return [CanonicalForm.load(f) for f in files]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["s3-aligned", "s3-disc"])
 def test_s3_tangent_matchers_see_through_sphere_isometries(s3_result, tiny, name):
     """An O(4) rotation-reflection of an S^3 form is the same face; another subject's form is not."""
