@@ -1,32 +1,40 @@
-"""The `facescan` command line: one entry point, subcommands contributed by each subsystem.
+"""The `facescan` command line: one entry point, subcommands contributed by the modules of `commands/`.
 
 Each module in `COMMAND_MODULES` has a `register(tree)` function that adds its
 subcommands to a `CommandTree`; every subcommand sets `func(args) -> int`.
-A `FacescanError` (bad input, missing data) is printed as one clear line and
-exits with status 2; anything else is a bug and keeps its traceback.
+
+Every command fails through `main`: an expected failure (a `FacescanError`; an
+`OSError` that is the user's to fix, such as a missing file, a denied permission,
+a full disk or a read-only file system; a busy, read-only or unopenable SQLite
+gallery; Ctrl-C) is printed as one line, `facescan: error: <what was wrong>
+(<path>): <what to do>`, with exit status 2. Anything else is a bug: it keeps its
+traceback, followed by a line asking for a bug report, with exit status 1.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import errno
 import sys
+import traceback
 
 from facescan import __version__
 from facescan.errors import FacescanError
+# Building the parser is all `facescan --help` does: a command module imports numpy, OpenCV or Mitsuba
+# inside its command functions, not at its top or in its `register`.
+from facescan.station.commands import (calibrate, demo, evaluation, reconstruct, recognition, reports, scanner, sim,
+                                       sweep)
 
-# Importing is deferred to `build_parser` so `facescan --help` stays fast and a
-# broken optional subsystem names itself instead of breaking every command.
 COMMAND_MODULES = (
-    "facescan.station.commands.sim_dataset",          # sim dataset
-    "facescan.station.commands.sim_scan",              # sim scan
-    "facescan.station.commands.sim_calib_target",  # sim calib-target
-    "facescan.station.commands.recognition",          # canonize, enroll, identify, verify, eval, demo
-    "facescan.station.commands.sweep",   # sweep
-    "facescan.station.commands.reconstruct",          # reconstruct
-    "facescan.station.commands.calibrate",          # calibrate
-    "facescan.station.commands.rig",      # rig probe, report timing
-    "facescan.station.commands.sim_firmware",         # sim firmware
+    sim,          # sim dataset, sim scan, sim calib-target, sim firmware
+    recognition,  # canonize, enroll, identify, verify
+    evaluation,   # eval
+    demo,         # demo
+    sweep,        # sweep
+    reconstruct,  # reconstruct
+    calibrate,    # calibrate
+    scanner,      # scan, stream, console, rig probe
+    reports,      # report timing
 )
 
 GROUPS = {
@@ -67,8 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"facescan {__version__}")
     tree = CommandTree(parser)
-    for module_name in COMMAND_MODULES:
-        importlib.import_module(module_name).register(tree)
+    for module in COMMAND_MODULES:
+        module.register(tree)
     parser.set_defaults(func=lambda args: _print_help(parser))
     return parser
 
@@ -78,12 +86,63 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except FacescanError as error:
-        print(f"facescan: error: {error}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
-        print("facescan: interrupted", file=sys.stderr)
-        return 130
+        print("facescan: error: interrupted before the command finished: nothing half-written is kept under the "
+              "output's name; run the command again", file=sys.stderr)
+        return 2
+    except Exception as error:  # the one place a command's failure becomes an exit status
+        line = expected_failure(error, gallery=getattr(args, "gallery", None))
+        if line is None:
+            traceback.print_exc()
+            print(f"facescan: internal error: this is a bug in facescan {__version__}, not a problem with your input; "
+                  "please report it with the command you ran and the traceback above", file=sys.stderr)
+            return 1
+        print(f"facescan: error: {line}", file=sys.stderr)
+        return 2
+
+
+# OSError kinds the user can fix, and what to do about each.
+USER_OS_ERRORS = {
+    errno.ENOENT: "check the path (a file or folder it names does not exist)",
+    errno.EACCES: "check its permissions, or choose a path you may use",
+    errno.EPERM: "check its permissions, or choose a path you may use",
+    errno.EISDIR: "give the path of a file, not a folder",
+    errno.ENOTDIR: "a part of the path is a file, not a folder: choose another path",
+    errno.ENOSPC: "free some disk space or write somewhere else",
+    errno.EDQUOT: "free some of your disk quota or write somewhere else",
+    errno.EROFS: "write somewhere else: that file system is mounted read-only",
+}
+
+# SQLite failures the user can fix (message fragment -> what was wrong, what to do); SQLite names no file.
+USER_SQLITE_ERRORS = {
+    "database is locked": ("the gallery is locked by another writer",
+                           "wait until the other enrollment or station using it finishes, then run the command again"),
+    "readonly": ("the gallery cannot be written (read-only file or folder)",
+                 "make the gallery file and its folder writable, or use another --gallery"),
+    "unable to open": ("the gallery could not be opened",
+                       "check that its folder exists and that you may read and write there"),
+    "disk is full": ("the disk holding the gallery is full", "free some disk space, then run the command again"),
+}
+
+
+def expected_failure(error: BaseException, *, gallery=None) -> str | None:
+    """The one-line message of a failure the user can fix, without its 'facescan: error: ' prefix; None for a bug.
+
+    `gallery` is the command's gallery path, named in the message of a SQLite failure.
+    """
+    if isinstance(error, FacescanError):
+        return str(error)
+    if isinstance(error, OSError) and error.errno in USER_OS_ERRORS:
+        what = (error.strerror or type(error).__name__).lower()
+        paths = " -> ".join(str(p) for p in (error.filename, error.filename2) if p is not None)
+        return f"{what} ({paths}): {USER_OS_ERRORS[error.errno]}" if paths else f"{what}: {USER_OS_ERRORS[error.errno]}"
+    if type(error).__module__ == "sqlite3" and type(error).__name__ == "OperationalError":
+        text = str(error)
+        for fragment, (what, advice) in USER_SQLITE_ERRORS.items():
+            if fragment in text:
+                where = f" ({gallery})" if gallery else ""
+                return f"{what}, SQLite says {text!r}{where}: {advice}"
+    return None
 
 
 if __name__ == "__main__":

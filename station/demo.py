@@ -14,13 +14,40 @@ import json
 import time
 from pathlib import Path
 
+from facescan.errors import FacescanError
+
 SUBJECTS = (3, 8, 21)
+EXTRA_SUBJECTS_FROM = 40  # seeds of the subjects a larger demo adds after SUBJECTS: 40, 41, ...
 PROBE_EXPRESSIONS = ("smile_broad", "jaw_open_half")
 
 
+def demo_subjects(count: int) -> tuple[int, ...]:
+    """The subject seeds of a demo with `count` subjects: SUBJECTS first, then EXTRA_SUBJECTS_FROM onwards."""
+    if count < 1:
+        raise FacescanError(f"the demo needs at least 1 subject, got {count}")
+    extra = tuple(range(EXTRA_SUBJECTS_FROM, EXTRA_SUBJECTS_FROM + max(count - len(SUBJECTS), 0)))
+    return (SUBJECTS + extra)[:count]
+
+
+GALLERY_FILE = "gallery.sqlite"
+LOG_FILE = "run.jsonl"
+
+
+def check_demo_folder(out_dir: str | Path, *, force: bool = False) -> None:
+    """Refuse a folder holding an earlier gallery or run log, unless `force` (the demo starts both afresh)."""
+    out_dir = Path(out_dir)
+    found = [out_dir / name for name in (GALLERY_FILE, LOG_FILE) if (out_dir / name).exists()]
+    if found and not force:
+        raise FacescanError(f"{' and '.join(str(p) for p in found)} already exist{'s' if len(found) == 1 else ''}: "
+                            "the demo would replace them; choose another --out folder or pass --force")
+
+
 def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRESSIONS, resolution=(640, 480),
-             spp: int = 4, echo=print) -> dict:
-    """Enroll `subjects` from neutral scans, identify them in `expressions`; returns the results and paths."""
+             spp: int = 4, echo=print, force: bool = False) -> dict:
+    """Enroll `subjects` from neutral scans, identify them in `expressions`; returns the results and paths.
+
+    A gallery or run log already in `out_dir` is refused (FacescanError) unless `force`, which replaces them.
+    """
     from facescan.station.pipeline import TimingLog
     from facescan.station.rigs import open_rig
     from facescan.station.station import stream_jobs
@@ -28,12 +55,14 @@ def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRES
     from facescan.station.timing_report import write_report
     from facescan.sim.face_model import FaceModel
 
+    check_demo_folder(out_dir, force=force)
     FaceModel.load()  # fail now, naming FACESCAN_DATA, rather than inside every scan
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    gallery = out_dir / "gallery.sqlite"
-    gallery.unlink(missing_ok=True)
-    log_path = out_dir / "run.jsonl"
+    gallery = out_dir / GALLERY_FILE
+    for stale in (gallery, *(gallery.with_name(gallery.name + end) for end in ("-wal", "-shm", "-journal"))):
+        stale.unlink(missing_ok=True)  # SQLite's side files of the replaced gallery must go with it
+    log_path = out_dir / LOG_FILE
     log_path.unlink(missing_ok=True)
     start = time.monotonic()
     rig, world = open_rig("emulated", resolution=resolution, spp=spp)

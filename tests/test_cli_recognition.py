@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facescan.geometry.surface import Surface, read_ply, write_ply
+from facescan.geometry.mesh_io import read_ply, write_ply
+from facescan.geometry.surface import Surface
 from facescan.station.cli import main
 from facescan.recognition.canonical import CanonicalForm
 
@@ -37,7 +38,7 @@ def run(argv, capsys):
 def evaluated(tiny):
     root, dataset = tiny
     plots = root / "plots"
-    from facescan.station.commands.recognition import run_eval
+    from facescan.station.commands.evaluation import run_eval
     result = run_eval(dataset, method="r3", cache=root / "forms", processes=2, plots=plots, progress=False,
                       n_points=POINTS)
     return root, dataset, result

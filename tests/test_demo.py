@@ -2,7 +2,7 @@
 
 import json
 
-from facescan.station.demo import run_demo
+from facescan.station.demo import SUBJECTS, demo_subjects, run_demo
 from facescan.station.timing_report import read_log
 
 
@@ -28,3 +28,9 @@ def test_demo_summary_report_and_log(data_dir, tmp_path):
     assert where == {s: "process" if s in isolated else "thread" for s in where} and len(where) == 8
     assert any("identified correctly" in line for line in lines)
     assert json.loads((tmp_path / "demo" / "demo.json").read_text())["correct"] == 1
+
+
+def test_demo_subjects_start_with_the_standard_ones_and_never_repeat():
+    assert demo_subjects(2) == SUBJECTS[:2]
+    more = demo_subjects(len(SUBJECTS) + 2)
+    assert more[:len(SUBJECTS)] == SUBJECTS and len(set(more)) == len(SUBJECTS) + 2

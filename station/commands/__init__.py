@@ -1,1 +1,1 @@
-"""The `facescan` subcommands, one module per group; `facescan.station.cli` assembles them."""
+"""The `facescan` subcommands, one module per group of commands; `facescan.station.cli` assembles them."""

@@ -3,17 +3,8 @@
 from __future__ import annotations
 
 import json
-import re
 
-from facescan.errors import FacescanError
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """(width, height) from 'WIDTHxHEIGHT'."""
-    m = re.fullmatch(r"\s*(\d+)[xX](\d+)\s*", str(text))
-    if not m or min(int(m.group(1)), int(m.group(2))) <= 0:
-        raise FacescanError(f"cannot read the size {text!r}: use WIDTHxHEIGHT in pixels, e.g. 1024x768")
-    return int(m.group(1)), int(m.group(2))
+from facescan.station.commands.arguments import parse_size
 
 
 def register(tree):
@@ -58,7 +49,7 @@ def _calibrate(args) -> int:
     from facescan.acquisition.rig_calibration import run_calibration
 
     board = parse_board(args.board)
-    projector = parse_size(args.projector)
+    projector = parse_size(args.projector, "--projector")
     result = run_calibration(args.captures, board, projector_size=projector, patterns=args.patterns, out=args.out,
                              plots=args.plots, camera_model=args.camera_model, projector_model=args.projector_model,
                              refine=not args.no_refine, min_views=args.min_views, half_window=args.window,

@@ -1,9 +1,13 @@
-"""Subcommands for the scanner and its run logs: `rig probe`, `scan`, `stream`, `console`, `report timing`."""
+"""The scanner commands: `scan`, `stream`, `console` with a rig (simulated, emulated or serial) and `rig probe`."""
 
 from __future__ import annotations
 
 import json
 import sys
+
+from facescan.errors import FacescanError
+from facescan.station.commands.arguments import check_seed, parse_names, parse_seeds, parse_size
+from facescan.station.commands.outputs import check_output_dir, check_output_file, clean_partials
 
 
 def _rig_options(parser, *, default="sim"):
@@ -17,15 +21,17 @@ def _rig_options(parser, *, default="sim"):
 
 
 def _open_rig(args):
+    """(rig, world) from the --rig options; world is None for hardware."""
+    resolution = parse_size(args.resolution, "--resolution")
+    projector = parse_size(args.projector, "--projector")
     from facescan.station.rigs import open_rig
-    from facescan.station.commands.sim_firmware import parse_size
 
-    return open_rig(args.rig, camera=args.camera, calib=args.calib, spp=args.spp,
-                    resolution=parse_size(args.resolution, "--resolution"),
-                    projector=parse_size(args.projector, "--projector"))
+    return open_rig(args.rig, camera=args.camera, calib=args.calib, spp=args.spp, resolution=resolution,
+                    projector=projector)
 
 
-def register(tree):
+def register(tree) -> None:
+    """Add `scan`, `stream`, `console` and `rig probe` to the command tree."""
     scan = tree.add("scan", help="capture one scan with a rig and write the capture directory")
     _rig_options(scan)
     scan.add_argument("--subject-seed", type=int, default=0, help="simulated rigs: who is in view (default 0)")
@@ -62,11 +68,6 @@ def register(tree):
     probe.add_argument("--json", action="store_true", help="print JSON instead of text")
     probe.set_defaults(func=_probe)
 
-    timing = tree.add("timing", group="report", help="per-stage timing report (JSON, PNG, HTML) from a run log")
-    timing.add_argument("log", help="RUN.jsonl written by 'facescan stream --log'")
-    timing.add_argument("--out", required=True, help="folder for timing.json, timing.png, timing.html")
-    timing.set_defaults(func=_timing)
-
 
 def _probe(args) -> int:
     from facescan.acquisition.serial_rig import probe
@@ -82,40 +83,23 @@ def _probe(args) -> int:
     return 0
 
 
-def _timing(args) -> int:
-    from facescan.station.timing_report import write_report
-
-    summary = write_report(args.log, args.out)
-    width = max(len(name) for name in summary["stages"])
-    print(f"{'stage':<{width}}  {'median':>8}  {'p95':>8}  {'budget':>8}  {'paper':>8}  overruns")
-    for name, s in summary["stages"].items():
-        paper = f"{s['paper_s']:.3f}" if s["paper_s"] else "-"
-        budget = f"{s['budget_s']:.3f}" if s["budget_s"] is not None else "-"
-        print(f"{name:<{width}}  {s['median_s']:8.3f}  {s['p95_s']:8.3f}  {budget:>8}  {paper:>8}  {s['overruns']}")
-    print(f"report: {args.out}/timing.html")
-    return 0
-
-
 def _scan(args) -> int:
-    from pathlib import Path
-
+    subject_seed = check_seed(args.subject_seed, "--subject-seed")
+    out = check_output_dir(args.out, "--out", must_be_empty=True)
     from tqdm import tqdm
 
     from facescan.acquisition.capture import write_capture
     from facescan.acquisition.patterns import default_spec
-    from facescan.errors import FacescanError
 
-    out = Path(args.out)
-    if out.exists() and any(out.iterdir()):
-        raise FacescanError(f"{out} exists and is not empty: choose a new capture folder")
     rig, world = _open_rig(args)
     try:
         if world is not None:
-            world.place(args.subject_seed, expression=args.expression)
+            world.place(subject_seed, expression=args.expression)
         spec = default_spec(*rig.calibration.projector_size)
         with tqdm(total=spec.n_frames, desc="capture", unit="frame", file=sys.stderr) as bar:
             capture = rig.capture(spec, progress=lambda done, total: bar.update(done - bar.n))
         meta = dict(capture.meta, subject=world.subject_info if world is not None else None)
+        clean_partials(out)
         write_capture(out, capture.frames, spec, calibration=capture.calibration, meta=meta,
                       ground_truth=world.ground_truth() if world is not None else None)
     finally:
@@ -125,6 +109,13 @@ def _scan(args) -> int:
 
 
 def _stream(args) -> int:
+    seeds = parse_seeds(args.subject_seeds, "--subject-seeds")
+    expressions = parse_names(args.expressions, "--expressions")
+    if args.runs < 1:
+        raise FacescanError(f"--runs must be at least 1 (the number of scans), got {args.runs}")
+    if args.log:
+        check_output_file(args.log, "--log")  # appended to: an existing log is kept
+
     from facescan.station.pipeline import TimingLog
     from facescan.station.station import ScanStation, stream_jobs
 
@@ -136,8 +127,6 @@ def _stream(args) -> int:
             status = "ok" if record["status"] == "ok" else f"FAILED ({record['error']})"
             print(f"scan {record['scan']}: {status}, latency {record['latency_s']:.2f} s", file=sys.stderr)
 
-    seeds = [int(s) for s in args.subject_seeds.split(",") if s.strip()]
-    expressions = [e.strip() for e in args.expressions.split(",") if e.strip()]
     rig, world = _open_rig(args)
     log = TimingLog(args.log, on_record=on_record)
     station = None
@@ -172,6 +161,9 @@ def _stream(args) -> int:
 
 
 def _console(args) -> int:
+    seeds = parse_seeds(args.subject_seeds, "--subject-seeds")
+    expressions = parse_names(args.expressions, "--expressions")
+
     from facescan.station.console import CaptureConsole
     from facescan.station.station import ScanStation
 
@@ -179,8 +171,7 @@ def _console(args) -> int:
     try:
         station = ScanStation(rig, args.gallery, threshold=args.threshold)
         if world is not None:
-            station.cycle_subjects([int(s) for s in args.subject_seeds.split(",")],
-                                   [e.strip() for e in args.expressions.split(",")])
+            station.cycle_subjects(seeds, expressions)
         CaptureConsole(station).run()
     finally:
         rig.close()
