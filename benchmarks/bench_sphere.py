@@ -87,12 +87,12 @@ def _split(D, radius: float, space: str, embedding, repeat: int) -> dict:
     dim = 3 if space == "s3" else 2
     check = _timed(lambda: check_distance_matrix(D), repeat)
     init = _timed(lambda: spherical.default_init(D, dim=dim), repeat)
-    prep = _timed(lambda: spherical._scaled_single(D, 1.0 / radius), repeat)
+    prep = _timed(lambda: spherical.scaled_single(D, 1.0 / radius), repeat)
     Dn32 = prep[2][0]
     X = np.ascontiguousarray(embedding.points.T / radius, dtype=np.float32)
     grad_a, grad_b = np.empty(X.shape), np.empty(X.shape)
     kernel = _timed(lambda: spherical._sphere_value_grad32(X, Dn32, grad_a, grad_b), max(repeat, 5))
-    final = _timed(lambda: spherical._sphere_value(np.ascontiguousarray(embedding.points.T / radius), D, 1.0 / radius),
+    final = _timed(lambda: spherical.sphere_value(np.ascontiguousarray(embedding.points.T / radius), D, 1.0 / radius),
                    repeat)
     return dict(split=dict(check_wall_s=check[0], check_cpu_s=check[1], init_wall_s=init[0], init_cpu_s=init[1],
                            prep_wall_s=prep[0], prep_cpu_s=prep[1], kernel_wall_s=kernel[0], kernel_cpu_s=kernel[1],

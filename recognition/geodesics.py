@@ -95,11 +95,11 @@ def all_pairs(surface, *, method: str = "fast") -> np.ndarray:
         raise FacescanError(f"unknown all-pairs geodesic method {method!r}; expected 'fast' or 'full'")
     vertices, faces = _checked_mesh(surface)
     n = len(vertices)
-    stencils = _stencils(vertices, faces)
+    stencils = march_stencils(vertices, faces)
     _raise_if_disconnected_mesh(stencils[0], stencils[1])
     D = np.empty((n, n), dtype=np.float64)
     if method == "full":
-        _march_rows(stencils, np.arange(n, dtype=np.int64), D)
+        march_rows(stencils, np.arange(n, dtype=np.int64), D)
         _symmetrise(D)
         return D
     _fast_all_pairs(vertices, faces, stencils, D)
@@ -132,7 +132,7 @@ def distances_from(surface, sources) -> np.ndarray:
         raise FacescanError(f"source vertex indices must lie in 0..{n - 1}, got {sources.min()}..{sources.max()}")
     sources = sources.astype(np.int64)
     D = np.empty((len(sources), n), dtype=np.float64)
-    _march_rows(_stencils(vertices, faces), sources, D)
+    march_rows(march_stencils(vertices, faces), sources, D)
     _raise_if_disconnected(D, sources)
     return D
 
@@ -167,7 +167,7 @@ def _face_edge_lengths(vertices, faces):
                      np.linalg.norm(b - a, axis=1)], axis=1)
 
 
-def _stencils(vertices, faces):
+def march_stencils(vertices, faces):
     """Per-vertex update stencils in CSR form, precomputed once per mesh.
 
     Each triangle (v, x, y) gives vertex v two wedges: "update x, with y as the
@@ -211,7 +211,7 @@ def _stencils(vertices, faces):
             np.ascontiguousarray(geometry))
 
 
-def _march_rows(stencils, sources, out, *, needed=None, rows=None):
+def march_rows(stencils, sources, out, *, needed=None, rows=None):
     """Marches from `sources` (k,) into out[rows[i]] (default row i); `needed` (k,) stops march i early.
 
     A march with needed[i] = m >= 0 stops once the m vertices of rank 0..m-1 (the
@@ -248,36 +248,36 @@ def _disconnected_error(unreached, n, source):
 def _fast_all_pairs(vertices, faces, stencils, D):
     """Fill D (n, n) with the 'fast' method of `all_pairs` (module docstring, "Fewer marches")."""
     n = len(vertices)
-    completed = _independent_set(stencils[0], stencils[1])
+    completed = independent_set(stencils[0], stencils[1])
     marched = np.flatnonzero(~completed)
     # Rank the marched vertices by geodesic distance from a central one: march k is responsible
     # for the pairs it forms with the k vertices ranked before it (closer to the centre), so
     # central marches stop early and peripheral ones, whose partners are everywhere, run long.
     centre = int(np.argmin(((vertices - vertices.mean(axis=0)) ** 2).sum(axis=1)))
     from_centre = np.empty((1, n))
-    _march_rows(stencils, np.array([centre], dtype=np.int64), from_centre)
+    march_rows(stencils, np.array([centre], dtype=np.int64), from_centre)
     marched = marched[np.argsort(from_centre[0, marched], kind="stable")]
     rank = np.full(n, -1, dtype=np.int64)
     rank[marched] = np.arange(len(marched))
     # March 0 is responsible for no pair: its row comes entirely from the others (its diagonal
     # is read by the completion before the last merge sets every diagonal).
-    _march_rows(stencils, marched[1:], D, needed=(np.arange(1, len(marched), dtype=np.int64), rank),
+    march_rows(stencils, marched[1:], D, needed=(np.arange(1, len(marched), dtype=np.int64), rank),
                 rows=marched[1:])
     D[marched[0], marched[0]] = 0.0
     _merge_marched_pairs(D, rank)
     rows = np.flatnonzero(completed)
-    triangles = _completion_triangles(vertices, faces, completed)
+    triangles = completion_triangles(vertices, faces, completed)
     # Completed rows against marched columns (their completed columns are not known yet: the
     # neighbours' rows hold march leftovers there), then the marched rows take those values...
-    _complete_rows(D, rows, rows, *triangles)
+    complete_rows(D, rows, rows, *triangles)
     columns = _transpose_completed(D, rows, rank)
     # ... so the completed columns of every row are known, and the completed-completed pairs
     # follow from them, on that compact copy of those columns (contiguous, unlike a gather).
-    _complete_rows(columns, rows, np.arange(len(rows)), *triangles)
+    complete_rows(columns, rows, np.arange(len(rows)), *triangles)
     _put_completed_block(D, rows, columns)
 
 
-def _completion_triangles(vertices, faces, completed):
+def completion_triangles(vertices, faces, completed):
     """Each completed vertex i's triangles (i, a, b) in the march's unfolded frame, CSR by rank in `completed`.
 
     Returns
@@ -482,7 +482,7 @@ def _march_all(v_ptr, e_x, e_len, e_w, w_y, w_geo, sources, rank, needed, rows, 
 
 
 @nb.njit(cache=True, nogil=True)
-def _independent_set(v_ptr, e_x):
+def independent_set(v_ptr, e_x):
     """(n,) bool: a maximal independent set of the edge graph (CSR v_ptr, e_x), minimum-degree greedy.
 
     Takes the free vertex with the fewest free neighbours next (a heap with decrease-key):
@@ -517,7 +517,7 @@ def _independent_set(v_ptr, e_x):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True, fastmath={"contract", "nsz"})
-def _complete_rows(D, rows, diagonal, t_ptr, t_a, t_b, t_geo):
+def complete_rows(D, rows, diagonal, t_ptr, t_a, t_b, t_geo):
     """Row i = rows[k] of D from its neighbours' rows, for every column; D[i, diagonal[k]] = 0.
 
     The value at i of the march from j is the march's own update at i: over i's triangles

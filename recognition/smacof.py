@@ -147,9 +147,9 @@ def embed_euclidean(D, *, dim: int = 3, iterations: int = 40, tol: float | None 
     iterations = _check_iterations(iterations)
     tol = _check_tol(tol)
     # The float32 lower triangle the single-precision transform and the MDS start read (upper unset).
-    single, denom = _lower_single(D) if precision == "single" and weights is None and dim <= 3 else (None, None)
+    single, denom = lower_single(D) if precision == "single" and weights is None and dim <= 3 else (None, None)
     if init is None:
-        X = _classical_mds(D if single is None else single, dim)
+        X = classical_mds_lanczos(D if single is None else single, dim)
     else:
         X = np.array(init, dtype=np.float64, copy=True)
         if X.shape != (n, dim) or not np.isfinite(X).all():
@@ -211,10 +211,10 @@ def classical_mds(D, *, dim: int) -> np.ndarray:
     memory traffic of a dense product (OpenBLAS's threaded gemv also spent more CPU waiting
     than working when the cores are busy).
     """
-    return _classical_mds(np.ascontiguousarray(D, dtype=np.float64), dim)
+    return classical_mds_lanczos(np.ascontiguousarray(D, dtype=np.float64), dim)
 
 
-def _classical_mds(D, dim, *, tol=1e-8, max_steps=None):
+def classical_mds_lanczos(D, dim, *, tol=1e-8, max_steps=None):
     """`classical_mds` of a checked D, float64 or float32 (only its lower triangle is read).
 
     Lanczos with full reorthogonalization on B = -J (D * D) J / 2, stopped when the top `dim`
@@ -224,7 +224,7 @@ def _classical_mds(D, dim, *, tol=1e-8, max_steps=None):
     much CPU as the 21 products it needed, and far more wall time on a shared machine.
     """
     n = len(D)
-    bounds = _pair_balanced_bounds(n, 4 * nb.get_num_threads())
+    bounds = pair_balanced_bounds(n, 4 * nb.get_num_threads())
     sums = np.empty((len(bounds) - 1, n))
     max_steps = min(n, max(4 * dim + 20, 60)) if max_steps is None else min(n, max_steps)
     basis = np.zeros((max_steps + 1, n))
@@ -294,7 +294,7 @@ def _check_tol(tol):
 def _smacof(D, X, iterations, tol, W, single=None, denom=None):
     """The SMACOF loop from X; `single` is D's float32 lower triangle for the single-precision path, or None.
 
-    `denom` is sum_{i<j} D_ij^2 when the caller has it (`_lower_single`).
+    `denom` is sum_{i<j} D_ij^2 when the caller has it (`lower_single`).
     """
     n, dim = X.shape
     denom = _half_sum_sq(D) if denom is None else float(denom)
@@ -312,7 +312,7 @@ def _smacof(D, X, iterations, tol, W, single=None, denom=None):
         Xc = np.zeros((3, n))
         Xc[:dim] = X.T
         Yc = np.zeros((3, n))
-        bounds = _pair_balanced_bounds(n, 4 * nb.get_num_threads())
+        bounds = pair_balanced_bounds(n, 4 * nb.get_num_threads())
         sums = np.empty((len(bounds) - 1, 4, n), dtype=np.float64 if single is None else np.float32)
         partial = np.empty(len(bounds) - 1)
         # The kernel's input and next input: float32 copies, or (double) the float64 arrays themselves.
@@ -334,7 +334,7 @@ def _smacof(D, X, iterations, tol, W, single=None, denom=None):
             else:
                 raw, _ = _weighted_stress(D, X, Wc)
         elif W is None:
-            raw = _guttman_kernel(D, X, Y)
+            raw = guttman_kernel(D, X, Y)
         else:
             raw = _weighted_guttman(D, X, Wc, Y)
             Y = Vplus @ Y
@@ -473,7 +473,7 @@ def _squared_matvec(D, u, bounds, sums):
     return out
 
 
-def _pair_balanced_bounds(n: int, chunks: int) -> np.ndarray:
+def pair_balanced_bounds(n: int, chunks: int) -> np.ndarray:
     """(k + 1,) int64 row bounds splitting the lower-triangle pairs (row i has i of them) into k equal shares.
 
     Inner cuts have the parity of n, so every chunk holds whole row pairs (a, a + 1) ending at
@@ -487,7 +487,7 @@ def _pair_balanced_bounds(n: int, chunks: int) -> np.ndarray:
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _lower_single(D):
+def lower_single(D):
     """((n, n) float32 with D's strict lower triangle (upper unset), sum_{i>j} D_ij^2 in float64).
 
     The single-precision transform and the MDS start read only that triangle; the sum (the
@@ -522,7 +522,7 @@ def _guttman3(D, X, Y, Xnext, bounds, sums, partial):
     square roots, half the reads of D) and its ratio delta / d goes to both rows: row i's
     sums in registers, row j's into the chunk's own column sums ``sums[chunk]`` (4, n),
     added up over chunks at the end (no write is shared between threads). `bounds` (k + 1,)
-    splits the rows into k chunks of equal pair counts (`_pair_balanced_bounds`); `partial`
+    splits the rows into k chunks of equal pair counts (`pair_balanced_bounds`); `partial`
     (k,) is scratch. The inner loop starts at j = 0 (aligned) and is branch-free, so it
     vectorizes.
 
@@ -552,7 +552,7 @@ def _guttman3(D, X, Y, Xnext, bounds, sums, partial):
         # Rows in pairs (a, b = a + 1): the pair shares the loads of X[:, j] and halves the
         # column-sum loads and stores per pair (measured 6.3 -> 4.8 CPU-ms per float32 iteration
         # at n = 2411). Pairs end at row n - 1, so for odd n row 0 (which has no pair j < 0) is
-        # left out; `_pair_balanced_bounds` cuts only where a pair starts.
+        # left out; `pair_balanced_bounds` cuts only where a pair starts.
         for a in range(bounds[c] + (bounds[c] - n) % 2, bounds[c + 1], 2):
             b = a + 1
             xa = X0[a]
@@ -636,7 +636,7 @@ def _guttman3(D, X, Y, Xnext, bounds, sums, partial):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _guttman_kernel(D, X, Y):
+def guttman_kernel(D, X, Y):
     """Y = (1/n) B(X) X for any dimension (the general, slower path); returns the raw stress of X."""
     n, m = X.shape
     partial = np.zeros(n)

@@ -238,7 +238,7 @@ def sphere_stress(D, points, *, radius: float) -> tuple[float, float, float]:
     D = check_distance_matrix(D)
     radius = _check_radius(radius)
     X = np.ascontiguousarray(_unit_rows(points).T)
-    A, B = _sphere_value(X, D, 1.0 / radius)
+    A, B = sphere_value(X, D, 1.0 / radius)
     return A * radius ** 2, A / _half_sum_sq(D / radius), A / B if B > 0 else math.inf
 
 
@@ -318,7 +318,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
     n, m = X0.shape
     # One pass over D: the float32 scaled copy the kernel reads, and the stress normalization
     # sum delta^2 / 2 in float64 (a float64 D / R, its float32 copy and the sum took three).
-    Dn32, denom = _scaled_single(D, 1.0 / radius)
+    Dn32, denom = scaled_single(D, 1.0 / radius)
     columns32 = np.empty((m, n), dtype=np.float32)
     columns = np.empty((m, n))
     grad_a = np.empty((m, n))
@@ -371,7 +371,7 @@ def _optimize(D, X0, *, radius, normalized, anchor, iterations, tol, space,
     U = (Y / np.sqrt(np.einsum("kn,kn->n", Y, Y))).T.copy()
     if anchor is not None:
         U[anchor] = (0.0, 0.0, 1.0)
-    A, B = _sphere_value(np.ascontiguousarray(U.T), D, 1.0 / radius)  # the reported stresses in float64
+    A, B = sphere_value(np.ascontiguousarray(U.T), D, 1.0 / radius)  # the reported stresses in float64
     iterations_done = nit
     # The relative rule, checked on the history too.
     converged = False
@@ -622,7 +622,7 @@ def _arc_and_cos(r2):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
-def _sphere_value_grad(X, Dn, grad_a, grad_b):
+def sphere_value_grad(X, Dn, grad_a, grad_b):
     """A = sum_{i<j} (d - delta)^2, B = sum_{i<j} d^2 and their Riemannian gradients (see module doc).
 
     X : (m, n) unit vectors as columns, m <= 4; grad_a, grad_b : (m, n) outputs.
@@ -702,7 +702,7 @@ def _sphere_value_grad(X, Dn, grad_a, grad_b):
 
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
-def _sphere_value(X, D, scale):
+def sphere_value(X, D, scale):
     """(A, B) over i < j for unit vectors X (m, n) as columns, m <= 4, and delta = D * scale; float64.
 
     The reported stresses. One square root per pair: with u = rho^2 / 4 = sin^2(d/2), the arc is
@@ -746,7 +746,7 @@ def _sphere_value(X, D, scale):
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def _scaled_single(D, scale):
+def scaled_single(D, scale):
     """(D * scale as (n, n) float32, sum of (D * scale)^2 / 2 in float64): one pass over D."""
     n = D.shape[0]
     out = np.empty((n, n), dtype=np.float32)
@@ -788,7 +788,7 @@ def _asin_poly32(u):
 
 @nb.njit(cache=True, parallel=True, fastmath=_FAST, nogil=True)
 def _sphere_value_grad32(X, Dn, grad_a, grad_b):
-    """`_sphere_value_grad` in float32 (X (m, n) and Dn (n, n) float32), one pass for values and gradients.
+    """`sphere_value_grad` in float32 (X (m, n) and Dn (n, n) float32), one pass for values and gradients.
 
     The same arcs and directions, summed per point in float32 and over points in float64.
     grad_a, grad_b : (m, n) float64 outputs (Riemannian, tangent at each x_i). Returns (A, B) as float64.

@@ -149,8 +149,8 @@ def test_completion_reproduces_the_march_at_independent_vertices(face_model):
     """A completed row (no march from it) matches the full march's row at the same vertex."""
     surface = _face_crop(face_model)
     V, F = surface.vertices, surface.faces
-    stencils = geodesics._stencils(V, F)
-    completed = geodesics._independent_set(stencils[0], stencils[1])
+    stencils = geodesics.march_stencils(V, F)
+    completed = geodesics.independent_set(stencils[0], stencils[1])
     rows = np.flatnonzero(completed)
     # Independent: no edge joins two completed vertices; maximal: every other vertex has a completed neighbour.
     v_ptr, e_x = stencils[0], stencils[1]
@@ -159,10 +159,10 @@ def test_completion_reproduces_the_march_at_independent_vertices(face_model):
     assert np.all(np.bincount(owner[completed[e_x]], minlength=len(V))[~completed] > 0)
     assert 0.2 < completed.mean() < 0.4
     D = np.empty((len(V), len(V)))
-    geodesics._march_rows(stencils, np.arange(len(V), dtype=np.int64), D)
+    geodesics.march_rows(stencils, np.arange(len(V), dtype=np.int64), D)
     reference = D[rows].copy()
     D[rows] = np.nan  # the completion must not read them
-    geodesics._complete_rows(D, rows, rows, *geodesics._completion_triangles(V, F, completed))
+    geodesics.complete_rows(D, rows, rows, *geodesics.completion_triangles(V, F, completed))
     assert np.isfinite(D[rows]).all() and np.all(D[rows, rows] == 0)
     mask = reference > 0
     # The completed row is the march *to* i from each j (the march's transpose), so it differs
@@ -173,7 +173,7 @@ def test_completion_reproduces_the_march_at_independent_vertices(face_model):
 
 def test_stopped_march_is_exact_on_the_vertices_it_waited_for(face_model):
     surface = _face_crop(face_model)
-    stencils = geodesics._stencils(surface.vertices, surface.faces)
+    stencils = geodesics.march_stencils(surface.vertices, surface.faces)
     n = surface.n_vertices
     rng = np.random.default_rng(0)
     rank = np.full(n, -1, dtype=np.int64)
@@ -182,8 +182,8 @@ def test_stopped_march_is_exact_on_the_vertices_it_waited_for(face_model):
     full = np.empty((3, n))
     stopped = np.full((3, n), -1.0)
     sources = np.array([0, n // 2, n - 1], dtype=np.int64)
-    geodesics._march_rows(stencils, sources, full)
-    geodesics._march_rows(stencils, sources, stopped, needed=(np.array([10, 25, 40], dtype=np.int64), rank))
+    geodesics.march_rows(stencils, sources, full)
+    geodesics.march_rows(stencils, sources, stopped, needed=(np.array([10, 25, 40], dtype=np.int64), rank))
     for k, m in enumerate([10, 25, 40]):
         assert np.array_equal(stopped[k, targets[:m]], full[k, targets[:m]])
     # The first, shortest march stopped before the end: some vertex is left with an upper bound or inf.

@@ -125,8 +125,8 @@ def test_each_pair_once_transform_equals_the_full_one(n):
     X = rng.normal(size=(n, 3)) * 20
     X[1] = X[0]   # coincident points: their ratio is 0, not NaN
     Y_full = np.empty_like(X)
-    raw_full = smacof._guttman_kernel(D, X, Y_full)
-    bounds = smacof._pair_balanced_bounds(n, 5)
+    raw_full = smacof.guttman_kernel(D, X, Y_full)
+    bounds = smacof.pair_balanced_bounds(n, 5)
     assert bounds[0] == 0 and bounds[-1] == n and (np.diff(bounds) > 0).all()
     Xc = np.ascontiguousarray(X.T)
     Yc = np.empty_like(Xc)
@@ -152,11 +152,11 @@ def test_single_precision_transform_matches_the_double_one():
     rng = np.random.default_rng(12)
     X = rng.normal(size=(n, 3)) * 30
     X[1] = X[0]
-    bounds = smacof._pair_balanced_bounds(n, 6)
+    bounds = smacof.pair_balanced_bounds(n, 6)
     Xc = np.ascontiguousarray(X.T)
     Y = np.empty_like(Xc)
     raw = smacof._guttman3(D, Xc, Y, Y, bounds, np.empty((len(bounds) - 1, 4, n)), np.empty(len(bounds) - 1))
-    lower, half_sum = smacof._lower_single(D)
+    lower, half_sum = smacof.lower_single(D)
     assert lower.dtype == np.float32 and np.array_equal(np.tril(lower, -1), np.tril(D, -1).astype(np.float32))
     assert half_sum == pytest.approx(0.5 * (D ** 2).sum(), rel=1e-12)
     Ys = np.empty_like(Xc)
@@ -184,9 +184,9 @@ def test_single_precision_embedding_matches_the_double_one():
 
 def test_classical_mds_reads_only_the_lower_triangle():
     D = _noisy_distances(200, 14)
-    lower, _ = smacof._lower_single(D)
+    lower, _ = smacof.lower_single(D)
     lower[np.triu_indices(200)] = np.nan  # never read
-    X = smacof._classical_mds(lower, 3)
+    X = smacof.classical_mds_lanczos(lower, 3)
     reference = smacof.classical_mds(D, dim=3)
     signs = np.sign((X * reference).sum(0))
     assert np.allclose(X * signs, reference, atol=1e-5 * np.abs(reference).max())

@@ -48,7 +48,7 @@ def test_gradient_matches_finite_differences(normalized, m):
     Dn = _arcs(_unit(rng, n, m) * 0.2 + np.eye(m)[m - 1]) * 1.1
     X = np.ascontiguousarray(U.T)
     ga, gb = np.empty_like(X), np.empty_like(X)
-    A, B = spherical._sphere_value_grad(X, Dn, ga, gb)
+    A, B = spherical.sphere_value_grad(X, Dn, ga, gb)
     f = A / B if normalized else A
     assert f == pytest.approx(_objective_slow(U, Dn, normalized), rel=1e-9)
     grad = ((ga - f * gb) / B if normalized else ga).T
@@ -89,7 +89,7 @@ def test_float64_stress_kernel_matches_arccos_definition(m):
     arcs = _arcs(U)
     assert arcs.max() > 2.8 and (arcs > np.pi / 2).mean() > 0.2      # both branches used
     D = _arcs(_spread_points(rng, 200, m)) * 87.0                      # mm, on a sphere of R = 87
-    A, B = spherical._sphere_value(np.ascontiguousarray(U.T), D, 1.0 / 87.0)
+    A, B = spherical.sphere_value(np.ascontiguousarray(U.T), D, 1.0 / 87.0)
     A_ref, B_ref = _slow_values(U, D / 87.0)
     assert A == pytest.approx(A_ref, rel=1e-10) and B == pytest.approx(B_ref, rel=1e-10)
 
@@ -102,7 +102,7 @@ def test_float32_kernel_matches_float64_over_the_whole_sphere(m):
     Dn = _arcs(_spread_points(rng, 257, m))
     X = np.ascontiguousarray(U.T)
     ga, gb, ga32, gb32 = (np.empty_like(X) for _ in range(4))
-    A, B = spherical._sphere_value_grad(X, Dn, ga, gb)
+    A, B = spherical.sphere_value_grad(X, Dn, ga, gb)
     A32, B32 = spherical._sphere_value_grad32(X.astype(np.float32), Dn.astype(np.float32), ga32, gb32)
     assert A32 == pytest.approx(A, rel=2e-6) and B32 == pytest.approx(B, rel=2e-6)
     # Tangent at each point, like the reference.
@@ -155,7 +155,7 @@ def test_asin_polynomials_are_accurate():
 def test_scaled_single_copy_and_normalization():
     rng = np.random.default_rng(24)
     D = rng.random((130, 130)) * 150.0
-    out, half_sum = spherical._scaled_single(D, 1.0 / 75.0)
+    out, half_sum = spherical.scaled_single(D, 1.0 / 75.0)
     assert out.dtype == np.float32 and out.shape == D.shape
     assert np.abs(out - D / 75.0).max() <= 2.5e-7                    # float32 rounding of values < 2
     assert half_sum == pytest.approx(0.5 * ((D / 75.0) ** 2).sum(), rel=1e-12)
