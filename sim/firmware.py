@@ -27,6 +27,7 @@ from typing import Callable
 from facescan.acquisition import framing as fr
 
 FIRMWARE_NAME = "facescan-emu"
+RX_TIMEOUT_S = 0.050  # a frame whose next byte is this late is dropped (PROTOCOL.md, "Receive timeout")
 
 
 @dataclass
@@ -134,9 +135,16 @@ class FirmwareState:
 
     def _load(self, command):
         count, spec_json = fr.parse_load(command.payload)
-        spec = json.loads(spec_json) if spec_json else {}
+        spec = json.loads(spec_json, parse_constant=_refuse_constant) if spec_json else {}
         if count == 0:
             raise ValueError("LOAD of an empty pattern set")
+        if not isinstance(spec, dict):
+            raise ValueError("the pattern spec is not a JSON object")
+        # PROTOCOL.md, LOAD: the spec's own count and projector size must be this set's and this device's.
+        for key, want in (("n_frames", count), ("projector_width", self.projector_width),
+                          ("projector_height", self.projector_height)):
+            if key in spec and (type(spec[key]) is not int or spec[key] != want):
+                raise ValueError(f"spec {key} {spec[key]!r} does not match {want}")
         self.pattern_count, self.spec, self.shown, self.state = count, spec, fr.BLANK_PATTERN, 1
         return self._reply(command, fr.ACK, fr.ack_payload(self.frame_counter))
 
@@ -156,8 +164,10 @@ class FirmwareState:
             raise ValueError("TRIGGER takes a u32 exposure in microseconds")
         if not self.pattern_count:
             return self._nak(command, 4, "no pattern set loaded")
-        self.state = 3
         (exposure_us,) = struct.unpack("<I", command.payload)
+        if exposure_us == 0:
+            raise ValueError("TRIGGER of a 0 us exposure")
+        state_before, self.state = self.state, 3
         start = time.monotonic()
         if self.on_expose is not None:
             self.on_expose(self.spec, self.shown, self.frame_counter)
@@ -166,15 +176,24 @@ class FirmwareState:
         if remaining > 0:
             time.sleep(remaining)
         self.frame_counter += 1
-        self.state = 2
+        self.state = state_before  # PROTOCOL.md: after TRIGGER the state is what it was
         return self._reply(command, fr.ACK, fr.ack_payload(self.frame_counter))
 
     def _status(self, command):
+        if command.payload:
+            raise ValueError("STATUS takes no payload")
         return self._reply(command, fr.STATUS_OK, fr.status_ok_payload(self.state, self.shown, self.frame_counter))
 
     def _abort(self, command):
-        self.shown, self.state = fr.BLANK_PATTERN, 1 if self.pattern_count else 0
+        if command.payload:
+            raise ValueError("ABORT takes no payload")
+        # PROTOCOL.md: blank the projector and return to IDLE; the pattern set is forgotten.
+        self.shown, self.state, self.pattern_count, self.spec = fr.BLANK_PATTERN, 0, 0, None
         return self._reply(command, fr.ACK, fr.ack_payload(self.frame_counter))
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"the pattern spec holds {name}, which is not JSON")
 
 
 def open_pty() -> tuple[int, str]:
@@ -225,11 +244,11 @@ class FirmwareServer:
         while not self._stop.is_set():
             # `stop` may close the pty under a select, read or write: the device is gone, so serving ends.
             try:
-                ready, _, _ = select.select([self.master], [], [], 0.05)
-                if not ready:
-                    continue
-                data = os.read(self.master, 4096)
-                for command in decoder.feed(data):
+                ready, _, _ = select.select([self.master], [], [], RX_TIMEOUT_S)
+                # PROTOCOL.md, receive timeout: a frame whose next byte is late is given up and its bytes rescanned,
+                # or a corrupted LEN would swallow every resend after it.
+                data = os.read(self.master, 4096) if ready else b""
+                for command in decoder.feed(data) if ready else decoder.idle():
                     if not self._answer(command):
                         return
             except OSError:

@@ -1,4 +1,4 @@
-"""The simulated rigs: the Mitsuba rig in process, and the emulated firmware driven over a real pty.
+"""The simulated rigs: the Mitsuba rig in process, and the emulated firmware or the simulated board over a real pty.
 
 Both implement the `facescan.acquisition.rig.Rig` protocol and return the same
 `Capture` a hardware rig returns, so everything downstream runs unchanged.
@@ -8,6 +8,10 @@ Both implement the `facescan.acquisition.rig.Rig` protocol and return the same
 `EmulatedSerialRig`
     The emulated firmware (`facescan.sim.firmware`) on a pseudo-terminal, driven
     by the host's `SerialScanRig` exactly as a real controller would be.
+`AvrSerialRig`
+    The ATmega328P firmware on simavr (`facescan.sim.avr_board.AvrBoard`),
+    driven the same way; its camera renders the pattern the board's projector
+    line had stepped to when the board's exposure line rose.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 from facescan.acquisition.capture import Capture
 from facescan.acquisition.patterns import PatternSpec, generate_patterns
 from facescan.acquisition.rig import FrameSpool, Progress, SerialScanRig, SimulatedCamera
+from facescan.sim.avr_board import AvrBoard, BoardObserver, SpoolFeeder
 from facescan.sim.firmware import FirmwareServer, FirmwareState
 from facescan.sim.world import FirmwareCamera
 
@@ -76,3 +81,39 @@ class EmulatedSerialRig(SerialScanRig):
         super().close()
         self.server.stop()
         self._spool_dir.cleanup()
+
+
+class AvrSerialRig(SerialScanRig):
+    """The rig firmware on a simulated ATmega328P behind a pty, driven over the serial line like the board.
+
+    The board has no camera: a `BoardObserver` follows its trigger lines and
+    UART (rig-sim's logs), and for every exposure the board counted renders
+    what the camera saw, the pattern the projector had been stepped to when
+    the exposure line rose, into the spool the host's `SimulatedCamera` reads
+    by the board's frame number. The firmware is built for the calibration's
+    projector size.
+    """
+
+    def __init__(self, world, *, reply_timeout: float = 5.0, retries: int = 3, exposure_us: int = 20000, build=None):
+        self._spool_dir = tempfile.TemporaryDirectory(prefix="facescan-spool-")
+        spool = FrameSpool(self._spool_dir.name)
+        self.world = world
+        self.board = AvrBoard(world.calibration.projector_size, build=build)
+        self.observer = BoardObserver(self.board.edges_path, self.board.uart_path)
+        self.feeder = SpoolFeeder(self.observer, FirmwareCamera(world, spool)).start()
+        try:
+            super().__init__(self.board.port, SimulatedCamera(spool), world.calibration, exposure_us=exposure_us,
+                             reply_timeout=reply_timeout, retries=retries)
+        except Exception:
+            self._shut_down()
+            raise
+        self.name = f"avr:{self.board.port}"
+
+    def _shut_down(self) -> None:
+        self.feeder.stop()
+        self.board.stop()
+        self._spool_dir.cleanup()
+
+    def close(self) -> None:
+        super().close()
+        self._shut_down()

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from facescan.acquisition import framing as fr
+from rig_devices import avr_build, device  # noqa: F401  (fixtures)
 
 PROTOCOL = Path(fr.__file__).with_name("PROTOCOL.md").read_text()
 
@@ -74,3 +75,21 @@ def test_oversized_payload_is_refused():
 def test_status_payload_round_trip():
     status = fr.parse_status_ok(fr.status_ok_payload(2, 5, 41, 0))
     assert status == {"state": "SHOWING", "shown_pattern": 5, "frame_counter": 41, "error_flags": 0}
+
+
+def test_documented_exchanges_replay_on_each_device(device):
+    """The host lines of PROTOCOL.md sent to a powered-up device get the device lines back, byte for byte (the
+    firmware's own name in HELLO_OK; exchange 2 after a LOAD, exchange 3 before one)."""
+    from rig_devices import RawLine
+
+    (_, hello), (_, hello_ok), (_, show), (_, ack), (_, not_loaded) = documented_exchanges()
+    with RawLine(device.port) as line:
+        line.send(hello)
+        reply = line.reply(0)
+        documented = fr.FrameDecoder().feed(hello_ok)[0]
+        assert reply.payload[:5] == documented.payload[:5] and fr.parse_hello_ok(reply.payload)["firmware"] == device.firmware
+        line.send(show)
+        assert fr.encode_frame(line.reply(1)) == not_loaded
+        assert line.ask(2, fr.LOAD, fr.load_payload(4, '{"n_frames":4}')).code == fr.ACK
+        line.send(show)
+        assert fr.encode_frame(line.reply(1)) == ack

@@ -1,17 +1,22 @@
-"""Rigs end to end on real renders: the serial rig over a pty with the emulated firmware's camera, and the in-process rig."""
+"""Rigs end to end: the serial rig over a pty with the emulated firmware's camera or a recorded one, the in-process
+rig, and the rigs chosen by name (`open_rig`), the HDMI rig on a real X server (Xvfb)."""
 
+import cv2
 import numpy as np
 import pytest
 
-from facescan.acquisition.capture import check_frames
+from facescan.acquisition.capture import check_frames, example_calibration, simulate_capture
 from facescan.acquisition.patterns import default_spec
+from facescan.acquisition.projectors import VirtualDisplay
 from facescan.acquisition.reconstruct import reconstruct
-from facescan.acquisition.rig import FrameSpool, OpenCVCamera, SerialScanRig, SimulatedCamera
+from facescan.acquisition.rig import FrameSpool, OpenCVCamera, SerialScanRig, SimulatedCamera, SoftwareSyncRig
+from facescan.calibration.model import save_calibration
 from facescan.sim.rigs import SimRig
 from facescan.acquisition.serial_rig import RigError
 from facescan.errors import FacescanError
 from facescan.sim.firmware import FaultPlan, FirmwareServer, FirmwareState
 from facescan.sim.world import FirmwareCamera, SimWorld
+from facescan.station.rigs import measure_display_latency, open_rig
 
 PROJECTOR = (256, 192)
 
@@ -116,3 +121,72 @@ def test_a_frame_of_another_size_mid_scan_aborts_clearly(world, tmp_path):
             assert state.log[-1][0] == "ABORT"
         finally:
             rig.close()
+
+
+# ------------------------------------------------------------------ a recorded camera, and rigs by name
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A capture of the analytic scene (plane + sphere) recorded as a 16-bit PNG sequence, with its calibration file."""
+    folder = tmp_path_factory.mktemp("recording")
+    calibration = example_calibration((160, 120))
+    capture = simulate_capture(calibration, default_spec(1024, 768), sphere=((0.0, 0.0, 600.0), 60.0), rng=7)
+    (folder / "frames").mkdir()
+    for k, frame in enumerate(capture.frames):
+        cv2.imwrite(str(folder / "frames" / f"{k:04d}.png"), np.rint(frame * 65535).astype(np.uint16))
+    return {"frames": str(folder / "frames" / "%04d.png"), "calib": str(save_calibration(calibration, folder / "calib.yaml")),
+            "capture": capture}
+
+
+def reconstructs_like_the_recording(capture, recording):
+    capture.ground_truth = recording["capture"].ground_truth
+    _, report = reconstruct(capture)
+    assert report["object_valid_fraction"] > 0.9
+    assert report["median_error_mm"] < 0.5
+    return report
+
+
+def test_hardware_triggered_rig_with_an_opencv_camera_on_a_recording(recording):
+    """Controller over a pty + an OpenCV camera replaying a recorded scan, one frame per TRIGGER."""
+    state = FirmwareState()
+    with FirmwareServer(state) as fw:
+        rig, world = open_rig(f"serial:{fw.port}", camera=f"opencv:{recording['frames']}", calib=recording["calib"])
+        try:
+            assert world is None and isinstance(rig.camera, OpenCVCamera)
+            capture = rig.capture(default_spec(1024, 768))
+        finally:
+            rig.close()
+    assert [name for name, _ in state.log].count("TRIGGER") == capture.frames.shape[0]
+    reconstructs_like_the_recording(capture, recording)
+
+
+def test_software_synchronised_rig_by_name_on_a_virtual_display(recording):
+    """`hdmi:0@DISPLAY`: the projector full screen on Xvfb at the calibrated 1024x768, the recording as its camera."""
+    with VirtualDisplay(1024, 768) as screen:
+        rig, world = open_rig(f"hdmi:0@{screen.name}", camera=f"opencv:{recording['frames']}",
+                              calib=recording["calib"], display_latency=0.0)
+        try:
+            assert world is None and isinstance(rig, SoftwareSyncRig) and rig.name == f"hdmi:0@{screen.name}"
+            capture = rig.capture(default_spec(1024, 768))
+            assert rig.status()["connected"]
+        finally:
+            rig.close()
+    assert capture.meta["camera"] == f"opencv:{recording['frames']}"
+    reconstructs_like_the_recording(capture, recording)
+
+
+def test_rig_names_that_cannot_work_are_clear_errors(recording):
+    with pytest.raises(FacescanError, match="needs its calibration"):
+        open_rig("hdmi:0", camera="opencv:0")
+    with pytest.raises(FacescanError, match="needs the display latency: --display-latency"):
+        open_rig("hdmi:0", camera="opencv:0", calib=recording["calib"])
+    with pytest.raises(FacescanError, match="unknown camera 'sim:/tmp' for rig hdmi:0"):
+        open_rig("hdmi:0", camera="sim:/tmp", calib=recording["calib"], display_latency=0.1)
+    with pytest.raises(FacescanError, match="needs a camera"):
+        open_rig("serial:/dev/null", calib=recording["calib"])
+    with pytest.raises(FacescanError, match="unknown rig 'usb'.*hdmi:MONITOR"):
+        open_rig("usb")
+    with pytest.raises(FacescanError, match="measured on an HDMI rig"):
+        measure_display_latency("serial:/dev/ttyACM0", "opencv:0")
+    with pytest.raises(RigError, match="cannot open X display ':4095'"):
+        open_rig("hdmi:0@:4095", camera=f"opencv:{recording['frames']}", calib=recording["calib"], display_latency=0.1)
