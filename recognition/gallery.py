@@ -1,65 +1,43 @@
-"""The enrolled-faces gallery: one SQLite file of names and signatures, for 1:N identify and 1:1 verify.
+"""The enrolled-faces gallery: names, signatures and the crops they came from, for 1:N identify and 1:1 verify.
 
-File layout (schema version 1)
-------------------------------
-``facescan_gallery(key TEXT PRIMARY KEY, value TEXT)``
-    ``format = 'facescan-gallery'``, ``format_version = '1'``, ``created`` (unix seconds) and
-    ``threshold:<matcher>`` rows (a verification threshold calibrated by ``facescan eval``).
-``subjects(id INTEGER PRIMARY KEY, name TEXT UNIQUE, created REAL, form_meta TEXT)``
-    One row per enrolled person; ``form_meta`` is the JSON metadata of the canonical form(s)
-    that were enrolled (space, radius, stress, timings, source scan).
-``signatures(subject_id, matcher, idx, shape, data, meta)``
-    Signatures as little-endian float64 blobs with their shape as JSON, never pickles;
-    a person may have several signatures per matcher (``idx`` 0, 1, ...).
+A gallery lives in one of two stores behind this one interface:
 
-Every write is one SQLite transaction (rollback journal), so a crash or a kill in the
-middle of `Gallery.enroll` leaves the file exactly as it was. A new gallery is built in a
-side file and renamed into place, so a half-created gallery never appears at the target
-path. Opening anything that is not a facescan gallery raises `FacescanError` and never
-modifies the file.
+- an SQLite file (the embedded default; `gallery_sqlite`): ``--gallery staff.sqlite``;
+- a PostgreSQL database that several stations share (`gallery_postgres`):
+  ``--gallery postgresql://station1@dbhost/facescan``.
+
+Both hold the same records (`gallery_store` lists the tables, `gallery_records` the blob
+formats): per person the signatures of any number of matchers, the rigid crop each
+enrollment came from (so `Gallery.rebuild` recomputes signatures of a new matcher without a
+new scan), and an append-only audit log of every enroll, replace, delete and rebuild with
+its time, station and user. The schema is versioned; older files are migrated on open.
+
+Every write is one transaction: a crash or a kill in the middle of `Gallery.enroll` leaves
+the gallery exactly as it was, and two stations writing at once lose nothing. A busy
+gallery is waited for `BUSY_TIMEOUT_S` seconds, then refused with one line naming the
+holder. Opening anything that is not a facescan gallery raises `FacescanError` and never
+modifies it.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import sqlite3
+import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
 from facescan.errors import FacescanError
 from facescan.recognition.canonical import Signature
+from facescan.recognition.gallery_postgres import PostgresStore, database_name, is_postgres_url, redact
+from facescan.recognition.gallery_records import (GALLERY_FORMAT, GALLERY_VERSION, AuditEntry, StoredCrop,  # noqa: F401
+                                                   check_name, from_json, to_json)
+from facescan.recognition.gallery_sqlite import SqliteStore
 
-GALLERY_FORMAT = "facescan-gallery"
-GALLERY_VERSION = 1
-_SQLITE_MAGIC = b"SQLite format 3\x00"
-_BLOB_DTYPE = np.dtype("<f8")
-
-_SCHEMA = """
-CREATE TABLE facescan_gallery (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE subjects (
-    id INTEGER PRIMARY KEY,
-    name TEXT NOT NULL UNIQUE,
-    created REAL NOT NULL,
-    form_meta TEXT NOT NULL
-);
-CREATE TABLE signatures (
-    subject_id INTEGER NOT NULL REFERENCES subjects(id) ON DELETE CASCADE,
-    matcher TEXT NOT NULL,
-    idx INTEGER NOT NULL,
-    shape TEXT NOT NULL,
-    data BLOB NOT NULL,
-    meta TEXT NOT NULL,
-    PRIMARY KEY (subject_id, matcher, idx)
-);
-CREATE INDEX signatures_by_matcher ON signatures(matcher);
-"""
-_EXPECTED_TABLES = {"facescan_gallery", "subjects", "signatures"}
+BUSY_TIMEOUT_S = 10.0  # how long a write waits for another station's write before it gives up
 
 Dissimilarity = Callable[[Signature, Signature], float]
 
@@ -90,53 +68,88 @@ class Enrollment:
     created: float
     form_meta: dict
     signatures: dict  # matcher -> list[Signature]
+    station: str = ""
+    crops: list = field(default_factory=list)  # list[StoredCrop]
+
+
+@dataclass(frozen=True)
+class PostgresLocation:
+    """A ``postgresql://`` gallery address; ``name`` is its database, ``str()`` hides the password."""
+
+    url: str
+
+    @property
+    def name(self) -> str:
+        return database_name(self.url)
+
+    def __str__(self) -> str:
+        return redact(self.url)
+
+
+def gallery_location(value: "str | Path | PostgresLocation") -> "Path | PostgresLocation":
+    """What a ``--gallery`` value names: a `PostgresLocation` for a ``postgresql://`` URL, else a file path."""
+    if isinstance(value, PostgresLocation):
+        return value
+    if is_postgres_url(value):
+        return PostgresLocation(str(value))
+    return Path(value)
 
 
 class Gallery:
-    """An open gallery file. Use `Gallery.open(path)` (existing) or `Gallery.open(path, create=True)`.
+    """An open gallery. Use `Gallery.open(location)` (existing) or `Gallery.open(location, create=True)`.
 
     Use as a context manager or call `close()`; every method that writes commits before it returns.
     """
 
-    def __init__(self, path: Path, connection: sqlite3.Connection):
-        self.path = path
-        self._db = connection
+    def __init__(self, store):
+        self._store = store
+        self.path = store.path if isinstance(store, SqliteStore) else store.location
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def open(cls, path: str | Path, *, create: bool = False) -> "Gallery":
-        """Open the gallery at `path`; with ``create=True`` a missing file becomes a new empty gallery.
+    def open(cls, location: "str | Path | PostgresLocation", *, create: bool = False, station: str | None = None,
+             busy_timeout: float = BUSY_TIMEOUT_S) -> "Gallery":
+        """Open the gallery at `location` (a file path or a ``postgresql://`` URL).
+
+        Parameters
+        ----------
+        create : bool
+            Make a missing gallery (a new owner-only file; the tables in an existing PostgreSQL database).
+        station : str, optional
+            This station's name for the audit log (default: the host name).
+        busy_timeout : float, s
+            How long a write waits for another writer before it fails.
 
         Raises
         ------
         FacescanError
-            The file is missing (and ``create`` is False), is not an SQLite database, is an
-            SQLite database of another schema, is damaged or half-written, or has a newer
-            format version. The file is never modified in these cases.
+            Missing (and ``create`` is False), not a gallery, another schema, damaged or half-written,
+            a newer format version, unreadable by this user or role, or a server that cannot be
+            reached. The gallery is never modified in these cases.
         """
-        path = Path(path)
-        if not path.exists():
-            if not create:
-                raise FacescanError(f"no gallery at {path}; enroll a face first (facescan enroll --gallery {path} ...)")
-            _create_file(path)
-        elif path.is_dir():
-            raise FacescanError(f"{path} is a directory, not a gallery file")
-        _check_sqlite_header(path)
-        try:
-            # mode=rw: never let SQLite create or silently replace anything at this path.
-            connection = sqlite3.connect(f"file:{path}?mode=rw", uri=True, isolation_level=None, timeout=10.0)
-        except sqlite3.Error as error:
-            raise FacescanError(f"cannot open gallery {path}: {error}") from None
-        try:
-            _check_schema(connection, path)
-            connection.execute("PRAGMA foreign_keys = ON")
-        except BaseException:
-            connection.close()
-            raise
-        return cls(path, connection)
+        station = str(station or socket.gethostname() or "station")
+        where = gallery_location(location)
+        if isinstance(where, PostgresLocation):
+            store = PostgresStore.open(where.url, create=create, station=station, busy_timeout=busy_timeout)
+        else:
+            store = SqliteStore.open(where, create=create, station=station, busy_timeout=busy_timeout)
+        return cls(store)
+
+    @property
+    def station(self) -> str:
+        return self._store.station
+
+    @property
+    def read_only(self) -> bool:
+        return self._store.read_only
+
+    @property
+    def version(self) -> int:
+        """The schema version of the open gallery (`GALLERY_VERSION` unless a read-only old file)."""
+        return self._store.version
 
     def close(self) -> None:
-        self._db.close()
+        self._store.close()
 
     def __enter__(self) -> "Gallery":
         return self
@@ -145,9 +158,21 @@ class Gallery:
         self.close()
 
     # ------------------------------------------------------------------ writing
+    def require_writable(self) -> None:
+        """FacescanError, saying why, if this gallery cannot be written here (read-only file, folder or server)."""
+        self._store.require_writable()
+
+    def check_enrollable(self, name: str, *, replace: bool = False) -> str:
+        """Fail now, before a slow canonization, if `name` cannot be enrolled here (read-only, taken, empty)."""
+        name = check_name(name)
+        self.require_writable()
+        if not replace and name in self:
+            raise FacescanError(f"{name!r} is already enrolled in {self.path}; pass --replace to overwrite it")
+        return name
+
     def enroll(self, name: str, signatures: Iterable[Signature], *, form_meta: dict | None = None,
-               replace: bool = False, created: float | None = None) -> None:
-        """Add person `name` with `signatures` (any number per matcher) in one transaction.
+               replace: bool = False, created: float | None = None, crop=None) -> None:
+        """Add person `name` with `signatures` (any number per matcher) and the crop(s) they came from, in one transaction.
 
         Parameters
         ----------
@@ -159,83 +184,160 @@ class Gallery:
         form_meta : dict, optional
             JSON-serialisable metadata of the canonical form(s) enrolled.
         replace : bool
-            Replace an existing person of that name instead of failing.
+            Replace an existing person of that name instead of failing (logged as 'replace').
+        crop : CanonicalForm or StoredCrop, or a sequence of them, optional
+            The crop(s) to keep for `rebuild`: a form's ``surface_points``, ``faces``, ``landmarks``.
         """
-        name = _check_name(name)
-        meta_json = _to_json(form_meta or {}, "form metadata")
-        with self._transaction():
-            row = self._db.execute("SELECT id FROM subjects WHERE name = ?", (name,)).fetchone()
+        name = check_name(name)
+        meta_json = to_json(form_meta or {}, "form metadata")
+        crops = [_as_crop(c) for c in _as_list(crop)]
+        store = self._store
+        with store.transaction(name):
+            row = store.subject(name)
             if row is not None:
                 if not replace:
                     raise FacescanError(f"{name!r} is already enrolled in {self.path}; pass --replace to overwrite it")
-                self._db.execute("DELETE FROM signatures WHERE subject_id = ?", (row[0],))
-                self._db.execute("DELETE FROM subjects WHERE id = ?", (row[0],))
-            subject_id = self._db.execute(
-                "INSERT INTO subjects (name, created, form_meta) VALUES (?, ?, ?)",
-                (name, time.time() if created is None else float(created), meta_json)).lastrowid
-            counts: dict[str, int] = {}
-            for signature in signatures:
-                if not isinstance(signature, Signature):
-                    raise FacescanError(f"enroll takes Signature objects, got {type(signature).__name__}")
-                idx = counts.get(signature.matcher, 0)
-                counts[signature.matcher] = idx + 1
-                shape, blob = _encode(signature.values)
-                self._db.execute(
-                    "INSERT INTO signatures (subject_id, matcher, idx, shape, data, meta) VALUES (?, ?, ?, ?, ?, ?)",
-                    (subject_id, signature.matcher, idx, shape, blob, _to_json(signature.meta, "signature metadata")))
+                store.delete_subject(row[0])
+            subject_id = store.insert_subject(name, time.time() if created is None else float(created), meta_json)
+            counts = store.insert_signatures(subject_id, signatures)
             if not counts:
                 raise FacescanError(f"nothing to enroll for {name!r}: no signatures given")
+            store.insert_crops(subject_id, crops)
+            store.log("replace" if row is not None else "enroll", name,
+                      {"signatures": counts, "crops": len(crops)})
 
     def remove(self, name: str) -> None:
-        """Delete person `name` (FacescanError if absent)."""
-        with self._transaction():
-            cursor = self._db.execute("DELETE FROM subjects WHERE name = ?", (name,))
-            if cursor.rowcount == 0:
+        """Delete person `name` (FacescanError if absent); logged as 'delete'."""
+        store = self._store
+        with store.transaction(name):
+            row = store.subject(name)
+            if row is None:
                 raise FacescanError(f"{name!r} is not enrolled in {self.path}")
+            store.delete_subject(row[0])
+            store.log("delete", name, {})
 
     def set_threshold(self, matcher: str, threshold: float) -> None:
         """Store the verification threshold for `matcher` (e.g. the EER threshold from an evaluation)."""
         if not math.isfinite(threshold):
             raise FacescanError(f"a verification threshold must be finite, got {threshold}")
-        with self._transaction():
-            self._db.execute("INSERT OR REPLACE INTO facescan_gallery (key, value) VALUES (?, ?)",
-                             (f"threshold:{matcher}", repr(float(threshold))))
+        with self._store.transaction():
+            self._store.put_setting(f"threshold:{matcher}", repr(float(threshold)))
+            self._store.log("threshold", "", {"matcher": matcher, "threshold": float(threshold)})
+
+    def rebuild(self, matchers: Sequence, *, names: Sequence[str] | None = None, progress=None) -> dict:
+        """Recompute the signatures of `matchers` (objects or names) from every person's stored crops.
+
+        A person's old signatures of those matchers are replaced in one transaction per person
+        (logged as 'rebuild'); other matchers' signatures stay. People enrolled without a crop
+        (galleries from before version 2) are left as they are and listed under 'skipped'.
+        `progress(done, total)` is called after each person.
+
+        Returns {'rebuilt': [names], 'skipped': [names], 'matchers': [names]}.
+        """
+        from facescan.recognition.matchers import get_matcher
+        objects = [get_matcher(m) if isinstance(m, str) else m for m in matchers]
+        if not objects:
+            raise FacescanError("rebuild needs at least one matcher")
+        store = self._store
+        store.require_writable()
+        todo = list(names) if names is not None else self.names()
+        rebuilt, skipped = [], []
+        for done, name in enumerate(todo, 1):
+            crops = self.crops(name)
+            if not crops:
+                skipped.append(name)
+            else:
+                signatures = [m.signature(form_for_matcher(c, m)) for c in crops for m in objects]
+                with store.transaction(name):
+                    row = store.subject(name)
+                    if row is None:  # removed meanwhile by another station
+                        skipped.append(name)
+                        continue
+                    for m in objects:
+                        store.delete_signatures(row[0], m.name)
+                    counts = store.insert_signatures(row[0], signatures)
+                    store.log("rebuild", name, {"signatures": counts})
+                rebuilt.append(name)
+            if progress is not None:
+                progress(done, len(todo))
+        return dict(rebuilt=rebuilt, skipped=skipped, matchers=[m.name for m in objects])
+
+    def grant_station(self, role: str) -> None:
+        """PostgreSQL: let another station's database role read and write this gallery (owner only)."""
+        if not isinstance(self._store, PostgresStore):
+            raise FacescanError(f"{self.path} is an SQLite file: who may read it is its file permissions "
+                                "(owner-only, 0600); share a gallery between stations with a postgresql:// one")
+        self._store.grant_station(role)
 
     # ------------------------------------------------------------------ reading
     def names(self) -> list[str]:
-        return [row[0] for row in self._db.execute("SELECT name FROM subjects ORDER BY name")]
+        return self._store.names()
 
     def __len__(self) -> int:
-        return self._db.execute("SELECT COUNT(*) FROM subjects").fetchone()[0]
+        return self._store.count()
 
     def __contains__(self, name: str) -> bool:
-        return self._db.execute("SELECT 1 FROM subjects WHERE name = ?", (name,)).fetchone() is not None
+        return self._store.subject(str(name).strip()) is not None
 
     def matchers(self) -> list[str]:
         """Matcher names that have at least one enrolled signature."""
-        return [row[0] for row in self._db.execute("SELECT DISTINCT matcher FROM signatures ORDER BY matcher")]
+        return self._store.matchers()
 
     def threshold(self, matcher: str) -> float | None:
-        row = self._db.execute("SELECT value FROM facescan_gallery WHERE key = ?", (f"threshold:{matcher}",)).fetchone()
-        return None if row is None else float(row[0])
+        value = self._store.setting(f"threshold:{matcher}")
+        if value is None:
+            return None
+        try:
+            return float(value)
+        except ValueError:
+            raise FacescanError(f"{self.path}: the stored threshold of {matcher!r} is {value!r}, not a number; "
+                                "store it again with facescan eval --set-threshold") from None
 
     def get(self, name: str) -> Enrollment:
-        row = self._db.execute("SELECT id, created, form_meta FROM subjects WHERE name = ?", (name,)).fetchone()
-        if row is None:
-            raise FacescanError(f"{name!r} is not enrolled in {self.path}; enrolled: {', '.join(self.names()) or 'nobody'}")
-        signatures: dict[str, list[Signature]] = {}
-        for matcher, shape, blob, meta in self._db.execute(
-                "SELECT matcher, shape, data, meta FROM signatures WHERE subject_id = ? ORDER BY matcher, idx", (row[0],)):
-            signatures.setdefault(matcher, []).append(Signature(matcher, _decode(shape, blob, self.path), json.loads(meta)))
-        return Enrollment(name=name, created=row[1], form_meta=json.loads(row[2]), signatures=signatures)
+        store = self._store
+        with store.snapshot():
+            row = store.subject(name)
+            if row is None:
+                raise FacescanError(f"{name!r} is not enrolled in {self.path}; "
+                                    f"enrolled: {', '.join(store.names()) or 'nobody'}")
+            signatures = store.subject_signatures(row[0])
+            crops = store.subject_crops(row[0]) if store.version >= 2 else []
+        return Enrollment(name=name, created=float(row[1]), form_meta=from_json(row[2], "form metadata", self.path),
+                          signatures=signatures, station=row[3] if len(row) > 3 else "", crops=crops)
+
+    def form_metas(self, names: Sequence[str]) -> dict[str, dict]:
+        """{name: form metadata} of those of `names` that are enrolled (one query per 500 names)."""
+        return {name: from_json(meta, "form metadata", self.path)
+                for name, meta in self._store.form_metas([str(n) for n in names]).items()}
+
+    def crops(self, name: str) -> list[StoredCrop]:
+        """The crops `name` was enrolled from (empty for enrollments from before version 2)."""
+        store = self._store
+        with store.snapshot():
+            row = store.subject(name)
+            if row is None:
+                raise FacescanError(f"{name!r} is not enrolled in {self.path}")
+            return store.subject_crops(row[0])
 
     def signatures(self, matcher: str) -> list[tuple[str, Signature]]:
         """All (name, signature) pairs enrolled for `matcher`, ordered by name."""
-        rows = self._db.execute(
-            "SELECT s.name, g.shape, g.data, g.meta FROM signatures g JOIN subjects s ON s.id = g.subject_id "
-            "WHERE g.matcher = ? ORDER BY s.name, g.idx", (matcher,)).fetchall()
-        return [(name, Signature(matcher, _decode(shape, blob, self.path), json.loads(meta)))
-                for name, shape, blob, meta in rows]
+        return self._store.signatures(matcher)
+
+    def signature_matrix(self, matcher: str) -> tuple[list[str], np.ndarray]:
+        """Every `matcher` signature as one (N, d) float32 matrix and the name of each row, ordered by name.
+
+        A person with several signatures of the matcher has several rows. FacescanError if the
+        signatures differ in length (made with different options).
+        """
+        return self._store.signature_matrix(matcher)
+
+    def audit(self, name: str | None = None) -> list[AuditEntry]:
+        """The audit log (oldest first): every create, enroll, replace, delete, rebuild, threshold and migration."""
+        return self._store.audit(name)
+
+    def revision(self) -> int:
+        """A counter that grows with every change (for caches of `signature_matrix`)."""
+        return self._store.revision()
 
     def identify(self, probe: Signature, *, dissimilarity: Dissimilarity | None = None,
                  matrix: Callable | None = None, top: int | None = None) -> list[Match]:
@@ -246,6 +348,8 @@ class Gallery:
         `matrix(probes, gallery) -> (P, G)` scores the whole gallery at once instead (matchers
         that normalize a probe's scores over the gallery, e.g. an unfitted fusion, need it).
         """
+        if top is not None and int(top) < 1:
+            raise FacescanError(f"the number of matches to show must be at least 1, got {top}")
         enrolled = self.signatures(probe.matcher)
         if not enrolled:
             have = ", ".join(self.matchers()) or "none"
@@ -260,7 +364,7 @@ class Gallery:
         for (name, _), score in zip(enrolled, scores):
             best[name] = min(float(score), best.get(name, math.inf))
         ranked = sorted((Match(name, score) for name, score in best.items()), key=lambda m: (m.score, m.name))
-        return ranked if top is None else ranked[: max(int(top), 0)]
+        return ranked if top is None else ranked[: int(top)]
 
     def verify(self, name: str, probe: Signature, *, threshold: float | None = None,
                dissimilarity: Dissimilarity | None = None, matrix: Callable | None = None) -> Verification:
@@ -276,6 +380,9 @@ class Gallery:
             if threshold is None:
                 raise FacescanError(f"no verification threshold for matcher {probe.matcher!r} in {self.path}: "
                                     "pass --threshold T (e.g. the eer_threshold printed by facescan eval)")
+        if not math.isfinite(float(threshold)):
+            raise FacescanError(f"a verification threshold must be a finite number, got {threshold} "
+                                "(inf would accept anyone, nan no one)")
         enrollment = self.get(name)
         candidates = enrollment.signatures.get(probe.matcher)
         if not candidates:
@@ -290,116 +397,44 @@ class Gallery:
             score = min(float(dissimilarity(probe, s)) for s in candidates)
         return Verification(name=name, score=score, threshold=float(threshold), accepted=bool(score <= threshold))
 
-    # ------------------------------------------------------------------ internals
-    def _transaction(self):
-        return _Transaction(self._db)
+
+def _as_list(value) -> list:
+    if value is None:
+        return []
+    if isinstance(value, (list, tuple)):
+        return list(value)
+    return [value]
 
 
-class _Transaction:
-    """BEGIN IMMEDIATE ... COMMIT, or ROLLBACK on any exception (KeyboardInterrupt included)."""
-
-    def __init__(self, db: sqlite3.Connection):
-        self._db = db
-
-    def __enter__(self):
-        self._db.execute("BEGIN IMMEDIATE")
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self._db.execute("COMMIT")
-        else:
-            self._db.execute("ROLLBACK")
-        return False
+def _as_crop(value) -> StoredCrop:
+    if isinstance(value, StoredCrop):
+        return value
+    if hasattr(value, "surface_points") and hasattr(value, "faces"):
+        return StoredCrop.from_form(value)
+    raise FacescanError(f"a gallery crop is a CanonicalForm or a StoredCrop, got {type(value).__name__}")
 
 
-def _create_file(path: Path) -> None:
-    """Build an empty gallery in a side file, then rename it to `path` (never a half-made gallery at `path`)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    side = path.with_name(f".{path.name}.{os.getpid()}.creating")
-    side.unlink(missing_ok=True)
-    try:
-        db = sqlite3.connect(side, isolation_level=None)
-        try:
-            db.executescript("BEGIN;" + _SCHEMA + "COMMIT;")
-            with _Transaction(db):
-                db.executemany("INSERT INTO facescan_gallery (key, value) VALUES (?, ?)",
-                               [("format", GALLERY_FORMAT), ("format_version", str(GALLERY_VERSION)),
-                                ("created", repr(time.time()))])
-        finally:
-            db.close()
-        if path.exists():  # someone else made it meanwhile: theirs wins, ours is discarded
-            side.unlink()
-        else:
-            os.replace(side, path)
-    finally:
-        side.unlink(missing_ok=True)
+def form_for_matcher(crop: StoredCrop, matcher):
+    """The canonical form `matcher` reads, made from a stored crop: the crop itself for rigid matchers,
+    else its geodesic distances embedded in the matcher's space (at the default radius of that space)."""
+    if matcher.space == "rigid":
+        return crop.to_form()
+    from types import SimpleNamespace
 
-
-def _check_sqlite_header(path: Path) -> None:
-    with open(path, "rb") as handle:
-        head = handle.read(100)
-    if len(head) == 0:
-        raise FacescanError(f"{path} is an empty file, not a facescan gallery; remove it or choose another --gallery path")
-    if not head.startswith(_SQLITE_MAGIC):
-        raise FacescanError(f"{path} is not a facescan gallery (not an SQLite database); "
-                            "it was left untouched: choose another --gallery path")
-    if len(head) < 100:
-        raise FacescanError(f"{path} is a truncated SQLite file (half-written?), not a usable gallery; "
-                            "restore it from a backup or choose another --gallery path")
-
-
-def _check_schema(db: sqlite3.Connection, path: Path) -> None:
-    try:
-        check = db.execute("PRAGMA quick_check").fetchone()[0]
-        tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    except sqlite3.DatabaseError as error:
-        raise FacescanError(f"{path} is damaged or half-written ({error}); it was left untouched: "
-                            "restore it from a backup or choose another --gallery path") from None
-    if check != "ok":
-        raise FacescanError(f"{path} failed SQLite's integrity check ({check}); it was left untouched: "
-                            "restore it from a backup")
-    if "facescan_gallery" not in tables:
-        raise FacescanError(f"{path} is an SQLite database but not a facescan gallery (tables: "
-                            f"{', '.join(sorted(tables)) or 'none'}); it was left untouched: choose another --gallery path")
-    info = dict(db.execute("SELECT key, value FROM facescan_gallery").fetchall())
-    if info.get("format") != GALLERY_FORMAT:
-        raise FacescanError(f"{path} holds format {info.get('format')!r}, not {GALLERY_FORMAT!r}")
-    if info.get("format_version") != str(GALLERY_VERSION):
-        raise FacescanError(f"{path} is gallery format version {info.get('format_version')}; "
-                            f"this facescan reads version {GALLERY_VERSION}: upgrade facescan")
-    missing = _EXPECTED_TABLES - tables
-    if missing:
-        raise FacescanError(f"{path} says it is a facescan gallery but lacks tables {sorted(missing)}: it is damaged")
-
-
-def _check_name(name: str) -> str:
-    name = str(name).strip()
-    if not name:
-        raise FacescanError("an enrolled name must not be empty")
-    return name
-
-
-def _to_json(value: dict, what: str) -> str:
-    try:
-        return json.dumps(value, allow_nan=True)
-    except (TypeError, ValueError) as error:
-        raise FacescanError(f"{what} is not JSON-serialisable ({error})") from None
-
-
-def _encode(values: np.ndarray) -> tuple[str, bytes]:
-    array = np.ascontiguousarray(values, dtype=_BLOB_DTYPE)
-    return json.dumps(list(array.shape)), array.tobytes()
-
-
-def _decode(shape_json: str, blob: bytes, path: Path) -> np.ndarray:
-    shape = tuple(json.loads(shape_json))
-    expected = int(np.prod(shape, dtype=np.int64)) * _BLOB_DTYPE.itemsize
-    if len(blob) != expected:
-        raise FacescanError(f"{path}: a stored signature has {len(blob)} bytes but its shape {shape} needs {expected}; "
-                            "the gallery is damaged")
-    return np.frombuffer(blob, dtype=_BLOB_DTYPE).reshape(shape).astype(np.float64)
+    from facescan.geometry.surface import Surface
+    from facescan.recognition.canonize import DEFAULT_RADIUS, assemble_form, embed_stage, geodesics_stage
+    space = matcher.space
+    radius = DEFAULT_RADIUS.get(space, math.inf)
+    surface = Surface(crop.vertices.astype(np.float64), crop.faces, albedo=crop.albedo,
+                      meta=dict(crop.meta.get("source", {})))
+    distances = geodesics_stage(surface)
+    embedding = embed_stage(distances, space=space, radius=radius, anchor=crop.landmarks.get("nose_tip"), check=False)
+    lip_cut = np.asarray(crop.meta.get("lip_cut", []), dtype=np.int64)
+    view = SimpleNamespace(surface=surface, landmarks=crop.landmarks, lip_cut=lip_cut, meta=crop.meta.get("crop", {}))
+    return assemble_form(view, SimpleNamespace(mouth_open=bool(crop.meta.get("mouth_open", False))), embedding,
+                         space=space, radius=radius, source_meta=surface.meta)
 
 
 def _matcher_dissimilarity(matcher: str) -> Dissimilarity:
-    from facescan.recognition.matchers import get_matcher  # H4's registry; imported late so the gallery stands alone
+    from facescan.recognition.matchers import get_matcher  # the matcher registry, imported late so the gallery stands alone
     return get_matcher(matcher).dissimilarity

@@ -104,7 +104,7 @@ def decode_and_triangulate(capture: Capture) -> RangeGrid:
 
 def surface_from_grid(grid: RangeGrid) -> Surface:
     """Range grid -> triangle mesh -> spike removal, hole filling, smoothing."""
-    from facescan.recognition.preprocess import clean
+    from facescan.recognition.clean import clean
 
     return clean(grid.to_surface())
 
@@ -256,11 +256,11 @@ class ScanStation:
     def __init__(self, rig, gallery_path: str | Path, *, spec: PatternSpec | None = None, matcher: str | None = None,
                  form_matcher: str | None = None, threshold: float | None = None, budgets: dict | None = None,
                  space: str = "r3", radius: float = math.inf, worker_niceness: int = WORKER_NICENESS):
-        from facescan.recognition.gallery import Gallery
+        from facescan.recognition.gallery import Gallery, gallery_location
         from facescan.recognition.matchers import get_matcher
 
         self.rig = rig
-        self.gallery_path = Path(gallery_path)
+        self.gallery_path = gallery_location(gallery_path)
         Gallery.open(self.gallery_path, create=True).close()  # refuse a non-gallery file now, not mid-scan
         self.spec = spec or default_spec(*rig.calibration.projector_size)
         self.space, self.radius = space, radius
@@ -316,7 +316,7 @@ class ScanStation:
                 if not name:
                     raise FacescanError("enroll needs a name")
                 gallery.enroll(name, [signature, *extra],
-                               form_meta={"n_points": int(form.n_points) if form is not None else None})
+                               form_meta={"n_points": int(form.n_points) if form is not None else None}, crop=form)
                 return {"action": "enroll", "verdict": "ENROLLED", "name": name, "score": 0.0,
                         "matcher": self.matcher_name}
             if len(gallery) == 0:

@@ -1,4 +1,5 @@
-"""Gallery: enroll / identify / verify on a real SQLite file, atomicity under failure and kill, bad files."""
+"""Gallery: enroll / identify / verify, atomicity under failure and kill, bad files: on a real SQLite file and a real
+PostgreSQL server (the same tests, parametrized by store; see gallery_fixtures)."""
 
 import os
 import signal
@@ -6,7 +7,6 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +14,8 @@ import pytest
 from facescan.errors import FacescanError
 from facescan.recognition.canonical import Signature
 from facescan.recognition.gallery import Gallery
-
-PROJECT = Path(__file__).resolve().parents[1]
+from gallery_fixtures import (execute_raw, gallery_location, gallery_rows, is_postgres, postgres_server,  # noqa: F401
+                              postgres_url)
 
 
 def euclidean(a, b):
@@ -27,8 +27,9 @@ def sig(values, matcher="test"):
 
 
 @pytest.fixture
-def gallery_path(tmp_path):
-    path = tmp_path / "g.sqlite"
+def gallery_path(gallery_location):
+    """A gallery of three people, once in each store (a file path or a postgresql:// URL)."""
+    path = gallery_location
     with Gallery.open(path, create=True) as g:
         g.enroll("alice", [sig([0, 0, 0]), sig([0.1, 0, 0])], form_meta={"space": "r3", "stress": 0.01})
         g.enroll("bob", [sig([5, 0, 0])])
@@ -37,7 +38,8 @@ def gallery_path(tmp_path):
 
 
 def snapshot(path):
-    return path.read_bytes()
+    """The bytes of an SQLite gallery, every row of a PostgreSQL one."""
+    return gallery_rows(path) if is_postgres(path) else path.read_bytes()
 
 
 def test_enroll_roundtrip_keeps_values_shape_and_meta(gallery_path):
@@ -49,9 +51,7 @@ def test_enroll_roundtrip_keeps_values_shape_and_meta(gallery_path):
         assert [s.values.tolist() for s in alice.signatures["test"]] == [[0, 0, 0], [0.1, 0, 0]]
         assert g.matchers() == ["other", "test"]
     # blobs are raw little-endian float64 with a JSON shape, not pickles
-    db = sqlite3.connect(gallery_path)
-    shape, blob = db.execute("SELECT shape, data FROM signatures WHERE matcher = 'other'").fetchone()
-    db.close()
+    [(shape, blob)] = execute_raw(gallery_path, "SELECT shape, data FROM signatures WHERE matcher = 'other'")
     assert shape == "[2]" and np.frombuffer(blob, "<f8").tolist() == [1.0, 2.0]
 
 
@@ -111,7 +111,6 @@ def test_failure_inside_enroll_leaves_gallery_as_it_was(gallery_path):
 def test_killed_enroll_leaves_gallery_as_it_was(gallery_path):
     script = textwrap.dedent(f"""
         import sys, time
-        sys.path.insert(0, {str(PROJECT)!r})
         import numpy as np
         from facescan.recognition.canonical import Signature
         from facescan.recognition.gallery import Gallery
@@ -132,14 +131,18 @@ def test_killed_enroll_leaves_gallery_as_it_was(gallery_path):
     finally:
         process.wait(timeout=30)
     assert process.returncode == -signal.SIGKILL
-    with Gallery.open(gallery_path) as g:  # SQLite rolls the hot journal back on open
+    # SQLite rolls the hot journal back on open; the PostgreSQL server aborts the dead session's transaction
+    if is_postgres(gallery_path):
+        assert snapshot(gallery_path) == before
+    with Gallery.open(gallery_path) as g:
         assert g.names() == ["alice", "bob", "carol"]
         g.enroll("eve", [sig([3, 3, 3])])
         assert g.identify(sig([3, 3, 3]), dissimilarity=euclidean)[0].name == "eve"
-    assert before  # the pre-kill file was a readable gallery too
-    db = sqlite3.connect(gallery_path)
-    assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-    db.close()
+    assert before  # the pre-kill gallery was a readable gallery too
+    if not is_postgres(gallery_path):
+        db = sqlite3.connect(gallery_path)
+        assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        db.close()
 
 
 @pytest.mark.parametrize("content", [b"", os.urandom(4096), b"SQLite format 3\x00" + b"\x00" * 20],
@@ -166,8 +169,9 @@ def test_sqlite_of_another_schema_is_refused_and_untouched(tmp_path):
     assert path.read_bytes() == before
 
 
-def test_half_written_gallery_is_refused(gallery_path, tmp_path):
-    with Gallery.open(gallery_path) as g:  # make it a few pages long
+def test_half_written_gallery_is_refused(tmp_path):
+    gallery_path = tmp_path / "g.sqlite"
+    with Gallery.open(gallery_path, create=True) as g:  # make it a few pages long
         g.enroll("big", [sig(np.arange(4000.0))])
     data = gallery_path.read_bytes()
     half = tmp_path / "half.sqlite"
@@ -179,18 +183,20 @@ def test_half_written_gallery_is_refused(gallery_path, tmp_path):
 
 
 def test_newer_format_version_is_refused(gallery_path):
-    db = sqlite3.connect(gallery_path)
-    db.execute("UPDATE facescan_gallery SET value = '99' WHERE key = 'format_version'")
-    db.commit()
-    db.close()
+    execute_raw(gallery_path, "UPDATE facescan_gallery SET value = '99' WHERE key = 'format_version'")
+    before = snapshot(gallery_path)
     with pytest.raises(FacescanError, match="version 99"):
         Gallery.open(gallery_path)
+    assert snapshot(gallery_path) == before
 
 
-def test_missing_gallery_without_create(tmp_path):
-    with pytest.raises(FacescanError, match="no gallery at"):
-        Gallery.open(tmp_path / "none.sqlite")
-    assert not (tmp_path / "none.sqlite").exists()
+def test_missing_gallery_without_create(gallery_location):
+    with pytest.raises(FacescanError, match="no gallery"):
+        Gallery.open(gallery_location)
+    if is_postgres(gallery_location):
+        assert execute_raw(gallery_location, "SELECT to_regnamespace('facescan')") == [(None,)]
+    else:
+        assert not gallery_location.exists()
 
 
 def test_verify_against_the_gallery_as_cohort(gallery_path):

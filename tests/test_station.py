@@ -21,7 +21,7 @@ def world(data_dir):
 
 
 def enroll_stream(world, gallery_path, faults, *, reply_timeout=1.0, retries=1, runs=2):
-    rig = EmulatedSerialRig(world, faults=faults, reply_timeout=reply_timeout, retries=retries, exposure_us=0)
+    rig = EmulatedSerialRig(world, faults=faults, reply_timeout=reply_timeout, retries=retries, exposure_us=1)
     log = TimingLog(None)
     try:
         with ScanStation(rig, gallery_path) as station:
@@ -122,7 +122,7 @@ def test_stages_far_inside_their_budgets_yield_to_those_near_theirs(world, tmp_p
 def decision_signatures(tmp_path_factory, data_dir):
     """Decision-matcher signatures of 4 subjects' neutral and expressive scans (virtual scanner, real crops)."""
     from facescan.station.station import DECISION_MATCHER
-    from facescan.geometry.surface import read_ply
+    from facescan.geometry.mesh_io import read_ply
     from facescan.recognition.canonize import canonize
     from facescan.recognition.matchers import get_matcher
     from facescan.sim.dataset import generate_dataset
