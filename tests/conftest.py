@@ -7,6 +7,10 @@ from scipy.spatial import Delaunay
 
 from facescan import settings
 
+# Fixtures of their own modules, shared by several test modules: a throwaway PostgreSQL server and the
+# gallery stores (gallery_fixtures), the emulated and the simulated AVR rig devices (rig_devices).
+pytest_plugins = ("gallery_fixtures", "rig_devices")
+
 # Expression weights of the model-face scans, by name.
 EXPRESSIONS = {
     "neutral": {},

@@ -13,7 +13,7 @@ from facescan.acquisition.serial_rig import SerialRig
 from facescan.calibration.model import save_calibration
 from facescan.sim import avr_board
 from facescan.sim.avr_board import AvrBoard, AvrBoardError, BoardObserver, SpoolFeeder, exposure_timing, read_pulses
-from rig_devices import RawLine, avr_build  # noqa: F401  (fixture)
+from rig_devices import RawLine
 
 PROJECTOR = (256, 192)
 

@@ -20,7 +20,6 @@ from facescan.errors import FacescanError
 from facescan.recognition.gallery import Gallery
 from facescan.station.batch import enroll_batch, read_batch
 from facescan.station.cli import main as facescan
-from gallery_fixtures import postgres_server, postgres_url  # noqa: F401
 
 FORM = dict(space="rigid", n_points=800)  # rigid crops keep the tests quick; the path is the same for every space
 CLI_FORM = ["--space", "rigid", "--points", "800"]

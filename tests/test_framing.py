@@ -6,7 +6,6 @@ from pathlib import Path
 import pytest
 
 from facescan.acquisition import framing as fr
-from rig_devices import avr_build, device  # noqa: F401  (fixtures)
 
 PROTOCOL = Path(fr.__file__).with_name("PROTOCOL.md").read_text()
 

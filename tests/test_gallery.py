@@ -14,8 +14,7 @@ import pytest
 from facescan.errors import FacescanError
 from facescan.recognition.canonical import Signature
 from facescan.recognition.gallery import Gallery
-from gallery_fixtures import (execute_raw, gallery_location, gallery_rows, is_postgres, postgres_server,  # noqa: F401
-                              postgres_url)
+from gallery_fixtures import execute_raw, gallery_rows, is_postgres
 
 
 def euclidean(a, b):

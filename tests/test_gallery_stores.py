@@ -16,8 +16,7 @@ import pytest
 from facescan.errors import FacescanError
 from facescan.recognition.canonical import Signature
 from facescan.recognition.gallery import GALLERY_VERSION, Gallery, StoredCrop
-from gallery_fixtures import (admin_execute, execute_raw, gallery_location, gallery_rows, is_postgres,  # noqa: F401
-                              new_role, postgres_server, postgres_url, unique_role, with_role)
+from gallery_fixtures import admin_execute, execute_raw, gallery_rows, is_postgres, new_role, unique_role, with_role
 
 NOBODY = 65534
 

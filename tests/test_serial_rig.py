@@ -10,7 +10,7 @@ from facescan.acquisition import framing as fr
 from facescan.acquisition.serial_rig import RigError, SerialRig, probe
 from facescan.sim.avr_board import CableFaults, FaultyCable, write_raw
 from facescan.sim.firmware import FaultPlan, FirmwareServer, FirmwareState
-from rig_devices import RawLine, avr_build, device, nak_code  # noqa: F401  (fixtures)
+from rig_devices import RawLine, nak_code
 
 
 def run_sequence(rig, count=6):
