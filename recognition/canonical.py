@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -105,12 +107,11 @@ class CanonicalForm:
 
     @classmethod
     def load(cls, path: str | Path) -> "CanonicalForm":
-        arrays, header = _load_npz(path, "facescan-canonical-form")
-        radius = header["radius"]
-        return cls(points=arrays["points"], faces=arrays["faces"], space=header["space"],
-                   radius=math.inf if radius is None else radius, surface_points=arrays["surface_points"],
-                   albedo=arrays.get("albedo"), landmarks=header["landmarks"], stress=header["stress"],
-                   iterations=header["iterations"], meta=header["meta"])
+        """Read a form written by `save`, every field checked first (FacescanError naming the file and the field)."""
+        path = Path(path)
+        arrays = _read_npz(path, FORM_ARRAYS, "facescan-canonical-form")
+        header = _check_header(path, arrays.pop("header"), "facescan-canonical-form")
+        return cls(**_form_fields(path, arrays, header))
 
 
 @dataclass
@@ -141,8 +142,16 @@ class Signature:
 
     @classmethod
     def load(cls, path: str | Path) -> "Signature":
-        arrays, header = _load_npz(path, "facescan-signature")
-        return cls(matcher=header["matcher"], values=arrays["values"], meta=header["meta"])
+        """Read a signature written by `save`, every field checked first (FacescanError naming the file and the field)."""
+        path = Path(path)
+        arrays = _read_npz(path, SIGNATURE_ARRAYS, "facescan-signature")
+        header = _check_header(path, arrays.pop("header"), "facescan-signature")
+        matcher = _field(path, header, "matcher", str)
+        meta = _field(path, header, "meta", dict)
+        values = arrays["values"]
+        if not np.isfinite(values).all():
+            raise _damaged(path, "values", "holds NaN or infinite values")
+        return cls(matcher=matcher, values=values, meta=meta)
 
 
 def _save_npz(path: str | Path, arrays: dict) -> Path:
@@ -156,18 +165,144 @@ def _save_npz(path: str | Path, arrays: dict) -> Path:
     return path
 
 
-def _load_npz(path: str | Path, expected_format: str) -> tuple[dict, dict]:
-    path = Path(path)
+# The arrays of each file kind: name -> (dtype kinds accepted, number of dimensions, required).
+_NUMBER = "fiu"
+FORM_ARRAYS = {"points": (_NUMBER, 2, True), "faces": ("iu", 2, True), "surface_points": (_NUMBER, 2, True),
+               "albedo": (_NUMBER, 1, False), "header": ("U", 0, True)}
+SIGNATURE_ARRAYS = {"values": (_NUMBER, 1, True), "header": ("U", 0, True)}
+# A form of the default 2500 points is about 0.3 MB; a member claiming more than this is damaged, not large.
+MAX_ARRAY_BYTES = 256 * 2 ** 20
+_ZIP_MAGIC, _NPY_MAGIC = b"PK\x03\x04", b"\x93NUMPY"
+_READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, NotImplementedError, RuntimeError)
+
+
+def _damaged(path: Path, field_name: str, what: str) -> FacescanError:
+    return FacescanError(f"{path}: '{field_name}' {what}: the file is damaged or not written by facescan; "
+                         "make it again (facescan canonize)")
+
+
+def _read_npz(path: Path, expected: dict, kind: str) -> dict[str, np.ndarray]:
+    """The arrays of an .npz file, each member's header (dtype, shape, size) checked before its data is read."""
     if not path.is_file():
-        raise FacescanError(f"no file at {path}")
+        raise FacescanError(f"no file at {path}" + (" (it is a folder)" if path.is_dir() else "")
+                            + f": give a {kind} file (.npz)")
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic.startswith(_NPY_MAGIC):
+        raise FacescanError(f"{path} is a single NumPy array (.npy), not a {kind} archive (.npz): "
+                            "give the .npz file facescan wrote")
+    if not magic.startswith(_ZIP_MAGIC):
+        raise FacescanError(f"{path} is not a {kind} file (not an .npz archive; empty or truncated?): "
+                            "give the .npz file facescan wrote")
+    arrays = {}
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in data.files}
-        header = json.loads(str(arrays.pop("header")))
-    except (ValueError, KeyError, OSError, json.JSONDecodeError) as error:
-        raise FacescanError(f"{path} is not a {expected_format} file ({error})") from None
-    if header.get("format") != expected_format:
-        raise FacescanError(f"{path} holds {header.get('format')!r}, expected {expected_format!r}")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise FacescanError(f"{path} has format version {header.get('format_version')}, this facescan reads {FORMAT_VERSION}")
-    return arrays, header
+        with zipfile.ZipFile(path) as archive:
+            members = {info.filename: info for info in archive.infolist()}
+            for name, (kinds, ndim, required) in expected.items():
+                info = members.get(name + ".npy")
+                if info is None:
+                    if required:
+                        raise _damaged(path, name, "is missing")
+                    continue
+                with archive.open(info) as member:
+                    arrays[name] = _read_member(path, name, member, info.file_size, kinds, ndim)
+    except FacescanError:
+        raise
+    except RecursionError:
+        raise FacescanError(f"{path} is not a {kind} file (its structure is nested absurdly deep)") from None
+    except _READ_ERRORS as error:
+        raise FacescanError(f"{path} is not a readable {kind} file, truncated or damaged ({error}): "
+                            "make it again") from None
+    return arrays
+
+
+def _read_member(path: Path, name: str, member, size: int, kinds: str, ndim: int) -> np.ndarray:
+    """One .npy member: its header checked against `kinds` and `ndim`, its stated size against the archive's."""
+    version = np.lib.format.read_magic(member)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(member)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(member)
+    else:
+        raise _damaged(path, name, f"has NumPy format version {version}, facescan writes 1.0")
+    if dtype.hasobject or dtype.kind not in kinds or dtype.fields is not None or dtype.subdtype is not None:
+        raise _damaged(path, name, f"has type {dtype}, expected {'text' if kinds == 'U' else 'numbers'}")
+    if len(shape) != ndim:
+        raise _damaged(path, name, f"has shape {shape}, expected {ndim} dimension{'s' if ndim != 1 else ''}")
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > MAX_ARRAY_BYTES or nbytes != size - member.tell():
+        raise _damaged(path, name, f"states {nbytes} bytes of data but the archive holds {size - member.tell()}")
+    data = bytearray(member.read(nbytes))
+    if len(data) != nbytes:
+        raise _damaged(path, name, "is truncated")
+    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+
+
+def _check_header(path: Path, header: np.ndarray, kind: str) -> dict:
+    """The JSON header of a form or signature file, its format and version checked."""
+    try:
+        doc = json.loads(str(header[()]))
+    except (ValueError, RecursionError) as error:
+        raise _damaged(path, "header", f"is not JSON ({error})") from None
+    if not isinstance(doc, dict):
+        raise _damaged(path, "header", f"is a JSON {type(doc).__name__}, expected an object")
+    if doc.get("format") != kind:
+        raise FacescanError(f"{path} holds {doc.get('format')!r}, expected {kind!r}")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise FacescanError(f"{path} has format version {doc.get('format_version')}, this facescan reads "
+                            f"{FORMAT_VERSION}: make it again with this facescan")
+    return doc
+
+
+def _field(path: Path, header: dict, name: str, kind, *, nullable: bool = False):
+    """header[name] if it is of type `kind` (bool never counts as a number), or null if `nullable`."""
+    if name not in header:
+        raise _damaged(path, name, "is missing from the header")
+    value = header[name]
+    if value is None and nullable:
+        return None
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
+        names = " or ".join(k.__name__ for k in kinds)
+        raise _damaged(path, name, f"is {type(value).__name__} {value!r:.40}, expected {names}")
+    return value
+
+
+def _form_fields(path: Path, arrays: dict, header: dict) -> dict:
+    """The CanonicalForm constructor's arguments from a form file's checked arrays and header."""
+    space = _field(path, header, "space", str)
+    if space not in SPACES:
+        raise _damaged(path, "space", f"is {space!r}, expected one of {sorted(SPACES)}")
+    radius = _field(path, header, "radius", (int, float), nullable=True)
+    if radius is not None and not (math.isfinite(radius) and radius > 0):
+        raise _damaged(path, "radius", f"is {radius}, expected a sphere radius > 0 mm (or null for Euclidean)")
+    if radius is None and space in ("s3", "s2"):
+        raise _damaged(path, "radius", f"is missing: a form in {space} lies on a sphere of stated radius")
+    points, faces, surface = arrays["points"], arrays["faces"], arrays["surface_points"]
+    n = len(points)
+    if points.shape[1] != SPACES[space]:
+        raise _damaged(path, "points", f"has shape {points.shape}, a form in {space} has (n, {SPACES[space]})")
+    if surface.shape != (n, 3):
+        raise _damaged(path, "surface_points", f"has shape {surface.shape}, expected ({n}, 3)")
+    if faces.shape[1] != 3:
+        raise _damaged(path, "faces", f"has shape {faces.shape}, expected (m, 3) triangles")
+    if faces.size and (faces.min() < 0 or faces.max() >= n):
+        raise _damaged(path, "faces", f"index points outside 0..{n - 1}")
+    for name, values in (("points", points), ("surface_points", surface)):
+        if not np.isfinite(values).all():
+            raise _damaged(path, name, "holds NaN or infinite coordinates")
+    albedo = arrays.get("albedo")
+    if albedo is not None and albedo.shape != (n,):
+        raise _damaged(path, "albedo", f"has shape {albedo.shape}, expected ({n},)")
+    landmarks = _field(path, header, "landmarks", dict)
+    for name, index in landmarks.items():
+        if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < n:
+            raise _damaged(path, "landmarks", f"gives {name!r} the index {index!r:.40}, expected 0..{n - 1}")
+    stress = _field(path, header, "stress", (int, float), nullable=True)
+    iterations = _field(path, header, "iterations", int)
+    if iterations < 0:
+        raise _damaged(path, "iterations", f"is {iterations}, expected >= 0")
+    return dict(points=points, faces=faces, space=space, radius=math.inf if radius is None else radius,
+                surface_points=surface, albedo=albedo, landmarks=landmarks,
+                stress=math.nan if stress is None else stress, iterations=iterations,
+                meta=_field(path, header, "meta", dict))

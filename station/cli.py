@@ -22,8 +22,8 @@ from facescan import __version__
 from facescan.errors import FacescanError
 # Building the parser is all `facescan --help` does: a command module imports numpy, OpenCV or Mitsuba
 # inside its command functions, not at its top or in its `register`.
-from facescan.station.commands import (calibrate, demo, evaluation, reconstruct, recognition, reports, scanner, sim,
-                                       sweep)
+from facescan.station.commands import (calibrate, calibration_files, demo, evaluation, reconstruct, recognition,
+                                       reports, scanner, sim, sweep)
 
 COMMAND_MODULES = (
     sim,          # sim dataset, sim scan, sim calib-target, sim firmware
@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     sweep,        # sweep
     reconstruct,  # reconstruct
     calibrate,    # calibrate
+    calibration_files,  # calibration convert
     scanner,      # scan, stream, console, rig probe
     reports,      # report timing
 )
@@ -41,6 +42,7 @@ GROUPS = {
     "sim": "simulated subjects, datasets and the simulated rig",
     "rig": "the scanner hardware: probe a controller on a serial line",
     "report": "reports from run logs",
+    "calibration": "calibration files: convert another tool's calibration to facescan's YAML",
 }
 
 

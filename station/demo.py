@@ -38,8 +38,10 @@ def check_demo_folder(out_dir: str | Path, *, force: bool = False) -> None:
     out_dir = Path(out_dir)
     found = [out_dir / name for name in (GALLERY_FILE, LOG_FILE) if (out_dir / name).exists()]
     if found and not force:
-        raise FacescanError(f"{' and '.join(str(p) for p in found)} already exist{'s' if len(found) == 1 else ''}: "
-                            "the demo would replace them; choose another --out folder or pass --force")
+        one = len(found) == 1
+        raise FacescanError(f"{' and '.join(str(p) for p in found)} already exist{'s' if one else ''} "
+                            f"({out_dir}): the demo would replace {'it' if one else 'them'}; choose another --out "
+                            "folder or pass --force to replace")
 
 
 def run_demo(out_dir: str | Path, *, subjects=SUBJECTS, expressions=PROBE_EXPRESSIONS, resolution=(640, 480),

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import html
 import json
+import math
 from pathlib import Path
 from typing import Iterable
 
@@ -31,25 +32,91 @@ PAPER_STAGE_SECONDS = {
 PAPER_TOTAL_SECONDS = 5.0
 
 
+# The fields `summarize` reads from each record type: name -> accepted JSON types (None: null allowed).
+_NUMBER = (int, float)
+RECORD_FIELDS = {
+    "run": {"run": (str,), "mode": (str,)},
+    "summary": {"run": (str,), "scans": (int,), "ok": (int,), "seconds": _NUMBER,
+                "throughput_scans_per_s": (*_NUMBER, None)},
+    "stage": {"run": (str,), "scan": (int,), "stage": (str,), "status": (str,), "seconds": _NUMBER,
+              "overrun": (bool,), "budget_s": (*_NUMBER, None)},
+    "scan": {"run": (str,), "scan": (int,), "status": (str,), "latency_s": _NUMBER},
+}
+OPTIONAL_FIELDS = {
+    "run": {"machine": (dict,), "budgets_s": (dict,), "stages": (list,), "worker_processes": (list,)},
+    "stage": {"cpu_s": (*_NUMBER, None), "transfer_s": (*_NUMBER, None), "where": (str,)},
+}
+
+
 def read_log(path: str | Path) -> list[dict]:
-    """The records of a JSON-lines run log; a torn last line (a run killed mid-write) is ignored."""
+    """The records of a JSON-lines run log, each checked for the fields the report reads.
+
+    A torn last line (a run killed mid-write) is ignored; anything else that is not a
+    record of 'facescan stream --log' raises FacescanError naming the line and the field.
+    """
     path = Path(path)
     if not path.is_file():
-        raise FacescanError(f"no run log at {path}")
+        raise FacescanError(f"no run log at {path}" + (" (it is a folder)" if path.is_dir() else "")
+                            + ": give the file written by 'facescan stream --log'")
     records = []
-    lines = path.read_text(encoding="utf-8").splitlines()
+    lines = path.read_bytes().split(b"\n")
+    while lines and not lines[-1].strip():
+        lines.pop()
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
+            record = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError, RecursionError):
             if number == len(lines):
                 break
-            raise FacescanError(f"{path}:{number} is not a JSON record: the log is corrupt") from None
+            raise FacescanError(f"{path}:{number} is not a JSON record: the log is corrupt; "
+                                "give the file written by 'facescan stream --log'") from None
+        records.append(_check_record(path, number, record))
     if not any(r.get("type") == "stage" for r in records):
         raise FacescanError(f"{path} holds no stage timing records: is it a 'facescan stream --log' file?")
     return records
+
+
+def _check_record(path: Path, number: int, record) -> dict:
+    """`record` if it is a JSON object whose known fields have the types the report reads."""
+    where = f"{path}:{number}"
+    if not isinstance(record, dict):
+        raise FacescanError(f"{where} is a JSON {type(record).__name__}, not a timing record: the log is corrupt "
+                            "or not from 'facescan stream --log'")
+    kind = record.get("type")
+    if not isinstance(kind, str):
+        raise FacescanError(f"{where}: a record whose 'type' is {kind!r:.40}, expected a name such as 'stage': "
+                            "the log was edited or is not from 'facescan stream --log'")
+    required = RECORD_FIELDS.get(kind, {})
+    for name, types in [*required.items(), *OPTIONAL_FIELDS.get(kind, {}).items()]:
+        if name not in record:
+            if name in required:
+                raise FacescanError(f"{where}: a '{kind}' record without '{name}': the log was edited or is not "
+                                    "from 'facescan stream --log'")
+            continue
+        if not _has_type(record[name], types):
+            raise FacescanError(f"{where}: '{name}' of a '{kind}' record is {record[name]!r:.40}, expected "
+                                f"{' or '.join('null' if t is None else t.__name__ for t in types)}: the log was edited "
+                                "or is corrupt")
+    for name in ("stages", "worker_processes"):
+        if kind == "run" and not all(isinstance(item, str) for item in record.get(name, [])):
+            raise FacescanError(f"{where}: '{name}' of a 'run' record must list stage names: the log was edited "
+                                "or is corrupt")
+    for name in ("seconds", "latency_s", "budget_s", "cpu_s", "transfer_s"):
+        value = record.get(name) if name in required or name in OPTIONAL_FIELDS.get(kind, {}) else None
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise FacescanError(f"{where}: '{name}' of a '{kind}' record is {value}, expected seconds >= 0: "
+                                "the log is corrupt")
+    return record
+
+
+def _has_type(value, types) -> bool:
+    if value is None:
+        return None in types
+    if isinstance(value, bool):  # JSON true/false is not a number
+        return bool in types
+    return isinstance(value, tuple(t for t in types if t is not None))
 
 
 def summarize(records: list[dict], *, runs: Iterable[str] | None = None) -> dict:

@@ -29,7 +29,7 @@ def test_the_tree_has_every_command():
     leaves = {" ".join(p) for p in PATHS if p}
     expected = {"sim", "sim dataset", "sim scan", "sim calib-target", "sim firmware", "canonize", "enroll", "identify",
                 "verify", "eval", "sweep", "demo", "reconstruct", "calibrate", "scan", "stream", "console", "rig",
-                "rig probe", "report", "report timing"}
+                "rig probe", "report", "report timing", "calibration", "calibration convert"}
     assert leaves == expected
 
 

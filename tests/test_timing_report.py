@@ -48,6 +48,6 @@ def test_torn_last_line_is_ignored_but_corruption_inside_is_not(tmp_path):
 
 def test_log_without_stage_records_is_refused(tmp_path):
     path = tmp_path / "x.jsonl"
-    path.write_text('{"type": "run"}\n')
+    path.write_text('{"type": "run", "run": "r1", "mode": "streaming"}\n')
     with pytest.raises(FacescanError, match="no stage timing"):
         read_log(path)

@@ -172,6 +172,7 @@ def _check_input(text: str) -> None:
 def cmd_canonize(args) -> int:
     _check_form_options(args)
     _check_input(args.scan)
+    check_output_file(args.out, "--out")  # a folder is refused before '.npz' is added to its name
     target = check_output_file(_form_path(args.out), "--out")
     form = load_form(args.scan, **_form_args(args))
     clean_partials(target)

@@ -163,6 +163,8 @@ def _stream(args) -> int:
 def _console(args) -> int:
     seeds = parse_seeds(args.subject_seeds, "--subject-seeds")
     expressions = parse_names(args.expressions, "--expressions")
+    from facescan.station.commands.recognition import check_threshold
+    check_threshold(args.threshold)
 
     from facescan.station.console import CaptureConsole
     from facescan.station.station import ScanStation
