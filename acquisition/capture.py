@@ -17,8 +17,12 @@ Layout (written by the simulated rig, the calibration target and a real rig alik
 `read_capture` also reads folders from other tools that have no capture.json,
 when told their pattern set: ``patterns="opencv-graycode:1024x768"`` reads a
 folder like ``procam-graycode/capture_0`` (graycode_00.png .. graycode_41.png,
-OpenCV GrayCodePattern order, then white, then black), taking the PNG files
-in natural name order.
+OpenCV GrayCodePattern order, then white, then black) and
+``patterns="slstudio-gray:1824x1140"`` one of SLStudio's (frameSeq_0.bmp ..
+frameSeq_11.bmp), taking the image files (any type OpenCV reads, 8 or 16 bit)
+in natural name order, or those an explicit list or glob names.
+A capture.json's ``frame_roles`` may list the spec's frames in any order
+(reference frames first or last, say): the frames are read in that order.
 
 Reading checks what can be checked from the pixels, so a broken capture is
 refused with the reason instead of decoding into garbage: the frame count
@@ -35,7 +39,7 @@ import os
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -95,11 +99,12 @@ class Capture:
 
 
 # ------------------------------------------------------------------ checks
-def check_frames(frames: np.ndarray, spec: PatternSpec, *, source: str = "capture") -> None:
+def check_frames(frames: np.ndarray, spec: PatternSpec, *, source: str = "capture", order: bool = True) -> None:
     """Raise FacescanError if `frames` (K, H, W) in [0, 1] cannot be a capture of `spec`.
 
     Checks the count, that white is brighter than black, black or saturated
-    captures, and that every Gray (pattern, inverse) pair is complementary.
+    captures, that every Gray (pattern, inverse) pair is complementary, and
+    (`order`) the frame order (`facescan.acquisition.frame_order`).
     """
     frames = np.asarray(frames)
     if frames.ndim != 3:
@@ -111,56 +116,77 @@ def check_frames(frames: np.ndarray, spec: PatternSpec, *, source: str = "captur
             "pattern spec does not belong to this capture")
     if not np.isfinite(frames).all():
         raise FacescanError(f"{source}: frames contain NaN or infinite values")
-    white = frames[spec.white_index].astype(np.float32)
-    black = frames[spec.black_index].astype(np.float32)
-    contrast = white - black
-    if float(white.mean()) <= float(black.mean()):
-        raise FacescanError(
-            f"{source}: the white frame (#{spec.white_index}, mean {white.mean():.3f}) is not brighter than the black "
-            f"frame (#{spec.black_index}, mean {black.mean():.3f}): the frames are out of order or the projector "
-            "was off")
+    if order:
+        from facescan.acquisition.frame_order import check_frame_order
+
+        check_frame_order(frames, spec, source=source)
+    if spec.references:
+        white = frames[spec.white_index].astype(np.float32)
+        black = frames[spec.black_index].astype(np.float32)
+        contrast = white - black
+        if float(white.mean()) <= float(black.mean()):
+            raise FacescanError(
+                f"{source}: the white frame (#{spec.white_index}, mean {white.mean():.3f}) is not brighter than the "
+                f"black frame (#{spec.black_index}, mean {black.mean():.3f}): the frames are out of order or the "
+                "projector was off")
+        brightest = white
+    else:
+        from facescan.acquisition.decoding import phase_shadow
+
+        contrast = phase_shadow(frames.astype(np.float32, copy=False), spec)
+        brightest = frames[spec.phase_indices("columns" if spec.phase_sets("columns") else "rows")].max(axis=0)
+        black = None
     lit = contrast > LIT_THRESHOLD
     if lit.mean() < MIN_LIT_FRACTION:
         raise FacescanError(
-            f"{source}: the capture is black: only {lit.mean():.2%} of the pixels brighten under the white frame "
-            f"(max white - black {contrast.max():.4f}); check the projector, the lens cap and the exposure")
-    saturated = (white >= SATURATION_LEVEL) & lit
-    if saturated.sum() > MAX_SATURATED_FRACTION * lit.sum() or float((black >= SATURATION_LEVEL).mean()) > 0.5:
+            f"{source}: the capture is black: only {lit.mean():.2%} of the pixels brighten under the projector "
+            f"(max contrast {contrast.max():.4f}); check the projector, the lens cap and the exposure")
+    saturated = (brightest >= SATURATION_LEVEL) & lit
+    if saturated.sum() > MAX_SATURATED_FRACTION * lit.sum() or \
+            (black is not None and float((black >= SATURATION_LEVEL).mean()) > 0.5):
         raise FacescanError(
             f"{source}: the capture is saturated ({saturated.sum() / lit.sum():.0%} of the lit pixels are at full "
-            "scale in the white frame): shorten the exposure or dim the projector")
-    # A fixed subsample of the lit pixels is plenty for a median and keeps the check cheap.
-    flat = np.flatnonzero(lit)
-    sample = flat[:: max(1, len(flat) // 100_000)]
-    c = contrast.ravel()[sample]
-    w_plus_b = (white + black).ravel()[sample]
-    for axis in ("columns", "rows"):
-        for bit, (i, j) in enumerate(spec.gray_pairs(axis)):
-            mismatch = np.abs(frames[i].ravel()[sample] + frames[j].ravel()[sample] - w_plus_b) / c
-            med = float(np.median(mismatch))
-            if med > MAX_PAIR_MISMATCH:
-                raise FacescanError(
-                    f"{source}: frames #{i} and #{j} should be the Gray {axis} bit {bit} pattern and its inverse, "
-                    f"but they are not complementary (median |pattern + inverse - white - black| = {med:.2f} of the "
-                    "white-black contrast): frames are out of order, missing or from another capture")
-
+            "scale in the brightest frame): shorten the exposure or dim the projector")
+    if spec.references and spec.inverse_frames:
+        # A fixed subsample of the lit pixels is plenty for a median and keeps the check cheap.
+        flat = np.flatnonzero(lit)
+        sample = flat[:: max(1, len(flat) // 100_000)]
+        c = contrast.ravel()[sample]
+        w_plus_b = (white + black).ravel()[sample]
+        for axis in ("columns", "rows"):
+            for bit, (i, j) in enumerate(spec.gray_pairs(axis)):
+                mismatch = np.abs(frames[i].ravel()[sample] + frames[j].ravel()[sample] - w_plus_b) / c
+                med = float(np.median(mismatch))
+                if med > MAX_PAIR_MISMATCH:
+                    raise FacescanError(
+                        f"{source}: frames #{i} and #{j} should be the Gray {axis} bit {bit} pattern and its "
+                        f"inverse, but they are not complementary (median |pattern + inverse - white - black| = "
+                        f"{med:.2f} of the white-black contrast): frames are out of order, missing or from another "
+                        "capture")
 
 def _natural_key(path: Path):
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
 
 
-def _read_png(path: Path) -> np.ndarray:
-    """(H, W) float32 in [0, 1] from an 8- or 16-bit grayscale (or colour, averaged) image."""
+# Image types a foreign folder's frames may have (what OpenCV reads).
+IMAGE_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".pnm", ".jpg", ".jpeg", ".jp2", ".webp")
+
+
+def _read_image(path: Path) -> np.ndarray:
+    """(H, W) float32 in [0, 1] from an 8- or 16-bit (or float in [0, 1]) grayscale or colour (averaged) image."""
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise FacescanError(f"{path} could not be read as an image: the file is missing, truncated or not a PNG")
+        raise FacescanError(f"{path} could not be read as an image: the file is missing, truncated or of a type "
+                            "OpenCV does not read")
     if img.ndim == 3:
         img = img[..., :3].mean(axis=2).astype(img.dtype)
     if img.dtype == np.uint8:
         return img.astype(np.float32) / 255.0
     if img.dtype == np.uint16:
         return img.astype(np.float32) / 65535.0
-    raise FacescanError(f"{path} has pixel type {img.dtype}; expected 8- or 16-bit grayscale")
+    if img.dtype in (np.float32, np.float64) and np.nanmin(img) >= 0.0 and np.nanmax(img) <= 1.0:
+        return img.astype(np.float32)
+    raise FacescanError(f"{path} has pixel type {img.dtype}; expected 8- or 16-bit grayscale (or float in [0, 1])")
 
 
 def _stack(paths: list[Path], source: str) -> np.ndarray:
@@ -168,7 +194,7 @@ def _stack(paths: list[Path], source: str) -> np.ndarray:
     for p in paths:
         if not p.is_file():
             raise FacescanError(f"{source}: frame {p.name} is missing: the capture is incomplete")
-        images.append(_read_png(p))
+        images.append(_read_image(p))
     sizes = {im.shape for im in images}
     if len(sizes) > 1:
         first = images[0].shape
@@ -187,7 +213,7 @@ def _resolve_spec(patterns) -> PatternSpec | None:
 
 
 # ------------------------------------------------------------------ reading
-def read_capture(directory: str | Path, *, patterns=None, check: bool = True) -> Capture:
+def read_capture(directory: str | Path, *, patterns=None, check: bool = True, frames=None) -> Capture:
     """Load a capture directory (see module docstring).
 
     Parameters
@@ -201,6 +227,11 @@ def read_capture(directory: str | Path, *, patterns=None, check: bool = True) ->
         equal the stored spec.
     check : bool
         Run `check_frames` (default True).
+    frames : list of str, str or None
+        A foreign folder's frames: their file names in pattern order, or a glob
+        (e.g. ``"frameSeq_*.bmp"``) taken in natural name order. Default: every
+        image file of the folder, in natural order (of one image type, if the
+        folder mixes them and one type has the right count).
     """
     directory = Path(directory)
     if not directory.is_dir():
@@ -219,9 +250,6 @@ def read_capture(directory: str | Path, *, patterns=None, check: bool = True) ->
             raise FacescanError(f"{index} has format_version {doc.get('format_version')!r}; this facescan reads "
                                 f"version {CAPTURE_VERSION}")
         spec = PatternSpec.from_dict(doc.get("patterns"))
-        if given is not None and given != spec:
-            raise FacescanError(f"{source}: the capture was taken with pattern set {spec.to_dict()['name'] or spec} "
-                                f"but {patterns!r} was given: drop --patterns or use the capture's own")
         names = doc.get("frames")
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise FacescanError(f"{index} lacks the 'frames' list of file names")
@@ -230,44 +258,84 @@ def read_capture(directory: str | Path, *, patterns=None, check: bool = True) ->
                                 f"{spec.n_frames}: the pattern spec does not match the frames")
         roles = doc.get("frame_roles")
         if roles is not None and list(roles) != spec.frame_names():
-            bad = next(k for k, (a, b) in enumerate(zip(roles, spec.frame_names())) if a != b) \
-                if len(roles) == spec.n_frames else min(len(roles), spec.n_frames)
-            raise FacescanError(f"{source}: frame #{bad} is recorded as {roles[bad] if bad < len(roles) else 'nothing'!r} "
-                                f"but the spec expects {spec.frame_names()[bad]!r} there: frames are out of order")
-        frames = _stack([directory / n for n in names], source)
+            if sorted(roles) == sorted(spec.frame_names()) and len(set(roles)) == len(roles):
+                # Explicit roles in another order: the frames were taken in that order.
+                spec = replace(spec, order=tuple(roles))
+            else:
+                bad = next((k for k, (a, b) in enumerate(zip(roles, spec.frame_names())) if a != b),
+                           min(len(roles), spec.n_frames))
+                raise FacescanError(f"{source}: frame #{bad} is recorded as "
+                                    f"{roles[bad] if bad < len(roles) else 'nothing'!r}, which is not a frame of the "
+                                    f"pattern spec (it expects {', '.join(spec.frame_names()[:3])}, ...): "
+                                    "frame_roles must name each of the spec's frames once")
+        if given is not None and given != spec and replace(given, order=()) != replace(spec, order=()):
+            raise FacescanError(f"{source}: the capture was taken with pattern set {spec.name or spec} "
+                                f"but {patterns!r} was given: drop --patterns or use the capture's own")
+        frames_ = _stack([directory / n for n in names], source)
         gamma = float(doc.get("camera", {}).get("gamma", 1.0))
         if gamma != 1.0:
-            frames = np.power(frames, gamma, dtype=np.float32)
+            frames_ = np.power(frames_, gamma, dtype=np.float32)
         cam = doc.get("camera", {})
         if "width" in cam and "height" in cam and (int(cam["width"]), int(cam["height"])) != \
-                (frames.shape[2], frames.shape[1]):
+                (frames_.shape[2], frames_.shape[1]):
             raise FacescanError(f"{source}: capture.json says the camera is {cam['width']}x{cam['height']} but the "
-                                f"frames are {frames.shape[2]}x{frames.shape[1]}: wrong size")
+                                f"frames are {frames_.shape[2]}x{frames_.shape[1]}: wrong size")
         meta = dict(doc.get("meta", {}))
     else:
         if given is None:
             raise FacescanError(
                 f"{source} has no {CAPTURE_JSON}: it is not a facescan capture. If it holds frames from another "
-                "tool, name their pattern set, e.g. --patterns opencv-graycode:1024x768")
-        paths = sorted((p for p in directory.iterdir() if p.suffix.lower() == ".png"), key=_natural_key)
-        if len(paths) != given.n_frames:
-            raise FacescanError(
-                f"{source}: {len(paths)} PNG frames but pattern set {given.name or 'given'} has {given.n_frames} "
-                f"({2 * given.column_bits} column + {2 * given.row_bits} row Gray images, white, black"
-                f"{', phase' if given.phase_steps else ''}): frames are missing or the pattern set is wrong")
+                "tool, name their pattern set, e.g. --patterns opencv-graycode:1024x768 (see facescan reconstruct "
+                "--help for every preset)")
+        paths = foreign_frames(directory, given, frames)
         spec = given
-        frames = _stack(paths, source)
+        frames_ = _stack(paths, source)
         meta = {"source": source, "files": [p.name for p in paths]}
     if check:
-        check_frames(frames, spec, source=source)
+        check_frames(frames_, spec, source=source)
     calibration = None
     if (directory / CALIBRATION_FILE).is_file():
         calibration = load_calibration(directory / CALIBRATION_FILE)
-        check_calibration(calibration, frames.shape[2], frames.shape[1], spec)
+        check_calibration(calibration, frames_.shape[2], frames_.shape[1], spec)
     ground_truth = None
     if (directory / GROUND_TRUTH_FILE).is_file():
-        ground_truth = _read_ground_truth(directory / GROUND_TRUTH_FILE, frames.shape[1:])
-    return Capture(frames, spec, calibration, ground_truth, meta, directory)
+        ground_truth = _read_ground_truth(directory / GROUND_TRUTH_FILE, frames_.shape[1:])
+    return Capture(frames_, spec, calibration, ground_truth, meta, directory)
+
+
+def foreign_frames(directory: Path, spec: PatternSpec, frames=None) -> list[Path]:
+    """The frame files of a folder without capture.json, in pattern order (see `read_capture`)."""
+    source = str(directory)
+    if isinstance(frames, (list, tuple)):
+        paths = [directory / str(n) for n in frames]
+    else:
+        if frames is not None:
+            paths = sorted((p for p in directory.glob(str(frames)) if p.is_file()), key=_natural_key)
+            what = f"files matching {frames!r}"
+        else:
+            images = [p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+            by_type = {}
+            for p in images:
+                by_type.setdefault(p.suffix.lower().replace(".tiff", ".tif").replace(".jpeg", ".jpg"), []).append(p)
+            fitting = [group for group in by_type.values() if len(group) == spec.n_frames]
+            paths = sorted(fitting[0] if len(by_type) > 1 and len(fitting) == 1 else images, key=_natural_key)
+            kinds = "/".join(sorted(k.lstrip(".").upper() for k in by_type)) or "image"
+            what = f"{kinds} frames"
+        if len(paths) != spec.n_frames:
+            parts = []
+            if spec.references:
+                parts.append("white, black")
+            if spec.column_bits or spec.row_bits:
+                per = 2 if spec.inverse_frames else 1
+                parts.append(f"{per * spec.column_bits} column + {per * spec.row_bits} row Gray images")
+            if spec.phase_steps:
+                n_phase = spec.n_frames - (2 if spec.references else 0) - \
+                    (2 if spec.inverse_frames else 1) * (spec.column_bits + spec.row_bits)
+                parts.append(f"{n_phase} phase images")
+            raise FacescanError(
+                f"{source}: {len(paths)} {what} but pattern set {spec.name or 'given'} has {spec.n_frames} "
+                f"({', '.join(parts)}): frames are missing or the pattern set is wrong")
+    return paths
 
 
 def check_calibration(calib: RigCalibration, width: int, height: int, spec: PatternSpec) -> None:

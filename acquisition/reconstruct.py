@@ -11,6 +11,8 @@ ground truth (simulated rigs) the report also measures the error against it:
   true range, positive = measured too far);
 - ``object_valid_fraction``: valid pixels among those that see the object and
   are lit by the projector (white - black above the decoder's shadow threshold).
+
+Every report has ``lit_valid_fraction``: valid pixels among the lit ones.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from facescan.acquisition.capture import Capture, check_calibration, read_captur
 from facescan.acquisition.decoding import Decoded, decode
 from facescan.geometry.surface import RangeGrid, Surface
 from facescan.acquisition.triangulation import triangulate
-from facescan.calibration.model import RigCalibration, load_calibration
+from facescan.calibration.formats import load_any_calibration
+from facescan.calibration.model import RigCalibration
 from facescan.errors import FacescanError
 
 # Fewer valid pixels than this fraction of the image: nothing worth meshing was scanned.
@@ -66,7 +69,9 @@ def _resolve_calibration(calib, capture: Capture) -> RigCalibration:
                                 "(make it with `facescan calibrate`)")
         calib = capture.calibration
     elif not isinstance(calib, RigCalibration):
-        calib = load_calibration(calib)
+        # Any known layout (facescan, SLStudio, OpenCV stereo); sizes the file lacks come from the capture.
+        calib = load_any_calibration(calib, camera_size=capture.camera_size,
+                                     projector_size=capture.spec.projector_size)
     W, H = capture.camera_size
     check_calibration(calib, W, H, capture.spec)
     return calib
@@ -74,7 +79,8 @@ def _resolve_calibration(calib, capture: Capture) -> RigCalibration:
 
 def reconstruct(capture: str | Path | Capture, calib: RigCalibration | str | Path | None = None, *,
                 patterns=None, method: str = "column", decode_options: dict | None = None,
-                max_edge_mm: float | None = None, rays: np.ndarray | None = None) -> tuple[Surface, dict]:
+                max_edge_mm: float | None = None, rays: np.ndarray | None = None,
+                frames=None) -> tuple[Surface, dict]:
     """Scan to surface.
 
     Parameters
@@ -93,6 +99,8 @@ def reconstruct(capture: str | Path | Capture, calib: RigCalibration | str | Pat
         Longest mesh edge kept (default: RangeGrid.to_surface's depth-jump rule).
     rays : (H, W, 3) float64, optional
         Precomputed `camera_rays(calib)`.
+    frames : list of str or glob, optional
+        Frame files of a folder without capture.json (`read_capture`).
 
     Returns
     -------
@@ -105,7 +113,7 @@ def reconstruct(capture: str | Path | Capture, calib: RigCalibration | str | Pat
     timings = {}
     t0 = time.perf_counter()
     if not isinstance(capture, Capture):
-        capture = read_capture(capture, patterns=patterns)
+        capture = read_capture(capture, patterns=patterns, frames=frames)
         timings["read"] = time.perf_counter() - t0
     calib = _resolve_calibration(calib, capture)
     t = time.perf_counter()
@@ -125,6 +133,7 @@ def reconstruct(capture: str | Path | Capture, calib: RigCalibration | str | Pat
     surface = grid.to_surface(max_edge_mm=max_edge_mm)
     timings["mesh"] = time.perf_counter() - t
     seconds = timings["decode"] + timings["triangulate"] + timings["mesh"]
+    lit_pixels = decoded.diagnostics["reason"] & 1 == 0
     report = {
         "capture": str(capture.path) if capture.path else None,
         "patterns": capture.spec.name or None,
@@ -137,6 +146,7 @@ def reconstruct(capture: str | Path | Capture, calib: RigCalibration | str | Pat
         "timings": timings,
         "rejected": decoded.diagnostics["counts"],
         "noise_sigma": decoded.diagnostics["noise_sigma"],
+        "lit_valid_fraction": float(grid.valid.sum() / max(int(lit_pixels.sum()), 1)),
     }
     if capture.ground_truth is not None:
         lit = decoded.diagnostics["reason"] & 1 == 0

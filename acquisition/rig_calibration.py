@@ -76,8 +76,9 @@ def observe_capture(capture_dir: str | Path, board: BoardSpec, *, patterns=None,
                             "needs rows too: capture the board with a pattern set that codes rows")
     decoded = decode(capture.frames, spec, **(decode_options or {}))
     camera_size = capture.camera_size
-    frames_white = capture.frames[spec.white_index].copy()
-    del capture  # the frame stack is large (a copy of the white frame and the decoded maps are all that is kept)
+    # The white frame, or for codes without one (phase only) the phase mean: the board under even light either way.
+    frames_white = decoded.texture
+    del capture  # the frame stack is large (the texture and the decoded maps are all that is kept)
     # Among pixels whose code was read cleanly (lit, every Gray bit distinct), those outside the projector.
     reason = decoded.diagnostics["reason"]
     clean = (reason & (REASON_SHADOW | REASON_CONTRAST)) == 0

@@ -17,7 +17,8 @@ distortion models on both sides. Two methods:
     decoded (column, row): the midpoint of their closest approach. Needs rows.
 
 Both are vectorized: per-pixel kernels compiled with numba (cached), run on row bands in threads.
-`triangulate` then drops "flying pixels" that straddle depth jumps (`reject_depth_edges`).
+`triangulate` then drops "flying pixels" that straddle depth jumps (`reject_depth_edges`) and border
+points the surface beside them does not support (`reject_unsupported`).
 Lens undistortion inverts OpenCV's model (k1 k2 p1 p2 k3 k4 k5 k6 s1..s4) by
 Newton's method to ~1e-15 in normalized coordinates, where cv2.undistortPoints
 by default stops after 5 fixed-point steps; so the known-answer tests recover
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import functools
 
+import cv2
 import numba
 import numpy as np
 
@@ -361,9 +363,192 @@ def _edges_kernel(points, valid, limit_per_mm, floor, out):
             out[r, c] = keep
 
 
+# Flying pixels: a jump of this many pixel footprints is no surface (~89 deg from facing the camera).
+MAX_SLOPE = 40.0
+# Gross-outlier limits (`reject_unsupported`), lengths in pixel footprints (range / fx: 0.7 mm at 680 mm for a
+# 640x480 camera of 28 deg), chosen on eight Mitsuba faces with strong expressions and checked on others by
+# `nice python benchmarks/bench_codecs.py --skip accuracy,speed,slstudio --subjects 2` (no point > 2 mm there).
+STEP_FOOTPRINTS = 4.0        # a range step to a neighbour this large ...
+STEP_SLOPE_FACTOR = 4.0      # ... and this many times the surface's step on either side is a discontinuity
+DIM_BORDER_RATIO = 0.5       # a border pixel below this share of its inner neighbour's white - black is mixed
+LINE_FOOTPRINTS = 2.0        # a border pixel must continue the line through its two inner neighbours this well
+NOISE_FACTOR = 5.0           # every limit above is at least this many standard deviations of its noise
+MIN_ISLAND = 16              # fewer pixels than this, cut off from the rest, are dropped
+
+
+def range_noise(points: np.ndarray, valid: np.ndarray) -> float:
+    """Robust standard deviation of one pixel's range noise, mm, from second differences along rows.
+
+    r(c - 1) - 2 r(c) + r(c + 1) cancels any locally linear surface and has
+    6 times one pixel's noise variance; the median ignores the few pixels
+    where the surface curves sharply.
+    """
+    return _noise_of(_padded_ranges(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(valid)))
+
+
+_PAD = 2    # the outlier tests look two pixels out
+# The noise estimate's median is taken over at most about this many second differences (a fair subsample).
+_NOISE_SAMPLES = 20_000
+
+
+@numba.njit(cache=True, nogil=True)
+def _padded_ranges(points, valid):
+    H, W = valid.shape
+    rng = np.full((H + 2 * _PAD, W + 2 * _PAD), np.nan)
+    for r in range(H):
+        for c in range(W):
+            if valid[r, c]:
+                rng[r + _PAD, c + _PAD] = np.sqrt(points[r, c, 0] ** 2 + points[r, c, 1] ** 2 + points[r, c, 2] ** 2)
+    return rng
+
+
+@numba.njit(cache=True, nogil=True)
+def _noise_of(rng):
+    H, W = rng.shape
+    stride = max(1, int(np.sqrt((H * W) / _NOISE_SAMPLES)))
+    d2 = np.empty(((H // stride + 1) * (W // stride + 1)))
+    n = 0
+    for r in range(0, H, stride):
+        for c in range(1, W - 1, stride):
+            v = rng[r, c - 1] - 2.0 * rng[r, c] + rng[r, c + 1]
+            if not np.isnan(v):
+                d2[n] = abs(v)
+                n += 1
+    if n < 100:
+        return 0.0
+    return 1.4826 * np.median(d2[:n]) / np.sqrt(6.0)
+
+
+def reject_unsupported(points: np.ndarray, valid: np.ndarray, *, pixel_angle: float, shadow: np.ndarray | None = None,
+                       noise_mm: float | None = 0.0, line_test: bool = True, step_footprints: float = STEP_FOOTPRINTS,
+                       step_slope_factor: float = STEP_SLOPE_FACTOR, line_footprints: float = LINE_FOOTPRINTS,
+                       dim_border_ratio: float = DIM_BORDER_RATIO, min_island: int = MIN_ISLAND,
+                       min_step_mm: float = 0.0) -> np.ndarray:
+    """Valid mask without the points that the surface next to them does not support (gross outliers).
+
+    A pixel straddling a depth discontinuity (a lip over the chin, an eyelid, a
+    silhouette at grazing incidence) sees two surfaces, or a whole slope, at
+    once; its range lands on one side or between, several mm from the ray's
+    true point, yet close enough to its neighbours for `reject_depth_edges`.
+    In this order:
+
+    - discontinuity: a step to a neighbour larger than `step_footprints` pixel
+      footprints and larger than `step_slope_factor` times the surface's step
+      on either side of it along the same line (a smooth surface, however
+      steep, changes its slope gradually), noise allowed for; both pixels
+      beside the step go;
+    - mixed pixel at a border: facing a missing neighbour, its white - black
+      (`shadow`) is below `dim_border_ratio` of the neighbour on the other side,
+      so part of its footprint is off the surface or in the projector's shadow;
+    - a strip one pixel thin (both left and right, or both upper and lower,
+      neighbours invalid) has no surface on either side to agree with;
+    - a border pixel must continue the line of the range through its two
+      neighbours on the other side within `line_footprints` pixel footprints
+      (or the noise; `line_test` False skips this and the thin-strip test, for
+      Gray code alone, whose range steps by whole stripes);
+    - an island of fewer than `min_island` pixels (8-connected) left over
+      beside a silhouette has no surface around it to agree with.
+
+    Parameters
+    ----------
+    points : (H, W, 3) float64 mm; valid : (H, W) bool
+    pixel_angle : float
+        Angle one pixel subtends, rad (1 / fx): a footprint is range x pixel_angle.
+    shadow : (H, W) float or None
+        White - black (`Decoded.diagnostics['shadow']`); None skips the mixed-pixel test.
+    noise_mm : float or None
+        One pixel's range noise; None estimates it from the data (`range_noise`).
+    min_step_mm : float
+        Steps up to this are never a discontinuity (Gray code alone: its range steps by whole stripes).
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    out = np.empty_like(valid)
+    sh = np.zeros((1, 1), np.float32) if shadow is None else np.ascontiguousarray(shadow, np.float32)
+    rng = _padded_ranges(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(valid))
+    noise = NOISE_FACTOR * float(_noise_of(rng) if noise_mm is None else noise_mm)
+    _support_kernel(rng, sh, shadow is not None,
+                    float(step_footprints * pixel_angle), float(step_slope_factor),
+                    max(noise * np.sqrt(2.0), float(min_step_mm)),
+                    float(dim_border_ratio), bool(line_test), float(line_footprints * pixel_angle),
+                    noise * np.sqrt(6.0), out)
+    if min_island > 1 and out.any():
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(out.view(np.uint8), connectivity=8)
+        small = stats[:, cv2.CC_STAT_AREA] < min_island
+        small[0] = False        # the background
+        if small[1:].any():
+            out &= ~small[labels]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _support_kernel(rng, shadow, use_shadow, step_per_mm, step_factor, step_noise, dim_ratio, use_line, line_per_mm,
+                    line_noise, out):
+    H, W = out.shape
+    P = _PAD
+    # Discontinuities and mixed border pixels, judged on the same mask.
+    first = np.full((H + 2 * P, W + 2 * P), np.nan)
+    for r in range(P, H + P):
+        for c in range(P, W + P):
+            v = rng[r, c]
+            if np.isnan(v):
+                continue
+            keep = True
+            for dr in range(-1, 2):
+                for dc in range(-1, 2):
+                    if dr == 0 and dc == 0:
+                        continue
+                    a, a2, b = rng[r + dr, c + dc], rng[r + 2 * dr, c + 2 * dc], rng[r - dr, c - dc]
+                    # The surface's slope on either side of the step (the flatter one): a step far steeper
+                    # than either side is a discontinuity, whichever side the pixel is on.
+                    slope = np.inf
+                    if not np.isnan(a2):
+                        slope = abs(a - a2)
+                    if not np.isnan(b):
+                        slope = min(slope, abs(v - b))
+                    if not np.isnan(a) and slope < np.inf:
+                        step = abs(v - a)
+                        if step > max(step_per_mm * v, step_noise) and step > step_factor * slope + step_noise:
+                            keep = False
+                    if use_shadow and np.isnan(a):
+                        ri, ci = r - dr - P, c - dc - P
+                        if 0 <= ri < H and 0 <= ci < W and shadow[r - P, c - P] < dim_ratio * shadow[ri, ci]:
+                            keep = False
+            if keep:
+                first[r, c] = v
+    # Thin strips next, so the line test sees the region without them.
+    kept = np.full((H + 2 * P, W + 2 * P), np.nan)
+    for r in range(P, H + P):
+        for c in range(P, W + P):
+            v = first[r, c]
+            if np.isnan(v):
+                continue
+            if use_line and ((np.isnan(first[r, c - 1]) and np.isnan(first[r, c + 1])) or
+                             (np.isnan(first[r - 1, c]) and np.isnan(first[r + 1, c]))):
+                continue
+            kept[r, c] = v
+    for r in range(P, H + P):
+        for c in range(P, W + P):
+            v = kept[r, c]
+            keep = not np.isnan(v)
+            if keep and use_line:
+                for dr in range(-1, 2):
+                    for dc in range(-1, 2):
+                        if (dr == 0 and dc == 0) or not np.isnan(kept[r + dr, c + dc]):
+                            continue
+                        near, far = kept[r - dr, c - dc], kept[r - 2 * dr, c - 2 * dc]
+                        if not np.isnan(near) and not np.isnan(far) and \
+                                abs(v - (2.0 * near - far)) > max(line_per_mm * v, line_noise):
+                            keep = False
+            out[r - P, c - P] = keep
+
+
 def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "column",
                 rays: np.ndarray | None = None, min_depth_mm: float = 1.0,
-                max_depth_mm: float | None = None, max_slope: float | None = 10.0) -> RangeGrid:
+                max_depth_mm: float | None = None, max_slope: float | None = MAX_SLOPE,
+                gross_outliers: bool = True) -> RangeGrid:
     """Range grid from decoded projector coordinates.
 
     Parameters
@@ -378,8 +563,11 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
     min_depth_mm, max_depth_mm : float
         Points outside this depth range (camera z) are invalid.
     max_slope : float or None
-        Drop pixels at depth jumps larger than this many pixel footprints
+        Drop pixels at depth jumps larger than this many pixel footprints (a guard against
+        flying pixels; `reject_unsupported` judges smaller jumps against the local slope)
         (`reject_depth_edges`); None keeps them.
+    gross_outliers : bool
+        Drop points the surface next to them does not support (`reject_unsupported`).
 
     Returns
     -------
@@ -414,15 +602,25 @@ def triangulate(decoded: Decoded, calib: RigCalibration, *, method: str = "colum
         ray_table = rays
     points = run(decoded.proj_x, decoded.proj_y, mask)
     valid = ~np.isnan(points[..., 2])
+    phase = bool(decoded.spec.phase_steps)
+    floor = 0.0
+    if not phase and (max_slope is not None or gross_outliers):
+        # Gray code alone quantizes the column by whole stripes: measure the range step of 1.5 stripes
+        # per pixel so the outlier tests do not take quantization steps for depth jumps.
+        shifted = run(decoded.proj_x + np.float32(1.5 * decoded.spec.stripe), decoded.proj_y, valid)
+        floor = np.nan_to_num(np.abs(np.linalg.norm(shifted, axis=2) - np.linalg.norm(points, axis=2)), nan=0.0)
     if max_slope is not None:
-        floor = 0.0
-        if not decoded.spec.phase_steps:
-            # Gray code alone quantizes the column by whole stripes: measure the range step of 1.5 stripes
-            # per pixel so the flying-pixel test does not take quantization steps for depth jumps.
-            shifted = run(decoded.proj_x + np.float32(1.5 * decoded.spec.stripe), decoded.proj_y, valid)
-            floor = np.nan_to_num(np.abs(np.linalg.norm(shifted, axis=2) - np.linalg.norm(points, axis=2)), nan=0.0)
         valid = reject_depth_edges(points, valid, pixel_angle=1.0 / calib.camera_matrix[0, 0], max_slope=max_slope,
                                    min_jump_mm=floor)
+    if gross_outliers:
+        # Limits grow with the range noise, so a noisy code (a long phase period, few steps) keeps its surface.
+        # Gray code alone steps the range by whole stripes on any surface: no line test for it, and no step
+        # up to the quantization allowance is a discontinuity.
+        quantum = float(np.median(floor[valid])) if not phase and valid.any() else 0.0
+        valid = reject_unsupported(points, valid, pixel_angle=1.0 / calib.camera_matrix[0, 0],
+                                   shadow=decoded.diagnostics.get("shadow"), noise_mm=None, line_test=phase,
+                                   min_step_mm=quantum)
+    if max_slope is not None or gross_outliers:
         points[~valid] = np.nan
     return RangeGrid(points, valid, decoded.texture,
                      meta={"source": "coded-light", "triangulation": method, "patterns": decoded.spec.name,

@@ -9,6 +9,13 @@ Two kinds of planar target are supported:
   board; ROWS x COLS are *squares* (as calib.io and OpenCV count them), DICT an
   ArUco dictionary name such as ``DICT_5X5_100`` (the default). Corners are
   identified by their markers, so partial views are fine.
+- ``circles:ROWSxCOLS:SPACING_MM[:DIAMETER_MM]`` -- a symmetric grid of dark
+  circles, ROWS x COLS circles, centres SPACING_MM apart (diameter default half
+  the spacing); found whole by ``cv2.findCirclesGrid``, both orders tried.
+- ``acircles:ROWSxCOLS:SPACING_MM[:DIAMETER_MM]`` -- OpenCV's asymmetric circle
+  grid: ROWS rows of COLS circles, each row shifted by SPACING_MM against the
+  previous and rows SPACING_MM apart (circle (i, j) at ((2 j + i % 2) s, i s),
+  OpenCV's convention); no half-turn ambiguity.
 
 Board frame: x along a row of corners, y down the columns, z = 0 on the
 board, millimetres. Image points use OpenCV's convention (pixel centres at
@@ -31,6 +38,7 @@ import numpy as np
 from facescan.errors import FacescanError
 
 DEFAULT_DICTIONARY = "DICT_5X5_100"
+BOARD_KINDS = ("chessboard", "charuco", "circles", "acircles")
 
 # Termination of the classic detector's sub-pixel refinement: the corner moves
 # by less than 1e-3 px, or 100 iterations.
@@ -50,14 +58,15 @@ class BoardSpec:
 
     Attributes
     ----------
-    kind : {'chessboard', 'charuco'}
+    kind : {'chessboard', 'charuco', 'circles', 'acircles'}
     rows, cols : int
         Chessboard: inner corners (OpenCV pattern size, both orders are tried).
-        ChArUco: squares.
+        ChArUco: squares. Circle grids: circles (rows of `cols` circles).
     square_mm : float
-        Side of one square, mm.
+        Side of one square, mm; circle grids: the spacing s (module docstring).
     marker_mm : float
-        ChArUco marker side, mm (0 for a chessboard).
+        ChArUco marker side, mm (0 for a chessboard); circle grids: the circle
+        diameter (0 = half the spacing).
     dictionary : str
         ChArUco ArUco dictionary name (cv2.aruco constant), e.g. 'DICT_5X5_100'.
     """
@@ -70,9 +79,9 @@ class BoardSpec:
     dictionary: str = DEFAULT_DICTIONARY
 
     def __post_init__(self):
-        if self.kind not in ("chessboard", "charuco"):
-            raise FacescanError(f"board kind must be 'chessboard' or 'charuco', got {self.kind!r}")
-        minimum = 2 if self.kind == "chessboard" else 3
+        if self.kind not in BOARD_KINDS:
+            raise FacescanError(f"board kind must be one of {', '.join(BOARD_KINDS)}, got {self.kind!r}")
+        minimum = 3 if self.kind == "charuco" else 2
         if int(self.rows) < minimum or int(self.cols) < minimum:
             what = "inner corners" if self.kind == "chessboard" else "squares"
             raise FacescanError(f"a {self.kind} needs at least {minimum}x{minimum} {what}, got {self.rows}x{self.cols}")
@@ -85,21 +94,36 @@ class BoardSpec:
             if not hasattr(cv2.aruco, self.dictionary):
                 raise FacescanError(f"unknown ArUco dictionary {self.dictionary!r}: use a cv2.aruco name such as "
                                     f"{DEFAULT_DICTIONARY}")
+        if self.is_circle_grid:
+            if self.marker_mm == 0:
+                object.__setattr__(self, "marker_mm", 0.5 * float(self.square_mm))
+            nearest = self.square_mm * (np.sqrt(2.0) if self.kind == "acircles" else 1.0)
+            if not (0 < self.marker_mm < nearest):
+                raise FacescanError(f"circle diameter must be between 0 and the nearest centre distance "
+                                    f"({nearest:g} mm), got {self.marker_mm}")
         object.__setattr__(self, "rows", int(self.rows))
         object.__setattr__(self, "cols", int(self.cols))
         object.__setattr__(self, "square_mm", float(self.square_mm))
         object.__setattr__(self, "marker_mm", float(self.marker_mm))
 
     @property
+    def is_circle_grid(self) -> bool:
+        return self.kind in ("circles", "acircles")
+
+    @property
     def n_corners(self) -> int:
-        """Number of corners a full view shows."""
-        if self.kind == "chessboard":
+        """Number of corners (circle centres) a full view shows."""
+        if self.kind == "chessboard" or self.is_circle_grid:
             return self.rows * self.cols
         return (self.rows - 1) * (self.cols - 1)
 
     @property
     def size_mm(self) -> tuple[float, float]:
         """(width, height) of the checkered area, mm (chessboard: one square beyond the outer corners)."""
+        if self.is_circle_grid:
+            # One spacing of white beyond the outer centres on every side.
+            across = 2 * (self.cols - 1) + (1 if self.rows > 1 else 0) if self.kind == "acircles" else self.cols - 1
+            return ((across + 2) * self.square_mm, (self.rows + 1) * self.square_mm)
         if self.kind == "chessboard":
             # OpenCV's pattern size is (corners per row, corners per column); width follows the longer side
             # only by convention, so report (cols + 1, rows + 1) squares, the order `render_board` prints.
@@ -110,6 +134,8 @@ class BoardSpec:
         """The command-line form, `parse_board(spec.to_text()) == spec`."""
         if self.kind == "chessboard":
             return f"chessboard:{self.rows}x{self.cols}:{self.square_mm:g}"
+        if self.is_circle_grid:
+            return f"{self.kind}:{self.rows}x{self.cols}:{self.square_mm:g}:{self.marker_mm:g}"
         return f"charuco:{self.rows}x{self.cols}:{self.square_mm:g}:{self.marker_mm:g}:{self.dictionary}"
 
     def charuco_board(self) -> "cv2.aruco.CharucoBoard":
@@ -168,13 +194,18 @@ def parse_board(text: str) -> BoardSpec:
     m = re.fullmatch(r"chessboard:(\d+)[xX](\d+):([0-9.]+)(?:mm)?", s)
     if m:
         return BoardSpec("chessboard", int(m.group(1)), int(m.group(2)), _number(m.group(3), s))
+    m = re.fullmatch(r"(circles|acircles):(\d+)[xX](\d+):([0-9.]+)(?::([0-9.]+))?", s)
+    if m:
+        return BoardSpec(m.group(1), int(m.group(2)), int(m.group(3)), _number(m.group(4), s),
+                         _number(m.group(5), s) if m.group(5) else 0.0)
     m = re.fullmatch(r"charuco:(\d+)[xX](\d+):([0-9.]+):([0-9.]+)(?::(DICT_[A-Z0-9_]+))?", s)
     if m:
         return BoardSpec("charuco", int(m.group(1)), int(m.group(2)), _number(m.group(3), s),
                          _number(m.group(4), s), m.group(5) or DEFAULT_DICTIONARY)
     raise FacescanError(f"cannot read the board {text!r}: use 'chessboard:ROWSxCOLS:SQUARE_MM' (inner corners, "
-                        f"e.g. chessboard:9x7:75) or 'charuco:ROWSxCOLS:SQUARE_MM:MARKER_MM[:DICT]' (squares, "
-                        f"e.g. charuco:7x10:20:15:{DEFAULT_DICTIONARY})")
+                        f"e.g. chessboard:9x7:75), 'charuco:ROWSxCOLS:SQUARE_MM:MARKER_MM[:DICT]' (squares, "
+                        f"e.g. charuco:7x10:20:15:{DEFAULT_DICTIONARY}), or 'circles:ROWSxCOLS:SPACING_MM[:DIAMETER_MM]' "
+                        "/ 'acircles:ROWSxCOLS:SPACING_MM[:DIAMETER_MM]' (circles, e.g. acircles:11x4:20)")
 
 
 def _number(text: str, whole: str) -> float:
@@ -201,6 +232,14 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
     if not hi > lo:
         raise BoardNotFoundError("the image is blank (no contrast), so no board can be seen in it")
     return np.clip((values - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+
+
+def circle_grid_object_points(board: BoardSpec, pattern: tuple[int, int] | None = None) -> np.ndarray:
+    """(n, 3) float64 mm: circle centres in OpenCV's order for pattern size (w per row, h rows), row-major."""
+    w, h = pattern or (board.cols, board.rows)
+    i, j = np.mgrid[0:h, 0:w].reshape(2, -1)
+    x = (2 * j + i % 2) if board.kind == "acircles" else j
+    return np.stack([x * board.square_mm, i * board.square_mm, np.zeros(len(i))], axis=1).astype(np.float64)
 
 
 def chessboard_object_points(pattern: tuple[int, int], square_mm: float) -> np.ndarray:
@@ -234,6 +273,8 @@ def detect_board(image: np.ndarray, board: BoardSpec, *, min_corners: int = 6) -
     size = (gray.shape[1], gray.shape[0])
     if board.kind == "chessboard":
         return _detect_chessboard(gray, board, size)
+    if board.is_circle_grid:
+        return _detect_circle_grid(gray, board, size)
     return _detect_charuco(gray, np.asarray(image), board, size, min_corners=min_corners)
 
 
@@ -258,6 +299,29 @@ def _detect_chessboard(gray: np.ndarray, board: BoardSpec, size: tuple[int, int]
     raise BoardNotFoundError(f"no {board.rows}x{board.cols} chessboard (inner corners, either order) found in the "
                              f"{size[0]}x{size[1]} image: check the board is fully in view, lit and in focus, "
                              "and that --board gives its inner-corner count")
+
+
+def _detect_circle_grid(gray: np.ndarray, board: BoardSpec, size: tuple[int, int]) -> BoardDetection:
+    symmetric = board.kind == "circles"
+    flags = cv2.CALIB_CB_SYMMETRIC_GRID if symmetric else cv2.CALIB_CB_ASYMMETRIC_GRID
+    orders = [(board.cols, board.rows)] + ([(board.rows, board.cols)] if symmetric and board.rows != board.cols else [])
+    for pattern in orders:
+        found, centres = cv2.findCirclesGrid(gray, pattern, flags=flags)
+        if not found and symmetric:
+            found, centres = cv2.findCirclesGrid(gray, pattern, flags=flags | cv2.CALIB_CB_CLUSTERING)
+        if found:
+            points = centres.reshape(-1, 2).astype(np.float64)
+            if pattern != (board.cols, board.rows):
+                rotated = BoardSpec(board.kind, board.cols, board.rows, board.square_mm, board.marker_mm)
+                objects = circle_grid_object_points(rotated, pattern)
+            else:
+                objects = circle_grid_object_points(board, pattern)
+            return BoardDetection(points, objects, np.arange(len(points), dtype=np.int64), (pattern[1], pattern[0]),
+                                  size)
+    what = "symmetric" if symmetric else "asymmetric"
+    raise BoardNotFoundError(f"no {board.rows}x{board.cols} {what} circle grid found in the {size[0]}x{size[1]} "
+                             "image: check the whole grid is in view, lit and in focus, and that --board gives its "
+                             "rows of circles and circles per row")
 
 
 def _subpix_window(corners: np.ndarray, pattern: tuple[int, int]) -> tuple[int, int]:
@@ -401,6 +465,8 @@ def render_board(board: BoardSpec, *, px_per_mm: float, margin_mm: float = 0.0) 
     w, h = int(round(width_mm * px_per_mm)), int(round(height_mm * px_per_mm))
     if board.kind == "charuco":
         inner = board.charuco_board().generateImage((w, h), marginSize=0, borderBits=1)
+    elif board.is_circle_grid:
+        inner = _render_circles(board, w, h, px_per_mm)
     else:
         # Squares alternate with the top-left one black, as printed boards usually are.
         yy, xx = np.mgrid[0:h, 0:w]
@@ -409,13 +475,28 @@ def render_board(board: BoardSpec, *, px_per_mm: float, margin_mm: float = 0.0) 
     return cv2.copyMakeBorder(inner, margin_px, margin_px, margin_px, margin_px, cv2.BORDER_CONSTANT, value=255)
 
 
+def _render_circles(board: BoardSpec, w: int, h: int, px_per_mm: float) -> np.ndarray:
+    """Dark circles on white, their edges anti-aliased over one texel (a crisp edge biases the detected centre)."""
+    yy, xx = (np.mgrid[0:h, 0:w] + 0.5) / px_per_mm
+    distance = np.full((h, w), np.inf)
+    radius = 0.5 * board.marker_mm
+    for x, y, _ in circle_grid_object_points(board) + np.array([board.square_mm, board.square_mm, 0.0]):
+        # Only the box around each circle can be inside it.
+        x0, x1 = int(max((x - radius - 1) * px_per_mm, 0)), int(min((x + radius + 1) * px_per_mm + 1, w))
+        y0, y1 = int(max((y - radius - 1) * px_per_mm, 0)), int(min((y + radius + 1) * px_per_mm + 1, h))
+        d = np.hypot(xx[y0:y1, x0:x1] - x, yy[y0:y1, x0:x1] - y)
+        np.minimum(distance[y0:y1, x0:x1], d, out=distance[y0:y1, x0:x1])
+    return np.clip(((distance - radius) * px_per_mm + 0.5) * 255.0, 0, 255).astype(np.uint8)
+
+
 def board_origin_mm(board: BoardSpec, *, margin_mm: float = 0.0) -> tuple[float, float]:
     """Where the board frame's origin sits in `render_board`'s image: (x, y) mm from its top-left edge.
 
-    A chessboard's origin is its first inner corner (one square in); OpenCV's
-    ChArUco frame starts at the outer corner of the checkered area.
+    A chessboard's origin is its first inner corner (one square in), a circle
+    grid's its first circle's centre (one spacing in); OpenCV's ChArUco frame
+    starts at the outer corner of the checkered area.
     """
-    inset = board.square_mm if board.kind == "chessboard" else 0.0
+    inset = board.square_mm if board.kind == "chessboard" or board.is_circle_grid else 0.0
     return (inset + margin_mm, inset + margin_mm)
 
 

@@ -123,3 +123,42 @@ def test_uneven_light_is_flattened_to_the_printed_contrast():
     # White paper comes out near 1 everywhere (it spans 0.5-0.99 of its brightest before), so a corner
     # window sees no brightness slope.
     assert np.percentile(flat[white & inner], 1) > 0.98 and np.percentile(flat[white & inner], 99) < 1.05
+
+
+@pytest.mark.parametrize("text", ["circles:7x9:20", "circles:6x6:15:6", "acircles:11x4:20"])
+def test_circle_grid_rendered_in_perspective_is_found_at_its_centres(text):
+    import cv2
+
+    from facescan.calibration.boards import board_origin_mm, detect_board, parse_board, render_board
+
+    board = parse_board(text)
+    assert parse_board(board.to_text()) == board
+    px_per_mm, margin = 4.0, 10.0
+    printed = render_board(board, px_per_mm=px_per_mm, margin_mm=margin)
+    h, w = printed.shape
+    corners = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    seen = np.float32([[40, 30], [0.8 * w + 60, 10], [0.85 * w + 40, 0.9 * h + 50], [20, 0.8 * h + 40]])
+    H = cv2.getPerspectiveTransform(corners, seen)
+    view = cv2.warpPerspective(printed, H, (int(1.1 * w) + 100, int(1.1 * h) + 100), flags=cv2.INTER_AREA,
+                               borderValue=255)
+    found = detect_board(view, board)
+    assert found.n == board.n_corners
+    origin = np.array(board_origin_mm(board, margin_mm=margin))
+    texels = (found.object_points[:, :2] + origin) * px_per_mm - 0.5        # texel centres at integers
+    truth = cv2.perspectiveTransform(texels.reshape(-1, 1, 2), H).reshape(-1, 2)
+    # A projected circle's centroid is off its projected centre by a little under perspective.
+    assert np.abs(found.image_points - truth).max() < 0.2
+
+
+def test_circle_grid_not_in_view_is_refused_clearly():
+    from facescan.calibration.boards import BoardNotFoundError, detect_board, parse_board
+
+    with pytest.raises(BoardNotFoundError, match="asymmetric circle grid"):
+        detect_board(np.full((200, 300), 200, np.uint8) + np.eye(200, 300, dtype=np.uint8), parse_board("acircles:11x4:20"))
+
+
+def test_circle_diameter_must_leave_the_circles_apart():
+    from facescan.calibration.boards import parse_board
+
+    with pytest.raises(FacescanError, match="circle diameter"):
+        parse_board("circles:7x9:20:25")

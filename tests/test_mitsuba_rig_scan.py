@@ -80,7 +80,7 @@ def test_same_seed_same_frames(tmp_path, data_dir):
 
 @pytest.mark.parametrize("argv, match", [
     (["--resolution", "640by480"], "WIDTHxHEIGHT"),
-    (["--projector", "0x768"], "projector_size"),
+    (["--projector", "0x768"], "--projector"),
     (["--expression", "jawOpen=big"], "number"),
     (["--expression", "jawOpen=1.5"], r"\[0, 1\]"),
     (["--expression", "noSuchShape=0.5"], "unknown blendshape"),

@@ -68,8 +68,8 @@ def test_dict_round_trip_and_validation():
     d["format_version"] = 99
     with pytest.raises(FacescanError, match="format_version"):
         PatternSpec.from_dict(d)
-    with pytest.raises(FacescanError, match=">= 4"):
-        PatternSpec(640, 480, stripe=8, phase_steps=3)
+    with pytest.raises(FacescanError, match=">= 3"):
+        PatternSpec(640, 480, stripe=8, phase_steps=2)
     with pytest.raises(FacescanError, match="power of two"):
         PatternSpec(640, 480, stripe=6)
     with pytest.raises(FacescanError, match="at least 4 px"):

@@ -8,7 +8,7 @@ import pytest
 from facescan.acquisition.capture import Capture, example_calibration, simulate_capture, write_capture
 from facescan.acquisition.patterns import default_spec
 from facescan.acquisition.reconstruct import reconstruct
-from facescan.geometry.surface import read_ply
+from facescan.geometry.mesh_io import read_ply
 from facescan.calibration.model import save_calibration
 from facescan.station.cli import main
 from facescan.errors import FacescanError

@@ -122,3 +122,61 @@ def test_depth_edges_drop_flying_pixels():
     valid = np.ones((20, 20), bool)
     kept = reject_depth_edges(points, valid, pixel_angle=1e-3)
     assert not kept[:, 9:11].any() and kept[:, :8].all() and kept[:, 12:].all()
+
+
+def _range_grid(ranges):
+    """(H, W, 3) points whose range is `ranges` (on the optical axis: only the range matters here)."""
+    points = np.zeros((*ranges.shape, 3))
+    points[..., 2] = ranges
+    return points, np.isfinite(ranges)
+
+
+def test_reject_unsupported_keeps_a_steep_smooth_surface():
+    from facescan.acquisition.triangulation import reject_unsupported
+
+    r = 600.0 + 1.5 * np.arange(40)[None, :] + 0.01 * np.arange(30)[:, None] ** 2 + np.zeros((30, 40))
+    points, valid = _range_grid(r)
+    kept = reject_unsupported(points, valid, pixel_angle=1 / 1000.0)
+    assert kept.all()
+
+
+def test_reject_unsupported_drops_both_sides_of_a_small_discontinuity():
+    from facescan.acquisition.triangulation import reject_unsupported
+
+    r = 600.0 + 0.2 * np.arange(40)[None, :] + np.zeros((30, 40))
+    r[:, 20:] += 4.0        # a 4 mm step: below a flying-pixel jump, far above the surface's slope
+    points, valid = _range_grid(r)
+    kept = reject_unsupported(points, valid, pixel_angle=1 / 1000.0)
+    assert not kept[:, 19].any() and not kept[:, 20].any()
+    assert kept[:, :18].all() and kept[:, 22:].all()
+
+
+def test_reject_unsupported_drops_dim_and_off_line_border_pixels():
+    from facescan.acquisition.triangulation import reject_unsupported
+
+    r = 600.0 + 0.5 * np.arange(40)[None, :] + np.zeros((30, 40))
+    r[:, 30:] = np.nan      # the surface ends at column 29
+    r[5, 29] += 3.0         # a border pixel off the line of its neighbours
+    shadow = np.full(r.shape, 0.4, np.float32)
+    shadow[20, 29] = 0.15   # a border pixel with well under half its inner neighbour's contrast
+    points, valid = _range_grid(r)
+    kept = reject_unsupported(points, valid, pixel_angle=1 / 1000.0, shadow=shadow)
+    assert not kept[5, 29] and not kept[20, 29]
+    # The off-line pixel's step also takes the neighbours beside it; everything else stays.
+    kept[4:7, 28:30] = kept[20, 29] = True
+    assert kept[valid].all()
+    # Without the shadow the dim pixel is no outlier by its range.
+    assert reject_unsupported(points, valid, pixel_angle=1 / 1000.0)[20, 29]
+
+
+def test_reject_unsupported_limits_grow_with_the_noise():
+    from facescan.acquisition.triangulation import range_noise, reject_unsupported
+
+    rng = np.random.default_rng(0)
+    r = 600.0 + 0.5 * np.arange(60)[None, :] + rng.normal(0, 0.4, (50, 60))
+    points, valid = _range_grid(r)
+    sigma = range_noise(points, valid)
+    assert 0.3 < sigma < 0.5
+    assert reject_unsupported(points, valid, pixel_angle=1 / 3000.0, noise_mm=sigma).mean() > 0.99
+    assert reject_unsupported(points, valid, pixel_angle=1 / 3000.0, noise_mm=None).mean() > 0.99
+    assert reject_unsupported(points, valid, pixel_angle=1 / 3000.0, noise_mm=0.0).mean() < 0.99

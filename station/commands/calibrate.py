@@ -18,11 +18,14 @@ def register(tree):
     p.add_argument("captures", nargs="+", metavar="CAPTURE_DIR",
                    help="capture directories, one per board pose (facescan captures or OpenCV Gray-code folders)")
     p.add_argument("--board", required=True,
-                   help="board geometry: chessboard:ROWSxCOLS:SQUARE_MM (inner corners) or "
-                        "charuco:ROWSxCOLS:SQUARE_MM:MARKER_MM[:DICT] (squares)")
+                   help="board geometry: chessboard:ROWSxCOLS:SQUARE_MM (inner corners), "
+                        "charuco:ROWSxCOLS:SQUARE_MM:MARKER_MM[:DICT] (squares), or a circle grid "
+                        "circles:ROWSxCOLS:SPACING_MM[:DIAMETER_MM] / acircles:ROWSxCOLS:SPACING_MM[:DIAMETER_MM] "
+                        "(OpenCV's symmetric / asymmetric grids)")
     p.add_argument("--projector", required=True, metavar="WxH", help="projector resolution, e.g. 1024x768")
     p.add_argument("--patterns", default=None,
-                   help="pattern set of folders without capture.json, e.g. opencv-graycode:1024x768")
+                   help="pattern set of folders without capture.json, any preset (phase-only included), e.g. "
+                        "opencv-graycode:1024x768 or slstudio-calibration:1824x1140")
     p.add_argument("--out", required=True, help="calibration file to write (OpenCV FileStorage YAML)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--plots", default=None, metavar="DIR", help="write residuals.png and the summary JSON here")

@@ -12,9 +12,14 @@ def register(tree):
     p = tree.add("reconstruct", help="decode a coded-light capture and triangulate it into a PLY surface")
     p.add_argument("capture", metavar="CAPTURE_DIR", help="capture directory (capture.json + frames), or a folder "
                    "of frames from another tool with --patterns")
-    p.add_argument("--calib", metavar="FILE", help="rig calibration YAML (default: the capture's calibration.yaml)")
-    p.add_argument("--patterns", metavar="SPEC", help="pattern set of a folder without capture.json, e.g. "
-                   "opencv-graycode:1024x768")
+    from facescan.acquisition.patterns import presets_help
+
+    p.add_argument("--calib", metavar="FILE", help="rig calibration: facescan YAML, SLStudio calibration.xml or an "
+                   "OpenCV stereo file (M1/D1/M2/D2/R/T), detected (default: the capture's calibration.yaml)")
+    p.add_argument("--patterns", metavar="SPEC", help="pattern set of a folder without capture.json, "
+                   f"PRESET:WxH[:options]: {presets_help()}")
+    p.add_argument("--frames", metavar="GLOB", help="frame files of a folder without capture.json (a glob, taken "
+                   "in natural order; default every image file)")
     p.add_argument("--method", choices=("column", "ray-ray"), default="column",
                    help="triangulation: camera ray vs projector column (default) or ray-ray least squares")
     p.add_argument("--out", metavar="SCAN.ply", required=True, help="output mesh (binary PLY, mm, camera frame)")
@@ -35,9 +40,10 @@ def _clean(value):
 
 def _run_reconstruct(args) -> int:
     from facescan.acquisition.reconstruct import reconstruct
-    from facescan.geometry.surface import write_ply
+    from facescan.geometry.mesh_io import write_ply
 
-    surface, report = reconstruct(args.capture, args.calib, patterns=args.patterns, method=args.method)
+    surface, report = reconstruct(args.capture, args.calib, patterns=args.patterns, method=args.method,
+                                  frames=args.frames)
     report["out"] = str(write_ply(surface, args.out))
     if args.json:
         json.dump(_clean(report), sys.stdout, indent=1)
