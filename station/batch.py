@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from facescan.errors import FacescanError
-from facescan.station.commands.recognition import _form_method, _form_summary, _matcher, load_form
+from facescan.station.templates import choose_matcher, form_method, form_summary, load_form
 
 SCAN_SUFFIXES = (".ply", ".npz")
 
@@ -132,9 +132,9 @@ def scan_template(path: str | Path, matcher_names: tuple | None, options: FormOp
     Module-level, so worker processes and Dask workers can run it.
     """
     form = load_form(path, **options.as_kwargs())
-    matchers = [_matcher(name, form) for name in (matcher_names or (None,))]
+    matchers = [choose_matcher(name, form) for name in (matcher_names or (None,))]
     signatures = [m.signature(form) for m in matchers]
-    meta = dict(_form_summary(form), source=str(path), method=_form_method(form))
+    meta = dict(form_summary(form), source=str(path), method=form_method(form))
     return dict(signatures=signatures, form_meta=meta, crop=form)
 
 

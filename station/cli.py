@@ -40,9 +40,10 @@ COMMAND_MODULES = (
 
 GROUPS = {
     "sim": "simulated subjects, datasets and the simulated rig",
-    "rig": "the scanner hardware: probe a controller on a serial line",
+    "rig": "the scanner hardware: probe a controller on a serial line, measure an HDMI rig's display latency",
     "report": "reports from run logs",
     "calibration": "calibration files: convert another tool's calibration to facescan's YAML",
+    "gallery": "gallery maintenance: rebuild signatures from the stored crops",
 }
 
 

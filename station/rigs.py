@@ -8,10 +8,10 @@ from facescan.acquisition.cameras import FrameSpool, OpenCVCamera, SimulatedCame
 from facescan.acquisition.rig import SerialScanRig, SoftwareSyncRig, calibrate_display_latency
 from facescan.calibration.model import load_calibration
 from facescan.errors import FacescanError
-from facescan.sim.rigs import EmulatedSerialRig, SimRig
+from facescan.sim.rigs import AvrSerialRig, EmulatedSerialRig, SimRig
 from facescan.sim.world import SimWorld
 
-RIG_NAMES = "sim, emulated, serial:PORT or hdmi:MONITOR[@XDISPLAY]"
+RIG_NAMES = "sim, emulated, avr, serial:PORT or hdmi:MONITOR[@XDISPLAY]"
 CAMERA_NAMES = "opencv:SOURCE (a device index, /dev/videoN, a video file or frames/%04d.png) or sim:SPOOL_DIR"
 
 
@@ -41,7 +41,8 @@ def open_rig(text: str, *, camera: str | None = None, calib: str | None = None, 
              projector=(1024, 768), spp: int = 4, faults=None, display_latency: float | None = None,
              exposure: float | None = None, gain: float | None = None, gamma: float | None = None,
              projector_gamma: float = 1.0):
-    """A rig from its name: 'sim' (in process), 'emulated' (firmware on a pty here), 'serial:PORT'
+    """A rig from its name: 'sim' (in process), 'emulated' (firmware on a pty here), 'avr' (the controller
+    firmware on a simulated ATmega328P behind a pty), 'serial:PORT'
     (hardware-triggered: controller + trigger-input camera) or 'hdmi:MONITOR[@XDISPLAY]'
     (software-synchronised: HDMI projector + free-running camera, waiting `display_latency` s).
 
@@ -50,9 +51,14 @@ def open_rig(text: str, *, camera: str | None = None, calib: str | None = None, 
     Returns (rig, world): `world` is the `facescan.sim.world.SimWorld` of a simulated rig
     (place a subject in it before capturing), None for hardware.
     """
-    if text in ("sim", "emulated"):
+    if text in ("sim", "emulated", "avr"):
         world = SimWorld(resolution=resolution, projector=projector, spp=spp)
-        rig = SimRig(world) if text == "sim" else EmulatedSerialRig(world, faults=faults)
+        if text == "sim":
+            rig = SimRig(world)
+        elif text == "emulated":
+            rig = EmulatedSerialRig(world, faults=faults)
+        else:
+            rig = AvrSerialRig(world)
         return rig, world
     controls = dict(exposure=exposure, gain=gain, gamma=gamma)
     if text.startswith("serial:"):

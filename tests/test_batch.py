@@ -194,7 +194,7 @@ def test_bad_engine_settings_fail_before_any_work(scans, tmp_path):
 def test_rebuild_from_stored_crops_matches_a_fresh_canonization(scans, tmp_path):
     """Crops enrolled for a rigid matcher give an R^3 matcher's signatures later, without the scans."""
     from facescan.recognition.matchers import get_matcher
-    from facescan.station.commands.recognition import load_form
+    from facescan.station.templates import load_form
     gallery = tmp_path / "g.sqlite"
     enroll_batch(scans / "named.json", gallery, progress=False, **FORM)
     disc = get_matcher("disc")

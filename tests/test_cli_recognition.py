@@ -170,3 +170,29 @@ def test_fusion_rigid_identify_and_verify_on_the_normalized_scale(evaluated, cap
     assert code == 0 and json.loads(out)["score"] == pytest.approx(ranked[0]["score"])
     code, out, _ = run(verify[:3] + ["--name", "zero"] + verify[3:], capsys)
     assert code == 1 and json.loads(out)["accepted"] is False
+
+
+def test_batch_enroll_then_rebuild_through_the_command_line(evaluated, capsys, tmp_path):
+    """`enroll --batch` of a manifest of forms, a restart that skips them, then `gallery rebuild` from the crops."""
+    root, _, _ = evaluated
+    forms = {stem: sorted((root / "forms").glob(f"{stem}.*.npz"))[0] for stem in ("s000_e00", "s001_e00")}
+    manifest = tmp_path / "people.csv"
+    manifest.write_text("name,file\n" + "".join(f"p{stem[1:4]},{path}\n" for stem, path in forms.items()))
+    gallery = tmp_path / "batch.sqlite"
+    code, out, _ = run(["enroll", "--batch", manifest, "--gallery", gallery], capsys)
+    assert code == 0 and "2 enrolled, 0 already there" in out
+    code, out, _ = run(["enroll", "--batch", manifest, "--gallery", gallery], capsys)
+    assert code == 0 and "0 enrolled, 2 already there" in out
+    code, out, _ = run(["gallery", "rebuild", "--gallery", gallery, "--matcher", "moments", "--json"], capsys)
+    assert code == 0 and sorted(json.loads(out)["rebuilt"]) == ["p000", "p001"]
+    code, out, err = run(["identify", "--gallery", gallery, forms["s001_e00"], "--matcher", "moments", "--json"], capsys)
+    assert code == 0 and json.loads(out)["matches"][0]["name"] == "p001"
+
+
+def test_batch_options_without_batch_are_refused(evaluated, capsys, tmp_path):
+    root, _, _ = evaluated
+    form = sorted((root / "forms").glob("s000_e00.*.npz"))[0]
+    code, _, err = run(["enroll", "--gallery", tmp_path / "g.sqlite", "--name", "x", form, "--processes", "2"], capsys)
+    assert code == 2 and "--batch" in err
+    code, _, err = run(["enroll", "--gallery", tmp_path / "g.sqlite", "--batch", tmp_path, "--name", "x"], capsys)
+    assert code == 2 and "drop the scan and --name" in err

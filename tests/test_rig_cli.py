@@ -29,3 +29,41 @@ def test_probe_of_a_dead_port_fails_with_status_2(capsys):
 def test_bad_fault_option_is_a_clear_error(capsys):
     assert main(["sim", "firmware", "--faults", "lightning=1", "--seconds", "0.1"]) == 2
     assert "unknown fault" in capsys.readouterr().err
+
+
+def test_probe_the_firmware_on_the_simulated_board_over_its_pty(capsys):
+    board = subprocess.Popen([sys.executable, "-m", "facescan", "sim", "firmware", "--avr", "--no-camera",
+                              "--seconds", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        port = board.stdout.readline().strip()
+        assert port.startswith("/dev/pts/"), board.stderr.read()
+        assert main(["rig", "probe", "--port", port, "--json", "--timeout", "1.0"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert info["firmware"] == "facescan-avr" and info["state"] == "IDLE"
+        assert (info["projector_width"], info["projector_height"]) == (1024, 768)
+    finally:
+        board.terminate()
+        board.wait(timeout=10)
+
+
+def test_faults_are_refused_for_the_simulated_board(capsys):
+    assert main(["sim", "firmware", "--avr", "--faults", "drop=0.1", "--seconds", "1"]) == 2
+    assert "--faults" in capsys.readouterr().err
+
+
+def test_scan_through_the_simulated_board_writes_a_capture_that_reconstructs(tmp_path, capsys):
+    capture = tmp_path / "capture"
+    assert main(["scan", "--rig", "avr", "--resolution", "320x240", "--projector", "512x384", "--spp", "1",
+                 "--subject-seed", "3", "--out", str(capture)]) == 0
+    capsys.readouterr()
+    assert main(["reconstruct", str(capture), "--out", str(tmp_path / "scan.ply"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["lit_valid_fraction"] > 0.9
+    assert report["median_error_mm"] < 0.5  # the capture carries its ground truth
+
+
+def test_display_latency_options_are_checked_before_a_rig_opens(capsys):
+    assert main(["scan", "--rig", "hdmi:0@:999", "--display-latency", "nan", "--out", "x"]) == 2
+    assert "--display-latency" in capsys.readouterr().err
+    assert main(["rig", "latency", "--rig", "serial:/dev/null", "--camera", "opencv:0", "--step", "0"]) == 2
+    assert "--step" in capsys.readouterr().err

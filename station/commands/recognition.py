@@ -17,6 +17,7 @@ from pathlib import Path
 
 from facescan.errors import FacescanError
 from facescan.station.commands.outputs import check_output_file, clean_partials
+from facescan.station.templates import choose_matcher, form_method, form_summary, load_form
 
 # Below this a remeshed crop no longer resolves the nose, eyes and mouth the landmarks and matchers use.
 MIN_CROP_POINTS = 100
@@ -31,14 +32,29 @@ def register(tree) -> None:
     p.add_argument("--json", action="store_true", help="print the form's summary as JSON")
     p.set_defaults(func=cmd_canonize)
 
-    p = tree.add("enroll", help="add a person to a gallery (SQLite file)")
-    p.add_argument("input", help="face scan (PLY) or canonical form (.npz)")
-    p.add_argument("--gallery", required=True)
-    p.add_argument("--name", required=True)
+    p = tree.add("enroll", help="add a person (or a batch of people) to a gallery (SQLite file or postgresql:// URL)")
+    p.add_argument("input", nargs="?", help="face scan (PLY) or canonical form (.npz); omit with --batch")
+    p.add_argument("--gallery", required=True, help="SQLite file or postgresql://... URL")
+    p.add_argument("--name", help="who the scan is (required without --batch)")
     p.add_argument("--matcher", action="append", help="matcher(s) to store signatures for (default: the method's best)")
     p.add_argument("--replace", action="store_true", help="replace a person already enrolled under NAME")
+    p.add_argument("--batch", metavar="DIR|MANIFEST",
+                   help="enroll every scan of a folder (one person per file, named by the file) or a manifest "
+                   "(JSON or CSV with name and file columns; or a 'facescan sim dataset' manifest); resumable: a restart skips "
+                   "what is enrolled")
+    p.add_argument("--processes", type=int, default=1, help="with --batch: worker processes (default 1)")
+    p.add_argument("--scheduler", metavar="ADDR|local",
+                   help="with --batch: a Dask scheduler address (tcp://host:8786), or 'local' for a local cluster of "
+                   "--processes workers")
     _add_form_options(p)
     p.set_defaults(func=cmd_enroll)
+
+    p = tree.add("rebuild", group="gallery",
+                 help="recompute the gallery's signatures for matchers from the crops it stores (no re-scanning)")
+    p.add_argument("--gallery", required=True, help="SQLite file or postgresql://... URL")
+    p.add_argument("--matcher", action="append", required=True, help="matcher(s) whose signatures to (re)compute")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_rebuild)
 
     p = tree.add("identify", help="1:N: rank the gallery's people by similarity to a scan")
     p.add_argument("input", help="face scan (PLY) or canonical form (.npz)")
@@ -60,7 +76,6 @@ def register(tree) -> None:
     p.set_defaults(func=cmd_verify)
 
 
-
 def _add_form_options(p) -> None:
     p.add_argument("--space", "--method", dest="space", choices=("r3", "s3", "s2", "rigid"), default="r3",
                    help="embedding space of the canonical form (rigid: the crop itself)")
@@ -70,29 +85,6 @@ def _add_form_options(p) -> None:
 
 
 # ----------------------------------------------------------------------------- helpers
-def load_form(path: str | Path, *, space: str = "r3", radius: float | None = None, n_points: int = 2500,
-              iterations: int | None = None):
-    """A CanonicalForm from a .npz form file or by canonizing a .ply scan."""
-    from facescan.recognition.canonical import CanonicalForm
-    path = Path(path)
-    if not path.is_file():
-        raise FacescanError(f"no file at {path}")
-    if path.suffix.lower() == ".npz":
-        return CanonicalForm.load(path)
-    if path.suffix.lower() != ".ply":
-        raise FacescanError(f"{path}: expected a face scan (.ply) or a canonical form (.npz)")
-    from facescan.geometry.mesh_io import read_ply
-    from facescan.recognition.canonize import canonize
-    return canonize(read_ply(path), space=space, radius=radius, n_points=n_points, iterations=iterations)
-
-
-def _form_method(form) -> str:
-    return form.meta.get("method", form.space)
-
-
-def _matcher(name: str | None, form):
-    from facescan.recognition.matchers import default_matcher, get_matcher
-    return get_matcher(name or default_matcher(_form_method(form)))
 
 
 def _matrix_of(matcher):
@@ -118,12 +110,6 @@ def _json_default(value):
     if isinstance(value, np.ndarray):
         return value.tolist()
     raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
-
-
-def _form_summary(form) -> dict:
-    return dict(space=form.space, radius=None if math.isinf(form.radius) else form.radius, n_points=form.n_points,
-                stress=form.stress, iterations=form.iterations, converged=form.meta.get("converged"),
-                mouth_open=form.meta.get("mouth_open"), timings=form.meta.get("timings", {}))
 
 
 # ----------------------------------------------------------------------------- handlers
@@ -177,7 +163,7 @@ def cmd_canonize(args) -> int:
     form = load_form(args.scan, **_form_args(args))
     clean_partials(target)
     out = form.save(target)
-    summary = dict(_form_summary(form), out=str(out))
+    summary = dict(form_summary(form), out=str(out))
     if args.json:
         print_json(summary)
     else:
@@ -189,15 +175,21 @@ def cmd_canonize(args) -> int:
 def cmd_enroll(args) -> int:
     from facescan.recognition.gallery import Gallery
     _check_form_options(args)
+    if args.batch:
+        return _enroll_batch(args)
+    if args.processes != 1 or args.scheduler:
+        raise FacescanError("--processes and --scheduler go with --batch DIR|MANIFEST")
+    if not args.input or not args.name:
+        raise FacescanError("enroll needs a scan and --name NAME (or --batch DIR|MANIFEST for many people)")
     _check_input(args.input)
     # The gallery and the name are checked first: a bad gallery or a taken name fails before the slow canonization.
     with Gallery.open(args.gallery, create=True) as gallery:
         name = gallery.check_enrollable(args.name, replace=args.replace)
         form = load_form(args.input, **_form_args(args))
         names = args.matcher or [None]
-        matchers = [_matcher(matcher, form) for matcher in names]
+        matchers = [choose_matcher(matcher, form) for matcher in names]
         signatures = [m.signature(form) for m in matchers]
-        meta = dict(_form_summary(form), source=str(args.input), method=_form_method(form))
+        meta = dict(form_summary(form), source=str(args.input), method=form_method(form))
         gallery.enroll(name, signatures, form_meta=meta, replace=args.replace, crop=form)
         total = len(gallery)
     print(f"enrolled {name!r} in {args.gallery} ({', '.join(m.name for m in matchers)}); {total} people enrolled")
@@ -211,7 +203,7 @@ def cmd_identify(args) -> int:
     _check_input(args.input)
     with Gallery.open(args.gallery) as gallery:  # open first: a bad gallery fails before the slow part
         form = load_form(args.input, **_form_args(args))
-        matcher = _matcher(args.matcher, form)
+        matcher = choose_matcher(args.matcher, form)
         ranked = gallery.identify(matcher.signature(form), matrix=_matrix_of(matcher), top=args.top)
     if args.json:
         print_json(dict(matcher=matcher.name, matches=[dict(rank=i + 1, name=m.name, score=m.score)
@@ -232,7 +224,7 @@ def cmd_verify(args) -> int:
         if args.name not in gallery:
             raise FacescanError(f"{args.name!r} is not enrolled in {args.gallery}")
         form = load_form(args.input, **_form_args(args))
-        matcher = _matcher(args.matcher, form)
+        matcher = choose_matcher(args.matcher, form)
         # a cohort-normalized matcher (fusion-rigid) scores the probe against the whole gallery
         cohort = getattr(matcher, "cohort_normalized", False)
         result = gallery.verify(args.name, matcher.signature(form), threshold=args.threshold,
@@ -245,3 +237,37 @@ def cmd_verify(args) -> int:
         verdict = "ACCEPT" if result.accepted else "REJECT"
         print(f"{verdict} {result.name}: dissimilarity {result.score:.5g} vs threshold {result.threshold:.5g} ({matcher.name})")
     return 0 if result.accepted else 1
+
+
+def _enroll_batch(args) -> int:
+    if args.input or args.name:
+        raise FacescanError("--batch enrolls the people its folder or manifest names: drop the scan and --name")
+    if args.processes < 1:
+        raise FacescanError(f"--processes must be at least 1, got {args.processes}")
+    from facescan.station.batch import enroll_batch
+
+    result = enroll_batch(args.batch, args.gallery, processes=args.processes, scheduler=args.scheduler,
+                          matchers=args.matcher, space=args.space, radius=args.radius, n_points=args.points,
+                          iterations=args.iterations, replace=args.replace)
+    print(f"{args.gallery}: {result['enrolled']} enrolled, {result['skipped']} already there, "
+          f"{len(result['failed'])} failed, of {result['scans']} scans in {result['seconds']:.1f} s "
+          f"({result['engine']}, {result['workers']} workers)")
+    for failure in result["failed"]:
+        print(f"  not enrolled: {failure['name']} ({failure['file']}): {failure['error']}", file=sys.stderr)
+    return 0 if not result["failed"] else 1
+
+
+def cmd_rebuild(args) -> int:
+    from facescan.recognition.gallery import Gallery
+
+    with Gallery.open(args.gallery) as gallery:
+        gallery.require_writable()
+        result = gallery.rebuild(args.matcher)
+    if args.json:
+        print_json(result)
+    else:
+        print(f"{args.gallery}: signatures of {', '.join(result['matchers'])} rebuilt from the stored crops of "
+              f"{len(result['rebuilt'])} people" + (f"; {len(result['skipped'])} enrolled without a crop kept theirs"
+                                                   if result["skipped"] else ""))
+    return 0
+

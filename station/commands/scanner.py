@@ -1,8 +1,9 @@
-"""The scanner commands: `scan`, `stream`, `console` with a rig (simulated, emulated or serial) and `rig probe`."""
+"""The scanner commands: `scan`, `stream`, `console` with a rig (simulated, emulated, avr, serial or hdmi), `rig probe` and `rig latency`."""
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 
 from facescan.errors import FacescanError
@@ -11,23 +12,58 @@ from facescan.station.commands.outputs import check_output_dir, check_output_fil
 
 
 def _rig_options(parser, *, default="sim"):
-    parser.add_argument("--rig", default=default, help="sim (Mitsuba in process), emulated (the emulated firmware on a "
-                        f"real pty, in process) or serial:PORT (default {default})")
-    parser.add_argument("--camera", default=None, help="for serial:PORT: sim:SPOOL_DIR (the emulator's) or opencv:INDEX")
-    parser.add_argument("--calib", default=None, help="for serial:PORT: the rig calibration (YAML)")
+    parser.add_argument("--rig", default=default,
+                        help="sim (Mitsuba in process), emulated (the emulated firmware on a real pty, in process), "
+                        "avr (the controller firmware on a simulated ATmega328P behind a pty), serial:PORT "
+                        "(a hardware-triggered rig: controller + trigger-input camera) or hdmi:MONITOR[@XDISPLAY] "
+                        f"(a software-synchronised rig: HDMI projector + free-running camera) (default {default})")
+    parser.add_argument("--camera", default=None,
+                        help="for serial:PORT and hdmi:MONITOR: opencv:SOURCE (a device index, /dev/videoN, a video "
+                        "file or frames/%%04d.png) or, for serial:PORT, sim:SPOOL_DIR (the emulator's)")
+    parser.add_argument("--calib", default=None, help="for serial:PORT and hdmi:MONITOR: the rig calibration (YAML)")
+    parser.add_argument("--display-latency", type=float, default=None, metavar="SECONDS",
+                        help="for hdmi:MONITOR: the wait between showing a pattern and grabbing its frame "
+                        "(measure it with 'facescan rig latency')")
+    _camera_controls(parser)
+    parser.add_argument("--projector-gamma", type=float, default=1.0,
+                        help="for hdmi:MONITOR: the projector's gamma, to linearise its light (default 1.0)")
     parser.add_argument("--resolution", default="640x480", help="simulated camera WxH (default 640x480)")
     parser.add_argument("--projector", default="1024x768", help="simulated projector WxH (default 1024x768)")
     parser.add_argument("--spp", type=int, default=4, help="simulated render samples per pixel (default 4)")
+
+
+def _camera_controls(parser) -> None:
+    parser.add_argument("--exposure", type=float, default=None,
+                        help="opencv camera: exposure in the device's units (V4L2: 100 us steps); default: leave it")
+    parser.add_argument("--gain", type=float, default=None, help="opencv camera: gain; default: leave it")
+    parser.add_argument("--gamma", type=float, default=None, help="opencv camera: gamma; default: leave it")
+
+
+def _finite_or_none(value, option: str):
+    if value is not None and not math.isfinite(value):
+        raise FacescanError(f"{option} must be a finite number, got {value}")
+    return value
 
 
 def _open_rig(args):
     """(rig, world) from the --rig options; world is None for hardware."""
     resolution = parse_size(args.resolution, "--resolution")
     projector = parse_size(args.projector, "--projector")
+    latency = _finite_or_none(args.display_latency, "--display-latency")
+    if latency is not None and latency < 0:
+        raise FacescanError(f"--display-latency must be >= 0 s, got {latency}")
     from facescan.station.rigs import open_rig
 
-    return open_rig(args.rig, camera=args.camera, calib=args.calib, spp=args.spp, resolution=resolution,
-                    projector=projector)
+    rig, world = open_rig(args.rig, camera=args.camera, calib=args.calib, spp=args.spp, resolution=resolution,
+                          projector=projector, display_latency=latency,
+                          exposure=_finite_or_none(args.exposure, "--exposure"),
+                          gain=_finite_or_none(args.gain, "--gain"), gamma=_finite_or_none(args.gamma, "--gamma"),
+                          projector_gamma=_finite_or_none(args.projector_gamma, "--projector-gamma"))
+    refused = getattr(getattr(rig, "camera", None), "refused", None)
+    if refused:
+        print(f"facescan: the camera refused {', '.join(map(str, refused))}; scanning with its own values",
+              file=sys.stderr)
+    return rig, world
 
 
 def register(tree) -> None:
@@ -67,6 +103,39 @@ def register(tree) -> None:
     probe.add_argument("--retries", type=int, default=3, help="resends per command (default 3)")
     probe.add_argument("--json", action="store_true", help="print JSON instead of text")
     probe.set_defaults(func=_probe)
+
+    latency = tree.add("latency", group="rig",
+                       help="measure an HDMI rig's display latency with its own camera (for --display-latency)")
+    latency.add_argument("--rig", required=True, help="hdmi:MONITOR[@XDISPLAY]")
+    latency.add_argument("--camera", required=True, help="opencv:SOURCE: the camera that will scan, aimed at the "
+                         "projected area")
+    _camera_controls(latency)
+    latency.add_argument("--max-delay", type=float, default=0.5, help="longest wait tried, s (default 0.5)")
+    latency.add_argument("--step", type=float, default=0.01, help="wait step, s (default 0.01)")
+    latency.add_argument("--trials", type=int, default=3, help="white/black switches per wait (default 3)")
+    latency.add_argument("--json", action="store_true", help="print JSON instead of text")
+    latency.set_defaults(func=_latency)
+
+
+def _latency(args) -> int:
+    for option, value in (("--max-delay", args.max_delay), ("--step", args.step)):
+        if not (math.isfinite(value) and value > 0):
+            raise FacescanError(f"{option} must be a positive number of seconds, got {value}")
+    if args.trials < 1:
+        raise FacescanError(f"--trials must be at least 1, got {args.trials}")
+    from facescan.station.rigs import measure_display_latency
+
+    result = measure_display_latency(args.rig, args.camera, max_delay_s=args.max_delay, step_s=args.step,
+                                     trials=args.trials, exposure=_finite_or_none(args.exposure, "--exposure"),
+                                     gain=_finite_or_none(args.gain, "--gain"),
+                                     gamma=_finite_or_none(args.gamma, "--gamma"))
+    result = {k: v for k, v in result.items() if k not in ("black", "white")}  # the reference frames are images
+    if args.json:
+        print(json.dumps(result, indent=1, default=float))
+    else:
+        print(f"display latency of {args.rig} seen by {result['camera']}: {result['latency_s']:.3f} s "
+              f"(scan with --display-latency {result['latency_s']:.3f})")
+    return 0
 
 
 def _probe(args) -> int:

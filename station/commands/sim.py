@@ -259,6 +259,9 @@ def _register_firmware(tree) -> None:
                         "(keys: garbage drop duplicate bad_crc out_of_sequence stall_s stall_at disconnect_at "
                         "protocol_version seed)")
     parser.add_argument("--seconds", type=float, default=0.0, help="stop after this many seconds (default: run until Ctrl-C)")
+    parser.add_argument("--avr", action="store_true",
+                        help="run the controller firmware (firmware/) on a simulated ATmega328P instead of the Python "
+                        "emulation; faults are then the line's, not the device's (--faults is refused)")
     parser.set_defaults(func=_firmware)
 
 
@@ -276,28 +279,60 @@ def _firmware(args) -> int:
     from facescan.calibration.model import save_calibration
     from facescan.sim.firmware import FaultPlan, FirmwareServer, FirmwareState
 
+    if args.avr and args.faults:
+        raise FacescanError("--faults injects faults into the Python emulation; the simulated board runs the firmware "
+                            "unchanged: drop --faults (or --avr)")
     try:
         faults = FaultPlan.parse(args.faults)
     except ValueError as error:
         raise FacescanError(f"bad firmware option: {error}") from None
-    state = FirmwareState(projector_width=width, projector_height=height)
     spool_dir = args.spool or tempfile.mkdtemp(prefix="facescan-spool-")
+    camera = None
     if not args.no_camera:
         from facescan.sim.world import FirmwareCamera, SimWorld
 
         world = SimWorld(resolution=resolution, projector=(width, height), spp=args.spp)
         world.place(subject_seed, expression=args.expression)
-        state.on_expose = FirmwareCamera(world, FrameSpool(spool_dir))
+        camera = FirmwareCamera(world, FrameSpool(spool_dir))
         if args.calib_out:
             save_calibration(world.calibration, args.calib_out)
+    if args.avr:
+        return _serve_simulated_board((width, height), camera, spool_dir, args.seconds)
+    state = FirmwareState(projector_width=width, projector_height=height, on_expose=camera)
     server = FirmwareServer(state, faults).start()
     print(server.port, flush=True)
-    camera = "no camera" if args.no_camera else f"camera frames in {spool_dir}"
-    print(f"facescan-emu speaking protocol 1 on {server.port}, {camera} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    seen = "no camera" if args.no_camera else f"camera frames in {spool_dir}"
+    print(f"facescan-emu speaking protocol 1 on {server.port}, {seen} (Ctrl-C to stop)", file=sys.stderr, flush=True)
     try:
-        deadline = time.monotonic() + args.seconds if args.seconds else None
-        while deadline is None or time.monotonic() < deadline:
-            time.sleep(0.1)
+        _wait(args.seconds)
     finally:
         server.stop()
     return 0
+
+
+def _serve_simulated_board(projector, camera, spool_dir, seconds: float) -> int:
+    """The firmware on simavr behind a pty; with a camera, each exposure the board times is rendered into the spool."""
+    from facescan.sim.avr_board import AvrBoard, BoardObserver, SpoolFeeder
+
+    board = AvrBoard(projector)
+    feeder = None
+    try:
+        if camera is not None:
+            feeder = SpoolFeeder(BoardObserver(board.edges_path, board.uart_path), camera).start()
+        print(board.port, flush=True)
+        seen = "no camera" if camera is None else f"camera frames in {spool_dir}"
+        print(f"controller firmware on a simulated ATmega328P at {board.port}, {seen} (Ctrl-C to stop)",
+              file=sys.stderr, flush=True)
+        _wait(seconds)
+    finally:
+        if feeder is not None:
+            feeder.stop()
+        board.stop()
+    return 0
+
+
+def _wait(seconds: float) -> None:
+    """Sleep for `seconds` (0: until Ctrl-C)."""
+    deadline = time.monotonic() + seconds if seconds else None
+    while deadline is None or time.monotonic() < deadline:
+        time.sleep(0.1)
