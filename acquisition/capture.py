@@ -35,10 +35,12 @@ frame breaks), and that the capture is neither black nor saturated.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
 import tempfile
+import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -244,6 +246,9 @@ def read_capture(directory: str | Path, *, patterns=None, check: bool = True, fr
             doc = json.loads(index.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise FacescanError(f"{index} is not valid JSON ({error}): the capture index is corrupt") from None
+        if not isinstance(doc, dict):
+            raise FacescanError(f"{index} holds a JSON {type(doc).__name__}, not the capture index object: the "
+                                "capture index is corrupt or not facescan's")
         if doc.get("format") != CAPTURE_FORMAT:
             raise FacescanError(f"{index} has format {doc.get('format')!r}, expected {CAPTURE_FORMAT!r}")
         if doc.get("format_version") != CAPTURE_VERSION:
@@ -257,6 +262,9 @@ def read_capture(directory: str | Path, *, patterns=None, check: bool = True, fr
             raise FacescanError(f"{source}: capture.json lists {len(names)} frames but its pattern spec has "
                                 f"{spec.n_frames}: the pattern spec does not match the frames")
         roles = doc.get("frame_roles")
+        if roles is not None and (not isinstance(roles, list) or not all(isinstance(r, str) for r in roles)):
+            raise FacescanError(f"{index}: 'frame_roles' must be a list of frame names (e.g. "
+                                f"{spec.frame_names()[0]!r}), got {str(roles)[:60]}")
         if roles is not None and list(roles) != spec.frame_names():
             if sorted(roles) == sorted(spec.frame_names()) and len(set(roles)) == len(roles):
                 # Explicit roles in another order: the frames were taken in that order.
@@ -272,15 +280,21 @@ def read_capture(directory: str | Path, *, patterns=None, check: bool = True, fr
             raise FacescanError(f"{source}: the capture was taken with pattern set {spec.name or spec} "
                                 f"but {patterns!r} was given: drop --patterns or use the capture's own")
         frames_ = _stack([directory / n for n in names], source)
-        gamma = float(doc.get("camera", {}).get("gamma", 1.0))
+        cam = doc.get("camera", {})
+        if not isinstance(cam, dict):
+            raise FacescanError(f"{index}: 'camera' must be an object (width, height, bit_depth, gamma)")
+        gamma = _number(cam.get("gamma", 1.0), index, "camera.gamma", low=0.05, high=20.0)
         if gamma != 1.0:
             frames_ = np.power(frames_, gamma, dtype=np.float32)
-        cam = doc.get("camera", {})
-        if "width" in cam and "height" in cam and (int(cam["width"]), int(cam["height"])) != \
+        if "width" in cam and "height" in cam and (_number(cam["width"], index, "camera.width"),
+                                                   _number(cam["height"], index, "camera.height")) != \
                 (frames_.shape[2], frames_.shape[1]):
             raise FacescanError(f"{source}: capture.json says the camera is {cam['width']}x{cam['height']} but the "
                                 f"frames are {frames_.shape[2]}x{frames_.shape[1]}: wrong size")
-        meta = dict(doc.get("meta", {}))
+        meta = doc.get("meta", {})
+        if not isinstance(meta, dict):
+            raise FacescanError(f"{index}: 'meta' must be an object, got a {type(meta).__name__}")
+        meta = dict(meta)
     else:
         if given is None:
             raise FacescanError(
@@ -344,11 +358,18 @@ def check_calibration(calib: RigCalibration, width: int, height: int, spec: Patt
     calib.check_projector_size(spec.projector_width, spec.projector_height)
 
 
+def _number(value, index: Path, field: str, *, low: float = 0.0, high: float = math.inf) -> float:
+    """A numeric field of capture.json, or one clear error naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (low < value < high):
+        raise FacescanError(f"{index}: '{field}' must be a number in ({low:g}, {high:g}), got {value!r}")
+    return float(value)
+
+
 def _read_ground_truth(path: Path, shape: tuple[int, int]) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
             gt = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as error:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
         raise FacescanError(f"{path} could not be read ({error}): the ground truth is corrupt") from None
     H, W = shape
     expected = {"depth": (H, W), "points": (H, W, 3), "mask": (H, W)}

@@ -142,11 +142,32 @@ def load_calibration(path: str | Path) -> RigCalibration:
     path = Path(path)
     if not path.is_file():
         raise FacescanError(f"no calibration file at {path}")
+    _check_yaml_text(path)
     try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as error:
-        raise FacescanError(f"{path} is not a readable OpenCV FileStorage file ({error.msg.strip()}); "
+        return _read_calibration(path)
+    except (cv2.error, SystemError, UnicodeDecodeError, ValueError, OverflowError) as error:
+        # OpenCV's parser reports a cut or mangled file as any of these.
+        message = getattr(error, "msg", None) or str(error)
+        raise FacescanError(f"{path} is not a readable OpenCV FileStorage file ({message.strip()[:120]}); "
                             "it may be truncated: recalibrate or restore it") from None
+
+
+def _check_yaml_text(path: Path) -> None:
+    """Refuse a file that cannot be a FileStorage YAML before OpenCV's parser sees it (it may abort on some)."""
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise FacescanError(f"{path} is not text (byte {error.start} is not UTF-8): not a calibration file; "
+                            "recalibrate or restore it") from None
+    if not text.lstrip().startswith("%YAML"):
+        raise FacescanError(f"{path} does not start with a '%YAML' line: not an OpenCV FileStorage YAML calibration")
+    if "\x00" in text:
+        raise FacescanError(f"{path} holds NUL bytes: the file is damaged; recalibrate or restore it")
+
+
+def _read_calibration(path: Path) -> RigCalibration:
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     try:
         if not fs.isOpened():
             raise FacescanError(f"{path} could not be opened as OpenCV FileStorage YAML")

@@ -3,7 +3,10 @@
 Files written here are binary little-endian with vertex properties x, y, z
 (float32), red, green, blue (uchar: the albedo as gray, for viewers) and
 `albedo` (float32, 0..1); faces are `vertex_indices` lists; the surface's
-``meta`` rides along as a JSON ``comment facescan`` header line. `read_ply`
+``meta`` rides along as compact JSON in ``comment facescan-meta`` header
+lines of at most MAX_HEADER_LINE characters each (RPly, Open3D's reader,
+refuses lines past 1,024), concatenated in order when read back; files with
+the older single ``comment facescan {json}`` line still read. `read_ply`
 also accepts ASCII and big-endian PLY from other tools, with or without albedo.
 """
 
@@ -16,6 +19,9 @@ import numpy as np
 
 from facescan.errors import FacescanError
 from facescan.geometry.surface import Surface
+
+MAX_HEADER_LINE = 1000     # characters per header line, newline excluded
+_META_COMMENT = "comment facescan-meta "
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
@@ -44,7 +50,8 @@ def write_ply(surface: Surface, path: str | Path) -> Path:
         vertex["albedo"] = surface.albedo
     face = np.empty(m, dtype=[("n", "u1"), ("v", "<i4", (3,))])
     face["n"], face["v"] = 3, surface.faces
-    comments = [f"comment facescan {json.dumps({k: v for k, v in surface.meta.items() if k != 'pixel'})}"]
+    meta_text = json.dumps({k: v for k, v in surface.meta.items() if k != 'pixel'}, separators=(",", ":"))
+    comments = [_META_COMMENT + chunk for chunk in header_chunks(meta_text, MAX_HEADER_LINE - len(_META_COMMENT))]
     header = ["ply", "format binary_little_endian 1.0", *comments, "comment units mm",
               f"element vertex {n}", "property float x", "property float y", "property float z"]
     if has_albedo:
@@ -58,6 +65,20 @@ def write_ply(surface: Surface, path: str | Path) -> Path:
         fh.write(face.tobytes())
     tmp.replace(path)
     return path
+
+
+def header_chunks(text: str, width: int) -> list[str]:
+    """`text` cut into pieces of at most `width` characters, never next to a space (readers may strip them)."""
+    pieces, start = [], 0
+    while start < len(text):
+        end = min(start + width, len(text))
+        cut = end
+        while cut < len(text) and cut > start + width // 2 and (text[cut - 1] == " " or text[cut] == " "):
+            cut -= 1
+        end = cut if cut > start + width // 2 or end == len(text) else end   # a run of spaces: cut anyway
+        pieces.append(text[start:end])
+        start = end
+    return pieces or [""]
 
 
 def read_ply(path: str | Path) -> Surface:
@@ -76,7 +97,7 @@ def read_ply(path: str | Path) -> Surface:
         raise FacescanError(f"{path} is not a PLY file (it does not start with a 'ply' header)")
     body_start = raw.index(b"\n", end) + 1
     header = raw[:end].decode("ascii", errors="replace").splitlines()
-    fmt, elements, meta = None, [], {}
+    fmt, elements, meta, meta_parts = None, [], {}, []
     for line in header:
         words = line.split()
         if not words:
@@ -84,14 +105,21 @@ def read_ply(path: str | Path) -> Surface:
         if words[0] == "format":
             fmt = words[1]
         elif words[0] == "element":
+            if len(words) < 3 or not words[2].isdigit():
+                raise FacescanError(f"{path}: bad PLY header line {line[:80]!r} (expected 'element NAME COUNT')")
             elements.append([words[1], int(words[2]), []])
         elif words[0] == "property" and elements:
+            if len(words) < 3 or (words[1] == "list" and len(words) < 5) or any(
+                    t not in _PLY_TYPES for t in (words[2:4] if words[1] == "list" else words[1:2])):
+                raise FacescanError(f"{path}: bad PLY header line {line[:80]!r} (expected 'property TYPE NAME' "
+                                    "with a PLY type)")
             elements[-1][2].append(words[1:])
+        elif line.startswith(_META_COMMENT):
+            meta_parts.append(line[len(_META_COMMENT):])
         elif words[0] == "comment" and len(words) > 2 and words[1] == "facescan":
-            try:
-                meta = json.loads(line.split("facescan", 1)[1])
-            except json.JSONDecodeError:
-                meta = {}
+            meta = _json_or_empty(line.split("facescan", 1)[1])
+    if meta_parts:
+        meta = _json_or_empty("".join(meta_parts))
     if fmt not in ("binary_little_endian", "binary_big_endian", "ascii"):
         raise FacescanError(f"{path}: unsupported PLY format {fmt!r}")
     try:
@@ -101,8 +129,14 @@ def read_ply(path: str | Path) -> Surface:
     if "vertex" not in data:
         raise FacescanError(f"{path}: the PLY file has no vertex element")
     vertex = data["vertex"]
+    missing = [axis for axis in ("x", "y", "z") if axis not in vertex]
+    if missing:
+        raise FacescanError(f"{path}: the PLY vertices have no {', '.join(missing)} coordinate property")
     vertices = np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float64)
     faces = data.get("face", np.zeros((0, 3), dtype=np.int64))
+    if isinstance(faces, dict):
+        raise FacescanError(f"{path}: the PLY face element has no vertex index list (property list ... "
+                            "vertex_indices)")
     if "albedo" in vertex:
         albedo = np.asarray(vertex["albedo"], dtype=np.float32)
     elif "red" in vertex:
@@ -111,6 +145,15 @@ def read_ply(path: str | Path) -> Surface:
         albedo = None
     meta.setdefault("source", str(path))
     return Surface(vertices, faces, albedo, meta)
+
+
+def _json_or_empty(text: str) -> dict:
+    """The header's metadata; {} when another tool mangled it (the mesh itself is still good)."""
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError:
+        return {}
+    return meta if isinstance(meta, dict) else {}
 
 
 def _read_ply_body(body: bytes, fmt: str, elements: list) -> dict:
@@ -122,10 +165,16 @@ def _read_ply_body(body: bytes, fmt: str, elements: list) -> dict:
         for name, count, props in elements:
             if name == "face":
                 faces = []
+                first_list = next(i for i, prop in enumerate(props) if prop[0] == "list")
                 for _ in range(count):
-                    k = int(tokens[pos]); pos += 1
-                    poly = [int(t) for t in tokens[pos:pos + k]]; pos += k
-                    faces.extend([poly[0], poly[i], poly[i + 1]] for i in range(1, k - 1))
+                    for i_prop, prop in enumerate(props):  # the index list; per-face values (colours) skipped
+                        if prop[0] != "list":
+                            pos += 1
+                            continue
+                        k = int(tokens[pos]); pos += 1
+                        poly = [int(t) for t in tokens[pos:pos + k]]; pos += k
+                        if i_prop == first_list:
+                            faces.extend([poly[0], poly[i], poly[i + 1]] for i in range(1, k - 1))
                 out["face"] = np.array(faces, dtype=np.int64).reshape(-1, 3)
             else:
                 width = len(props)

@@ -5,6 +5,8 @@ The stages (paper Sec. III, each a plain function of its own module, each callab
 =========== ================================================= ==========================================
 stage       function                                          gives
 =========== ================================================= ==========================================
+orient      ``facescan.recognition.orientation.orient``       the surface in the camera frame (only for
+                                                              surfaces stated in another or no known frame)
 clean       ``facescan.recognition.clean.clean``              Surface without spikes/holes, smoothed
 landmarks   ``facescan.recognition.landmarks.find_landmarks`` nose tip, sellion, lip contour
 crop        ``facescan.recognition.mask.crop_face``           geodesic-mask crop, remeshed to ~N points,
@@ -101,27 +103,54 @@ def embed_stage(distances: np.ndarray, *, space: str = "r3", radius: float = mat
 
 
 # ------------------------------------------------------------------------------------- composition
+def orient_stage(surface: Surface, frame: str = "auto") -> Surface:
+    """The surface in the camera frame the later stages expect (`facescan.recognition.orientation.orient`).
+
+    ``frame='auto'`` keeps a surface whose meta states the camera frame (facescan's
+    scans) or the face model's frame, or states none (a `Surface` built in code), and
+    estimates the orientation of any other ('unknown': a mesh file from another tool,
+    `facescan.geometry.mesh_formats.read_mesh`; 'y-up', 'z-up'). 'camera', 'y-up' and
+    'z-up' are taken as given.
+    """
+    from facescan.recognition.orientation import orient
+    stated = surface.meta.get("frame")
+    if frame == "auto" and stated in (None, "camera", "model"):
+        return surface
+    return orient(surface, frame=frame)
+
+
 def crop_scan(surface: Surface, *, n_points: int = 2500, timer: StageTimer | None = None,
-              clean_options: dict | None = None, crop_options: dict | None = None):
-    """clean -> find_landmarks -> crop_face, timed into `timer`. Returns (crop, landmarks)."""
+              clean_options: dict | None = None, crop_options: dict | None = None, frame: str = "auto"):
+    """orient -> clean -> find_landmarks -> crop_face, timed into `timer`. Returns (crop, landmarks).
+
+    The orientation estimate, when one was made, is in ``crop.meta['orientation']``.
+    """
     timer = timer or StageTimer()
     if not isinstance(surface, Surface):
         raise FacescanError(f"canonize takes a Surface, got {type(surface).__name__}")
+    oriented = timer.run("orient", orient_stage, surface, frame)
+    if oriented is not surface:
+        surface = oriented
+    else:
+        timer.timings.pop("orient", None)
     cleaned = timer.run("clean", clean_stage, surface, **(clean_options or {}))
     landmarks = timer.run("landmarks", landmarks_stage, cleaned)
     crop = timer.run("crop", crop_stage, cleaned, landmarks, n_points=n_points, **(crop_options or {}))
+    if "orientation" in surface.meta and isinstance(getattr(crop, "meta", None), dict):
+        crop.meta["orientation"] = surface.meta["orientation"]
     return crop, landmarks
 
 
 def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None, n_points: int = 2500,
              iterations: int | None = None, tol: float | None = None, clean_options: dict | None = None,
-             crop_options: dict | None = None) -> CanonicalForm:
+             crop_options: dict | None = None, frame: str = "auto") -> CanonicalForm:
     """The canonical form of a face scan.
 
     Parameters
     ----------
     surface : Surface
-        A face scan in mm (camera frame), e.g. from `read_ply` or `RangeGrid.to_surface`.
+        A face scan in mm, e.g. from `facescan.geometry.mesh_formats.read_mesh` or
+        `RangeGrid.to_surface`; not in the camera frame, it is oriented first (`orient_stage`).
     space : {'r3', 's3', 's2', 'r2', 'rigid'}
         Embedding space; 'rigid' keeps the crop itself (no geodesics, no embedding).
     radius : float, mm
@@ -131,6 +160,8 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
     iterations, tol : int or None, float or None
         Optimizer budget or convergence tolerance; None keeps the embedder's default
         (SMACOF: the paper's 40 iterations; S^3/S^2: run to convergence).
+    frame : {'auto', 'camera', 'y-up', 'z-up'}
+        The surface's axes (see `orient_stage`).
 
     Returns
     -------
@@ -149,7 +180,7 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
     timer = StageTimer()
     start = time.perf_counter()
     crop, landmarks = crop_scan(surface, n_points=n_points, timer=timer, clean_options=clean_options,
-                                crop_options=crop_options)
+                                crop_options=crop_options, frame=frame)
     embedding = None
     if space != "rigid":
         distances = timer.run("geodesics", geodesics_stage, crop.surface)
@@ -157,8 +188,11 @@ def canonize(surface: Surface, *, space: str = "r3", radius: float | None = None
         embedding = timer.run("embed", embed_stage, distances, space=space, radius=radius, iterations=iterations,
                               tol=tol, anchor=dict(crop.landmarks).get("nose_tip"), check=False)
     timer.timings["total"] = time.perf_counter() - start
-    return assemble_form(crop, landmarks, embedding, space=space, radius=radius, timings=timer.timings,
+    form = assemble_form(crop, landmarks, embedding, space=space, radius=radius, timings=timer.timings,
                          source_meta=surface.meta)
+    if "orientation" in getattr(crop, "meta", {}):
+        form.meta["orientation"] = _jsonable(crop.meta["orientation"])
+    return form
 
 
 def _finite(value):

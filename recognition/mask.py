@@ -53,6 +53,7 @@ MAX_FILL_AREA_MM2 = 900.0   # enclosed holes up to this size (an eye's dropout) 
 SMALL_LOOP_MM = 150.0       # border loops of the crop shorter than this, other than the mouth, are closed
 SLIVER_DEG = 12.0            # border triangles with a smaller angle are trimmed from the crop
 SPECK_FRACTION = 0.02   # loose bits of the crop smaller than this (of the vertices) are dropped, larger is an error
+MIN_AREA_KEPT = 0.98    # a crop keeping less of the scan's surface inside its mask says so (meta 'area_note')
 
 
 @dataclass
@@ -272,10 +273,36 @@ def crop_face(surface: Surface, landmarks: Landmarks, *, n_points: int = 2500, r
                  "coarse_mask_area_mm2": area, "mouth_open": bool(landmarks.mouth_open),
                  "n_boundary_loops": len(loops), "holes_filled": filled, "loops_closed": closed, "euler_characteristic": euler_characteristic(crop.surface),
                  "quality": triangle_quality(crop.surface)}
+    crop.meta.update(area_kept(surface, hm, region2, keep, crop.meta["mask_area_mm2"]))
     if lip_cut.size == 0:
         raise FacescanError("the crop has no lip cut: the mouth region does not lie inside the mask; "
                             "check the landmarks (lip contour) or enlarge lip_radius_mm")
     return crop
+
+
+def area_kept(surface: Surface, hm: HeightMap, region: np.ndarray, keep: np.ndarray, crop_area_mm2: float) -> dict:
+    """How much of the scan's own surface inside the crop's region the crop kept: meta entries for `FaceCrop.meta`.
+
+    The crop is resampled from a height map, which sees one layer of the
+    surface: where the scan folds over itself (a profile view, a full head,
+    an ear) the layers behind are lost. The scan's area inside the crop is
+    that of its triangles (among `keep`) whose centroids fall in `region`,
+    hidden or not; below MIN_AREA_KEPT of it, 'area_note' says what was lost.
+    """
+    faces = surface.faces[keep[surface.faces].all(1)]
+    corners = surface.vertices[faces]
+    rc = np.rint(hm.to_pixel(corners.mean(1))).astype(np.int64)
+    inside = (rc[:, 0] >= 0) & (rc[:, 0] < region.shape[0]) & (rc[:, 1] >= 0) & (rc[:, 1] < region.shape[1])
+    inside[inside] = region[rc[inside, 0], rc[inside, 1]]
+    areas = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    source = float(areas[inside].sum())
+    kept = crop_area_mm2 / source if source > 0 else 1.0
+    entries = {"source_area_mm2": source, "area_kept": kept}
+    if kept < MIN_AREA_KEPT:
+        entries["area_note"] = (f"the crop keeps {100 * kept:.1f} % of the scan's {source:.0f} mm^2 inside its mask: "
+                                "the surface folds over itself as seen from the face's front (a profile, a full "
+                                "head, hair over the face), and the hidden layers are not in the crop")
+    return entries
 
 
 def check_connected(surface: Surface, *, anchors=(0, 1), speck_fraction: float = SPECK_FRACTION) -> Surface:

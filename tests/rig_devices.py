@@ -110,7 +110,7 @@ class RawLine:
                     return frame
         return None
 
-    def ask(self, seq: int, code: int, payload: bytes = b"", timeout: float = 1.0) -> fr.Frame | None:
+    def ask(self, seq: int, code: int, payload: bytes = b"", timeout: float = 3.0) -> fr.Frame | None:
         self.send(fr.encode_frame(fr.Frame(seq, code, payload)))
         return self.reply(seq, timeout)
 

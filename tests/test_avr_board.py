@@ -60,6 +60,7 @@ def test_exposure_timing_reports_error_and_jitter():
     assert timing["error_min_us"] == 0.0 and timing["error_max_us"] == pytest.approx(2.0)
 
 
+@pytest.mark.slow
 def test_host_vanishing_mid_frame_returns_the_board_to_idle(avr_build):
     """firmware/README.md: after a stalled frame, 5 s without a valid frame is a host gone: projector dark, IDLE."""
     with AvrBoard(build=avr_build) as board:
@@ -67,7 +68,9 @@ def test_host_vanishing_mid_frame_returns_the_board_to_idle(avr_build):
             line.ask(0, fr.LOAD, fr.load_payload(4, '{"n_frames": 4}'))
             line.ask(1, fr.SHOW, fr.show_payload(2))
         avr_board.write_raw(board.port, fr.encode_frame(fr.Frame(2, fr.SHOW, fr.show_payload(3)))[:4])
-        time.sleep(avr_board.RX_TIMEOUT_S + avr_board.HOST_LOST_S + 0.5)
+        # The firmware's timeouts run on the simulated clock, which falls behind the wall clock when the cores
+        # are busy: wait twice as long as the board needs, and ask nothing meanwhile (a frame would reset it).
+        time.sleep(2 * (avr_board.RX_TIMEOUT_S + avr_board.HOST_LOST_S) + 1.0)
         with RawLine(board.port) as line:
             status = fr.parse_status_ok(line.ask(3, fr.STATUS).payload)
         steps = len(read_pulses(board.edges_path)[avr_board.PROJECTOR_PIN])

@@ -29,7 +29,8 @@ def test_the_tree_has_every_command():
     leaves = {" ".join(p) for p in PATHS if p}
     expected = {"sim", "sim dataset", "sim scan", "sim calib-target", "sim firmware", "canonize", "enroll", "identify",
                 "verify", "eval", "sweep", "demo", "reconstruct", "calibrate", "scan", "stream", "console", "rig",
-                "rig probe", "report", "report timing", "calibration", "calibration convert"}
+                "rig probe", "rig latency", "report", "report timing", "calibration", "calibration convert",
+                "gallery", "gallery rebuild"}
     assert leaves == expected
 
 

@@ -196,3 +196,29 @@ def test_batch_options_without_batch_are_refused(evaluated, capsys, tmp_path):
     assert code == 2 and "--batch" in err
     code, _, err = run(["enroll", "--gallery", tmp_path / "g.sqlite", "--batch", tmp_path, "--name", "x"], capsys)
     assert code == 2 and "drop the scan and --name" in err
+
+
+def test_a_rotated_obj_in_centimetres_enrolls_and_identifies_with_no_option(tiny, capsys, tmp_path):
+    """A mesh from another tool (OBJ, cm, arbitrary axes) goes through canonize, enroll and identify as it is."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from facescan.geometry.mesh_io import read_ply
+    _, dataset = tiny
+    turn = Rotation.from_euler("xyz", [100, 30, -60], degrees=True).as_matrix()
+    for stem in ("s000_e00", "s001_e00", "s001_e01"):
+        scan = read_ply(dataset / f"{stem}.ply")
+        trimesh.Trimesh(scan.vertices @ turn.T / 10.0, scan.faces, process=False).export(tmp_path / f"{stem}.obj")
+    gallery = tmp_path / "obj.sqlite"
+    for name, stem in (("zero", "s000_e00"), ("one", "s001_e00")):
+        assert run(["enroll", "--gallery", gallery, "--name", name, tmp_path / f"{stem}.obj", "--space", "rigid",
+                    "--points", POINTS], capsys)[0] == 0
+    code, out, err = run(["identify", "--gallery", gallery, tmp_path / "s001_e01.obj", "--space", "rigid",
+                          "--points", POINTS, "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["matches"][0]["name"] == "one"
+    assert "orientation was estimated" in err
+    code, out, _ = run(["canonize", tmp_path / "s001_e01.obj", "--out", tmp_path / "f.npz", "--space", "rigid",
+                        "--points", POINTS, "--export", tmp_path / "f.glb", "--json"], capsys)
+    summary = json.loads(out)
+    assert code == 0 and summary["input_units"]["unit"] == "cm" and len(trimesh.load(tmp_path / "f.glb", force="mesh").vertices) > 0

@@ -29,10 +29,6 @@ from facescan.station.cli import expected_failure, main
 ERROR = "facescan: error: "
 
 
-def others_bug(reason: str):
-    """xfail for a case whose cause lies in a reader or command owned elsewhere: kept, so its fix shows (XPASS)."""
-    return pytest.mark.xfail(strict=False, reason=reason)
-
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -313,8 +309,7 @@ def _edited_ply(tmp_path: Path, old: bytes, new: bytes) -> Path:
 
 
 @pytest.mark.parametrize("case", [
-    pytest.param("vertex-count-abc", marks=others_bug("geometry/mesh_io.py read_ply: int('abc') of the element count "
-                                                      "raises a bare ValueError")),
+    pytest.param("vertex-count-abc"),
     "vertex-count-negative", "no-x", "end-header-no-newline"])
 def test_a_damaged_ply_header_is_one_line(case, tmp_path, capsys):
     edits = {
@@ -329,8 +324,6 @@ def test_a_damaged_ply_header_is_one_line(case, tmp_path, capsys):
     assert not (tmp_path / "form.npz").exists()
 
 
-@others_bug("geometry/mesh_io.py read_ply: ASCII face rows with properties after the index list are refused as "
-            "'truncated or corrupt'")
 def test_an_ascii_ply_with_coloured_faces_reads():
     import tempfile
     from facescan.geometry.mesh_io import read_ply
@@ -400,12 +393,9 @@ def test_a_damaged_form_is_one_line_naming_the_file_and_field(case, tmp_path, ca
 
 # ============================================================================= captures
 @pytest.mark.parametrize("case", [
-    pytest.param("list", marks=others_bug("acquisition/capture.py read_capture: a capture.json holding a JSON list "
-                                          "-> AttributeError ('list' has no 'get')")),
-    pytest.param("gamma-text", marks=others_bug("acquisition/capture.py read_capture: float('bright') of "
-                                                "camera.gamma raises a bare ValueError")),
-    pytest.param("ground-truth", marks=others_bug("acquisition/capture.py _read_ground_truth: np.load of a cut "
-                                                  "ground_truth.npz raises zipfile.BadZipFile")),
+    pytest.param("list"),
+    pytest.param("gamma-text"),
+    pytest.param("ground-truth"),
 ])
 def test_a_damaged_capture_is_one_line(case, capture, tmp_path, capsys):
     damaged = copy_capture(capture, tmp_path / "capture")
@@ -473,8 +463,6 @@ def test_a_gallery_locked_by_another_writer_is_one_line(gallery_with_two, tmp_pa
 
 
 # ============================================================================= output paths
-@others_bug("station/commands/reconstruct.py does not call check_output_file / clean_partials: the line comes from "
-            "the IsADirectoryError, after the mesh was written to DIR.partial")
 def test_reconstruct_into_an_existing_folder_is_one_line_and_leaves_nothing(capture, tmp_path, capsys):
     folder = tmp_path / "out"
     folder.mkdir()

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import signal
-import time
 from contextlib import contextmanager
 from datetime import timedelta
 from io import BytesIO
@@ -290,9 +289,6 @@ def _ply_readers():
     return readers
 
 
-@pytest.mark.xfail(strict=False, reason="geometry/mesh_io.py read_ply: a mangled header gives bare ValueError "
-                   "(int() of a count), KeyError 'x' (no x property) or, via the 'comment facescan {json}' meta, "
-                   "TypeError in Surface (int() of a dict)")
 @pytest.mark.parametrize("read", _ply_readers())
 def test_fuzz_ply_reader(read, ply_file, tmp_path_factory):
     original = ply_file.read_bytes()
@@ -343,8 +339,6 @@ def damaged_capture_json(draw, original: bytes):
     return json.dumps(doc).encode(), what
 
 
-@pytest.mark.xfail(strict=False, reason="acquisition/capture.py read_capture: a frame_roles entry that is not a "
-                   "string gives TypeError in sorted(roles)")
 def test_fuzz_capture_json_reader(capture_dir, tmp_path_factory):
     import shutil
 
@@ -365,8 +359,6 @@ def test_fuzz_capture_json_reader(capture_dir, tmp_path_factory):
     assert len(outcomes) == FUZZ_EXAMPLES["capture.json"] and "refused" in outcomes
 
 
-@pytest.mark.xfail(strict=False, reason="calibration/model.py load_calibration: cv2.FileStorage raises SystemError "
-                   "on a cut or mangled file (most cut points), and a non-UTF-8 string node gives UnicodeDecodeError")
 def test_fuzz_calibration_reader(capture_dir, tmp_path_factory):
     from facescan.calibration.model import load_calibration
     original = (capture_dir / "calibration.yaml").read_bytes()

@@ -21,13 +21,16 @@ from facescan.station.templates import choose_matcher, form_method, form_summary
 
 # Below this a remeshed crop no longer resolves the nose, eyes and mouth the landmarks and matchers use.
 MIN_CROP_POINTS = 100
+EXPORT_EXTENSIONS = (".ply", ".obj", ".off", ".stl", ".glb", ".wrl")
 
 
 def register(tree) -> None:
     """Add `canonize`, `enroll`, `identify` and `verify` to the command tree."""
-    p = tree.add("canonize", help="canonical form of one face scan (PLY) -> FORM.npz")
-    p.add_argument("scan", help="face scan, PLY in mm")
+    p = tree.add("canonize", help="canonical form of one face scan (PLY, OBJ, STL, OFF, GLB/glTF or VRML) -> FORM.npz")
+    p.add_argument("scan", help="face scan: a mesh or point cloud in any of those formats")
     p.add_argument("--out", required=True, help="output canonical form (.npz)")
+    p.add_argument("--export", metavar="MESH", help="also write the canonical form as a mesh any viewer opens "
+                   "(.ply, .obj, .off, .stl, .glb or .wrl, by extension)")
     _add_form_options(p)
     p.add_argument("--json", action="store_true", help="print the form's summary as JSON")
     p.set_defaults(func=cmd_canonize)
@@ -82,6 +85,13 @@ def _add_form_options(p) -> None:
     p.add_argument("--radius", type=float, help="sphere radius, mm (s3/s2; default 100)")
     p.add_argument("--points", type=int, default=2500, help="points of the remeshed crop")
     p.add_argument("--iterations", type=int, help="embedding iterations (default: SMACOF 40, spheres to convergence)")
+    p.add_argument("--units", choices=("auto", "mm", "cm", "m", "in"), default="auto",
+                   help="length unit of a mesh from another tool (default auto: the file's own statement, else "
+                   "decided from the face's size, and said)")
+    p.add_argument("--frame", choices=("auto", "camera", "y-up", "z-up"), default="auto",
+                   help="axes of a mesh from another tool (default auto: the face's direction and up found from "
+                   "the mesh; camera: OpenCV camera frame, face looking along -z; y-up / z-up: modelling tools, "
+                   "face toward +z / -y)")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -94,7 +104,8 @@ def _matrix_of(matcher):
 
 
 def _form_args(args) -> dict:
-    return dict(space=args.space, radius=args.radius, n_points=args.points, iterations=args.iterations)
+    return dict(space=args.space, radius=args.radius, n_points=args.points, iterations=args.iterations,
+                units=args.units, frame=args.frame)
 
 
 def print_json(payload) -> None:
@@ -146,13 +157,14 @@ def _check_form_options(args) -> None:
 
 
 def _check_input(text: str) -> None:
-    """Refuse an input that is neither a .ply scan nor a .npz form file, before the gallery is touched."""
+    """Refuse an input that is neither a mesh file nor a .npz form file, before the gallery is touched."""
+    from facescan.geometry.mesh_formats import MESH_EXTENSIONS
     path = Path(text)
+    kinds = f"a face scan ({', '.join(MESH_EXTENSIONS)}) or a canonical form (.npz)"
     if not path.is_file():
-        raise FacescanError(f"no file at {path}" + (" (it is a folder)" if path.is_dir() else "")
-                            + ": give a face scan (.ply) or a canonical form (.npz)")
-    if path.suffix.lower() not in (".ply", ".npz"):
-        raise FacescanError(f"{path}: expected a face scan (.ply) or a canonical form (.npz)")
+        raise FacescanError(f"no file at {path}" + (" (it is a folder)" if path.is_dir() else "") + f": give {kinds}")
+    if path.suffix.lower() not in (*MESH_EXTENSIONS, ".npz"):
+        raise FacescanError(f"{path}: expected {kinds}")
 
 
 def cmd_canonize(args) -> int:
@@ -160,16 +172,45 @@ def cmd_canonize(args) -> int:
     _check_input(args.scan)
     check_output_file(args.out, "--out")  # a folder is refused before '.npz' is added to its name
     target = check_output_file(_form_path(args.out), "--out")
+    if args.export:
+        _check_export(args.export, args.space)
     form = load_form(args.scan, **_form_args(args))
     clean_partials(target)
     out = form.save(target)
     summary = dict(form_summary(form), out=str(out))
+    if args.export:
+        from facescan.geometry.mesh_formats import export_mesh
+        clean_partials(args.export)
+        summary["export"] = str(export_mesh(form, args.export))
+    _warn_about_the_crop(form)
     if args.json:
         print_json(summary)
     else:
         timings = ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in summary["timings"].items())
         print(f"{out}: {form.n_points} points in {form.space}, stress {form.stress:.4g}; {timings}")
     return 0
+
+
+def _check_export(path: str, space: str) -> None:
+    """Refuse an --export target no viewer format fits, before the slow canonization."""
+    if Path(path).suffix.lower() not in EXPORT_EXTENSIONS:
+        raise FacescanError(f"--export {path}: give a mesh file name ending in {', '.join(EXPORT_EXTENSIONS)}")
+    if space == "s3":
+        raise FacescanError("--export writes 3-D meshes; an S^3 form has 4 coordinates per point: export an r3, s2 "
+                            "or rigid form")
+    check_output_file(path, "--export")
+
+
+def _warn_about_the_crop(form) -> None:
+    """Say so when the crop kept less of the surface than it should, or the orientation was estimated."""
+    crop = form.meta.get("crop") if isinstance(form.meta.get("crop"), dict) else {}
+    note = form.meta.get("area_note") or crop.get("area_note")
+    if note:
+        print(f"facescan: warning: {note}", file=sys.stderr)
+    orientation = form.meta.get("orientation")
+    if isinstance(orientation, dict) and orientation.get("confidence") is not None:
+        print(f"facescan: the face's orientation was estimated from the mesh (confidence "
+              f"{orientation['confidence']:.2f})", file=sys.stderr)
 
 
 def cmd_enroll(args) -> int:
@@ -186,6 +227,7 @@ def cmd_enroll(args) -> int:
     with Gallery.open(args.gallery, create=True) as gallery:
         name = gallery.check_enrollable(args.name, replace=args.replace)
         form = load_form(args.input, **_form_args(args))
+        _warn_about_the_crop(form)
         names = args.matcher or [None]
         matchers = [choose_matcher(matcher, form) for matcher in names]
         signatures = [m.signature(form) for m in matchers]
@@ -203,6 +245,7 @@ def cmd_identify(args) -> int:
     _check_input(args.input)
     with Gallery.open(args.gallery) as gallery:  # open first: a bad gallery fails before the slow part
         form = load_form(args.input, **_form_args(args))
+        _warn_about_the_crop(form)
         matcher = choose_matcher(args.matcher, form)
         ranked = gallery.identify(matcher.signature(form), matrix=_matrix_of(matcher), top=args.top)
     if args.json:

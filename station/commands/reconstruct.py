@@ -6,6 +6,8 @@ import json
 import math
 import sys
 
+from facescan.station.commands.outputs import check_output_file, clean_partials
+
 
 def register(tree):
     """Add `reconstruct` to the command tree."""
@@ -42,9 +44,11 @@ def _run_reconstruct(args) -> int:
     from facescan.acquisition.reconstruct import reconstruct
     from facescan.geometry.mesh_io import write_ply
 
+    out = check_output_file(args.out, "--out")  # before the decoding, so a bad --out costs nothing
     surface, report = reconstruct(args.capture, args.calib, patterns=args.patterns, method=args.method,
                                   frames=args.frames)
-    report["out"] = str(write_ply(surface, args.out))
+    clean_partials(out)
+    report["out"] = str(write_ply(surface, out))
     if args.json:
         json.dump(_clean(report), sys.stdout, indent=1)
         sys.stdout.write("\n")
