@@ -93,6 +93,7 @@ from facescan.recognition.basic_matchers import DiscMatcher, DiscVectorMatcher, 
 from facescan.recognition.composite_matchers import (MIN_COHORT, CohortFusionMatcher, FusionMatcher, LearnedMatcher,
                                                      RerankMatcher)
 from facescan.recognition.matcher_base import Matcher, dissimilarity_matrix
+from facescan.recognition.code_index import register_code_matchers
 from facescan.recognition.sphere_matchers import register_sphere_matchers
 
 __all__ = ["DEFAULTS", "MATCHERS", "MIN_COHORT", "RIGID_POINTS", "Matcher", "default_matcher", "dissimilarity_matrix",
@@ -130,6 +131,7 @@ MATCHERS: dict[str, Callable[..., Matcher]] = {
 }
 
 register_sphere_matchers(MATCHERS)  # the S^3 tangent-space matchers: s3-aligned, s3-disc
+register_code_matchers(MATCHERS)  # the face code alone ('code') and in front of the ICP ('shortlist')
 
 DEFAULTS = {"r3": "disc", "rigid": "rigid-lts", "s3": "s3-moments", "s2": "sh-alm"}
 
