@@ -176,6 +176,7 @@ def summarize(scores: np.ndarray, probes: list[ScanLabel], gallery: list[ScanLab
         twin_errors=int(is_twin_error.sum()),
         rank1_error_without_twins=float((wrong & ~is_twin_error).mean()),
         cmc=cmc_curve(scores, p_subj, g_subj).tolist(),
+        recall_at_10=float((match_ranks(scores, p_subj, g_subj) <= 10).mean()),  # a 10-candidate shortlist's recall
         by_strength={s: split(strengths == s) for s in _ordered(set(strengths.tolist()))},
         by_mouth={"open": split(mouth), "closed": split(~mouth)},
         errors=[dict(file=probes[i].file, subject=int(p_subj[i]), identified_as=int(impostor[i]),

@@ -22,7 +22,7 @@ from facescan import __version__
 from facescan.errors import FacescanError
 # Building the parser is all `facescan --help` does: a command module imports numpy, OpenCV or Mitsuba
 # inside its command functions, not at its top or in its `register`.
-from facescan.station.commands import (calibrate, calibration_files, demo, evaluation, reconstruct, recognition,
+from facescan.station.commands import (calibrate, calibration_files, codes, demo, evaluation, reconstruct, recognition,
                                        reports, scanner, sim, sweep)
 
 COMMAND_MODULES = (
@@ -36,6 +36,7 @@ COMMAND_MODULES = (
     calibration_files,  # calibration convert
     scanner,      # scan, stream, console, rig probe
     reports,      # report timing
+    codes,        # code train
 )
 
 GROUPS = {
@@ -44,6 +45,7 @@ GROUPS = {
     "report": "reports from run logs",
     "calibration": "calibration files: convert another tool's calibration to facescan's YAML",
     "gallery": "gallery maintenance: rebuild signatures from the stored crops",
+    "code": "the compact face code: train it on a training dataset",
 }
 
 

@@ -30,7 +30,7 @@ def test_the_tree_has_every_command():
     expected = {"sim", "sim dataset", "sim scan", "sim calib-target", "sim firmware", "canonize", "enroll", "identify",
                 "verify", "eval", "sweep", "demo", "reconstruct", "calibrate", "scan", "stream", "console", "rig",
                 "rig probe", "rig latency", "report", "report timing", "calibration", "calibration convert",
-                "gallery", "gallery rebuild"}
+                "gallery", "gallery rebuild", "code", "code train"}
     assert leaves == expected
 
 
