@@ -50,6 +50,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cv2  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from defaults import emit_json  # noqa: E402
 from facescan.acquisition.capture import simulate_capture  # noqa: E402
 from facescan.acquisition.decoding import decode  # noqa: E402
 from facescan.acquisition.patterns import parse_patterns  # noqa: E402
@@ -257,11 +259,7 @@ def main(argv=None) -> int:
             doc["slstudio_cli"] = slstudio_cli(args, work)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-    text = json.dumps(doc, indent=1)
-    print(text)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
+    emit_json(doc, args.out)
     return 0
 
 

@@ -38,6 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import cv2  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from defaults import emit_json  # noqa: E402
 from facescan.acquisition.capture import example_calibration, read_capture, simulate_capture  # noqa: E402
 from facescan.acquisition.decoding import decode  # noqa: E402
 from facescan.acquisition.patterns import default_spec, opencv_graycode_spec  # noqa: E402
@@ -156,11 +158,7 @@ def main(argv=None) -> int:
         "decode_plus_triangulate_precomputed_rays_s": result["speed"]["decode_plus_triangulate_precomputed_rays_s"],
         "load_average": os.getloadavg()[0],
     }
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
+    emit_json(result, args.out)
     return 0
 
 

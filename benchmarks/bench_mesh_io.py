@@ -22,11 +22,13 @@ merges STL's repeated vertices), OFF 0.33 / 1.28, GLB 0.17 / 0.13, VRML 2.0 0.70
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from defaults import emit_json  # noqa: E402
 
 import numpy as np
 
@@ -91,11 +93,7 @@ def main(argv=None) -> int:
             results["seconds"][name] = row
             print(name, row, file=sys.stderr)
     results["command"] = "python3 benchmarks/bench_mesh_io.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = json.dumps(results, indent=1)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-    print(text)
+    emit_json(results, args.out)
     return 0
 
 

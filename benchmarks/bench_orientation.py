@@ -34,7 +34,6 @@ one side of the face is missing).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -44,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from defaults import require_dataset, standard_dataset
+from defaults import emit_json, require_dataset, standard_dataset
 
 LANDMARKS = ("nose_tip", "sellion", "mouth_corners")
 TOLERANCE_MM = 3.0
@@ -236,11 +235,7 @@ def main(argv=None) -> int:
         results["turned_30_45"] = summarize([r for r in turned if abs(r["degrees"]) >= 30.0], "turned 30-45")
     results["wall_seconds"] = round(time.perf_counter() - start, 1)
     results["command"] = "python3 benchmarks/bench_orientation.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = json.dumps(results, indent=1)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
-    print(text)
+    emit_json(results, args.out)
     return 0
 
 

@@ -39,3 +39,15 @@ def require_dataset(folder) -> Path:
 def output_dir(benchmark: str) -> Path:
     """Default folder for one benchmark's outputs: ``out/bench/<benchmark>``."""
     return ROOT / "out" / "bench" / benchmark
+
+
+def emit_json(doc: dict, out=None) -> str:
+    """Print `doc` as indented JSON (every benchmark's output) and, with `out`, write the same text there."""
+    import json
+
+    text = json.dumps(doc, indent=1)
+    print(text)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text)
+    return text
