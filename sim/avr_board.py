@@ -138,6 +138,18 @@ def firmware_size(elf: str | Path) -> dict:
 
 # ------------------------------------------------------------------ the running board
 
+def _die_with_parent() -> None:
+    """In the harness's process: ask Linux to end it when the process that started it ends, however that ends
+    (a host killed by a signal runs no `stop`, and a board left running would hold its pty and a core)."""
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass  # not Linux: `stop` is then the only way the board ends
+
+
 class AvrBoard:
     """The firmware running on simavr behind a pty (`rig-sim`), logging its trigger edges and UART traffic.
 
@@ -166,7 +178,7 @@ class AvrBoard:
         with open(self.stderr_path, "w") as stderr:
             self.process = subprocess.Popen(
                 [str(self.build.harness), "--uart-log", str(self.uart_path), str(self.build.elf), str(self.edges_path)],
-                stdout=subprocess.PIPE, stderr=stderr, text=True)
+                stdout=subprocess.PIPE, stderr=stderr, text=True, preexec_fn=_die_with_parent)
         self.port = self._read_port(start_timeout)
 
     def _read_port(self, timeout: float) -> str:

@@ -14,6 +14,7 @@ serial:PORT --camera sim:SPOOL` reads it. The subject in view is fixed for the r
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import tempfile
 import time
@@ -316,6 +317,7 @@ def _serve_simulated_board(projector, camera, spool_dir, seconds: float) -> int:
 
     board = AvrBoard(projector)
     feeder = None
+    signal.signal(signal.SIGTERM, _exit_quietly)  # how scripts stop a server: the board is then stopped below
     try:
         if camera is not None:
             feeder = SpoolFeeder(BoardObserver(board.edges_path, board.uart_path), camera).start()
@@ -329,6 +331,10 @@ def _serve_simulated_board(projector, camera, spool_dir, seconds: float) -> int:
             feeder.stop()
         board.stop()
     return 0
+
+
+def _exit_quietly(signum, frame) -> None:
+    raise SystemExit(0)
 
 
 def _wait(seconds: float) -> None:
