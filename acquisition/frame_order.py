@@ -136,8 +136,14 @@ def _duplicate_problems(spec, s, contrast):
     v = s.here
     step = DUPLICATE_STEP * np.maximum(contrast, 1e-6)
     K = len(v)
+    # A pattern may be dark (or lit) over all the camera sees, when the object covers only part of the
+    # projector's field: equal to the black (white) frame, but no duplicate. Frames that stand in for a
+    # pattern are caught by the pattern checks (a Gray pair that is not complementary, a phase out of step).
+    references = {k for k in (spec.white_index, spec.black_index) if k >= 0}
     for a in range(K):
         for b in range(a + 1, K):
+            if (a in references) != (b in references):
+                continue
             if np.mean(np.abs(v[a] - v[b]) > step) < DUPLICATE_FRACTION:
                 out.append((f"frames {spec.describe_frame(a)} and {spec.describe_frame(b)} are the same image: a "
                             "frame was duplicated (or the camera delivered one exposure twice)", (a, b)))

@@ -67,3 +67,13 @@ def test_display_latency_options_are_checked_before_a_rig_opens(capsys):
     assert "--display-latency" in capsys.readouterr().err
     assert main(["rig", "latency", "--rig", "serial:/dev/null", "--camera", "opencv:0", "--step", "0"]) == 2
     assert "--step" in capsys.readouterr().err
+
+
+def test_a_small_capture_whose_face_sees_part_of_the_projector_reconstructs(tmp_path, capsys):
+    """A coarse Gray pattern dark over all the face sees equals the black frame there: no duplicate-frame alarm."""
+    capture = tmp_path / "small"
+    assert main(["scan", "--rig", "sim", "--resolution", "160x120", "--projector", "256x192", "--spp", "1",
+                 "--subject-seed", "3", "--out", str(capture)]) == 0
+    capsys.readouterr()
+    assert main(["reconstruct", str(capture), "--out", str(tmp_path / "small.ply"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["lit_valid_fraction"] > 0.9
