@@ -60,7 +60,8 @@ MAX_CLOUD_SPACING_MM = 4.0         # median nearest-neighbour spacing above this
 CLOUD_EDGE_FACTOR = 4.0            # a Delaunay edge longer than this many median spacings bridges a gap
 MIN_CLOUD_MESHED = 0.9             # a height field leaves at most 10 % of its points out of the triangulation
 EXTENT_SAMPLE = 5000               # points the size (for the units) is measured on
-MAX_FILE_BYTES = 2 ** 31           # larger files are refused before anything is allocated
+MAX_FILE_BYTES = 2 ** 31
+STATED_UNITS_SLACK = 3.0           # how far outside the face range a file's stated unit is still believed           # larger files are refused before anything is allocated
 _UNIT_WORDS = {"mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm", "millimetres": "mm",
                "cm": "cm", "centimeter": "cm", "centimeters": "cm", "centimetre": "cm", "centimetres": "cm",
                "m": "m", "meter": "m", "meters": "m", "metre": "m", "metres": "m",
@@ -352,12 +353,16 @@ def decide_units(extent: float, stated=None, given: str = "auto") -> tuple[str, 
     if given != "auto" or stated is not None:
         unit, how = (given, "argument") if given != "auto" else (stated, "file")
         size_mm = extent * UNIT_SCALE_MM[unit]
-        if not low <= size_mm <= high:
+        # A file's own statement is believed a factor STATED_UNITS_SLACK beyond the range: a partial scan
+        # (a nose, a cheek) is smaller than a face without being in other units; a unit slip is 10x or more.
+        slack = STATED_UNITS_SLACK if how == "file" else 1.0
+        if not low / slack <= size_mm <= high * slack:
             fits = _best_unit(extent)
             advice = f"--units {fits}" if fits else "a mesh of a face"
             said = "were given as" if how == "argument" else "states its units as"
-            raise FacescanError(f"the mesh {said} '{unit}' but spans {extent:.4g} {unit} = {size_mm:.4g} mm, and a "
-                                f"face scan spans {low:.0f}-{high:.0f} mm: the units are wrong; give {advice}")
+            size = f"{extent:.4g} mm" if unit == "mm" else f"{extent:.4g} {unit} = {size_mm:.4g} mm"
+            raise FacescanError(f"the mesh {said} '{unit}' but spans {size}, and a face scan spans "
+                                f"{low:.0f}-{high:.0f} mm: the units are wrong; give {advice}")
         return unit, how
     unit = _best_unit(extent)
     if unit is None:
