@@ -9,7 +9,7 @@ times after one warm-up canonization (numba compiles on first use; its cache mak
 processes start warm). Per stage the median over all faces x repeats is reported, wall-clock
 (``time.perf_counter``, what `canonize` records), with the process CPU time of the whole
 canonization and of each stage function run alone once per face (``time.process_time``, all
-threads: the work done, the figure to compare on a shared machine). The load average is recorded before and after: on this 2-core machine a load
+threads: the work done, the figure to compare on a shared machine). The load average is recorded before and after: on 2 cores a load
 above ~1 means other jobs took part of the cores and the wall times are inflated.
 
 --baseline-rev REV runs the same measurement, in a subprocess, with the canonization stages

@@ -289,7 +289,7 @@ def main() -> int:
     spherical.embed_s2(Dw, radius=90.0, anchor=0, iterations=3)
 
     import numba
-    result = dict(machine_note="2-core machine shared with other jobs: wall times are upper bounds; "
+    result = dict(machine_note="wall times are upper bounds when the cores are shared with other jobs; "
                                "cpu_seconds sums all threads", numba_threads=numba.get_num_threads(),
                   crop=f"ICT narrow face within {CROP_RADIUS_MM:g} mm of the nose tip, isotropic remesh",
                   load_average_start=[round(x, 2) for x in load_start])
