@@ -36,7 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.bench_identify import synthetic_codes  # noqa: E402
 from benchmarks.defaults import require_dataset, standard_dataset  # noqa: E402
 from facescan.errors import FacescanError  # noqa: E402
-from facescan.evaluation.codes import dataset_codes, gallery_split, recall_at, training_vectors  # noqa: E402
+from facescan.evaluation.codes import dataset_codes, gallery_split, training_vectors  # noqa: E402
+from facescan.evaluation.metrics import recall_at  # noqa: E402
 from facescan.evaluation.datasets import cache_code_versions  # noqa: E402
 from facescan.evaluation.metrics import summarize  # noqa: E402
 from facescan.evaluation.parallel import map_jobs  # noqa: E402

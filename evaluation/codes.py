@@ -22,7 +22,7 @@ import numpy as np
 
 from facescan.errors import FacescanError
 from facescan.evaluation.datasets import canonize_dataset, form_cache_path, load_dataset_manifest
-from facescan.evaluation.metrics import ScanLabel, match_ranks
+from facescan.evaluation.metrics import ScanLabel
 from facescan.evaluation.parallel import map_jobs
 from facescan.recognition import face_code as fc
 from facescan.recognition.verification import DEFAULT_FAR, Verifier, calibrate_verifier, verifier_path
@@ -176,11 +176,6 @@ def gallery_split(labels: list[ScanLabel], usable: np.ndarray | None = None) -> 
     gallery = [i for i, lab in enumerate(labels) if usable[i] and lab.expression == "neutral"]
     probes = [i for i, lab in enumerate(labels) if usable[i] and lab.expression != "neutral"]
     return gallery, probes
-
-
-def recall_at(scores: np.ndarray, probe_subjects, gallery_subjects, k: int) -> float:
-    """Fraction of probes whose true subject is among the `k` best gallery subjects (the shortlist's recall)."""
-    return float((match_ranks(scores, np.asarray(probe_subjects), np.asarray(gallery_subjects)) <= k).mean())
 
 
 def _main(argv=None) -> int:

@@ -23,6 +23,7 @@ from facescan.errors import FacescanError
 from facescan.recognition.scores import genuine_impostor, normalize_rows
 
 STRENGTHS = ("neutral", "mild", "moderate", "strong", "extreme")
+SHORTLIST_K = 10   # the candidates a shortlist hands to the re-ranking (`recall_at_10` in a summary)
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,11 @@ def cmc_curve(scores: np.ndarray, probe_subjects: np.ndarray, gallery_subjects: 
     return np.array([(ranks <= k).mean() for k in range(1, n_subjects + 1)])
 
 
+def recall_at(scores: np.ndarray, probe_subjects, gallery_subjects, k: int) -> float:
+    """Fraction of probes whose true subject is among the `k` best gallery subjects (a shortlist's recall)."""
+    return float((match_ranks(scores, np.asarray(probe_subjects), np.asarray(gallery_subjects)) <= k).mean())
+
+
 def nearest_impostor(scores: np.ndarray, probe_subjects: np.ndarray, gallery_subjects: np.ndarray) -> np.ndarray:
     """(P,) int: the closest gallery subject other than the probe's own."""
     per_subject, subjects = subject_scores(scores, gallery_subjects)
@@ -164,6 +170,7 @@ def summarize(scores: np.ndarray, probes: list[ScanLabel], gallery: list[ScanLab
     eer, threshold = equal_error_rate(genuine, imp)
     mouth = np.array([p.mouth_open for p in probes])
     strengths = np.array([p.strength for p in probes])
+    cmc = cmc_curve(scores, p_subj, g_subj)
     return dict(
         n_subjects=int(np.unique(g_subj).size),
         n_probes=len(probes),
@@ -175,8 +182,8 @@ def summarize(scores: np.ndarray, probes: list[ScanLabel], gallery: list[ScanLab
         rank1_error_closed=split(~mouth)["rank1_error"],
         twin_errors=int(is_twin_error.sum()),
         rank1_error_without_twins=float((wrong & ~is_twin_error).mean()),
-        cmc=cmc_curve(scores, p_subj, g_subj).tolist(),
-        recall_at_10=float((match_ranks(scores, p_subj, g_subj) <= 10).mean()),  # a 10-candidate shortlist's recall
+        cmc=cmc.tolist(),
+        recall_at_10=float(cmc[min(SHORTLIST_K, len(cmc)) - 1]),  # a 10-candidate shortlist's recall
         by_strength={s: split(strengths == s) for s in _ordered(set(strengths.tolist()))},
         by_mouth={"open": split(mouth), "closed": split(~mouth)},
         errors=[dict(file=probes[i].file, subject=int(p_subj[i]), identified_as=int(impostor[i]),

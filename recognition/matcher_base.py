@@ -57,12 +57,17 @@ class Matcher:
 
     def _check_pair(self, a: Signature, b: Signature) -> None:
         """Refuse signatures made by another matcher, or by this one with other options."""
-        for s in (a, b):
-            if s.matcher != self.name:
-                raise FacescanError(f"signature made by matcher '{s.matcher}' given to matcher '{self.name}'")
+        check_made_by(self.name, a, b)
         if a.meta.get("options") != b.meta.get("options"):
             raise FacescanError(f"'{self.name}' signatures made with different options: "
                                 f"{a.meta.get('options')} vs {b.meta.get('options')}; re-enroll with one setting")
+
+
+def check_made_by(name: str, *signatures: Signature) -> None:
+    """Refuse signatures that matcher `name` did not make (their values mean something else)."""
+    for s in signatures:
+        if s.matcher != name:
+            raise FacescanError(f"signature made by matcher '{s.matcher}' given to matcher '{name}'")
 
 
 def dissimilarity_matrix(matcher: Matcher, probes: Sequence[Signature], gallery: Sequence[Signature]) -> np.ndarray:

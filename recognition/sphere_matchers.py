@@ -30,6 +30,7 @@ import numpy as np
 
 from facescan.errors import FacescanError
 from facescan.recognition.canonical import CanonicalForm, Signature
+from facescan.recognition.matcher_base import check_made_by
 from facescan.recognition.regions import geodesic_disc, restrict_form
 
 DISC_RADIUS = 55.0  # mm, as the R^3 'disc' matcher
@@ -142,9 +143,7 @@ class TangentMatcher:
         return hit[1]
 
     def dissimilarity(self, a: Signature, b: Signature) -> float:
-        for s in (a, b):
-            if s.matcher != self.name:
-                raise FacescanError(f"signature made by matcher '{s.matcher}' given to matcher '{self.name}'")
+        check_made_by(self.name, a, b)
         if a.meta.get("radius") != b.meta.get("radius"):
             raise FacescanError(f"'{self.name}' signatures of different sphere radii ({a.meta.get('radius')} vs "
                                 f"{b.meta.get('radius')} mm); canonize every face at one radius")

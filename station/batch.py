@@ -166,7 +166,7 @@ def enroll_batch(source: str | Path, gallery, *, processes: int = 1, scheduler: 
     Parameters
     ----------
     processes : int
-        Worker processes on this machine (one pool for the whole batch); with `scheduler`,
+        Worker processes on the local host (one pool for the whole batch); with `scheduler`,
         the size of a ``"local"`` cluster.
     scheduler : str, optional
         A Dask scheduler address (``tcp://host:8786``), or ``"local"`` for a LocalCluster.

@@ -75,7 +75,7 @@ def model_scan(face_model):
 def prepared(face_model):
     """``prepared(expression="neutral", pose=None, seed=5)``: (cleaned Surface, Landmarks, truth, camera-frame
     model vertices) of a model-face scan; `pose` None is the expression's STANDARD_POSES entry. Each scan is
-    made once per session (tests share them)."""
+    made once per test run (tests share them)."""
     from facescan.recognition.clean import clean
     from facescan.recognition.landmarks import find_landmarks
 

@@ -51,13 +51,18 @@ def test_faults_are_refused_for_the_simulated_board(capsys):
     assert "--faults" in capsys.readouterr().err
 
 
-def test_scan_through_the_simulated_board_writes_a_capture_that_reconstructs(tmp_path, capsys):
+def scan_and_reconstruct(rig, resolution, projector, tmp_path, capsys) -> dict:
+    """`facescan scan` of simulated subject 3 with `rig`, then `facescan reconstruct --json`: the report."""
     capture = tmp_path / "capture"
-    assert main(["scan", "--rig", "avr", "--resolution", "320x240", "--projector", "512x384", "--spp", "1",
+    assert main(["scan", "--rig", rig, "--resolution", resolution, "--projector", projector, "--spp", "1",
                  "--subject-seed", "3", "--out", str(capture)]) == 0
     capsys.readouterr()
     assert main(["reconstruct", str(capture), "--out", str(tmp_path / "scan.ply"), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
+    return json.loads(capsys.readouterr().out)
+
+
+def test_scan_through_the_simulated_board_writes_a_capture_that_reconstructs(tmp_path, capsys):
+    report = scan_and_reconstruct("avr", "320x240", "512x384", tmp_path, capsys)
     assert report["lit_valid_fraction"] > 0.9
     assert report["median_error_mm"] < 0.5  # the capture carries its ground truth
 
@@ -71,9 +76,4 @@ def test_display_latency_options_are_checked_before_a_rig_opens(capsys):
 
 def test_a_small_capture_whose_face_sees_part_of_the_projector_reconstructs(tmp_path, capsys):
     """A coarse Gray pattern dark over all the face sees equals the black frame there: no duplicate-frame alarm."""
-    capture = tmp_path / "small"
-    assert main(["scan", "--rig", "sim", "--resolution", "160x120", "--projector", "256x192", "--spp", "1",
-                 "--subject-seed", "3", "--out", str(capture)]) == 0
-    capsys.readouterr()
-    assert main(["reconstruct", str(capture), "--out", str(tmp_path / "small.ply"), "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["lit_valid_fraction"] > 0.9
+    assert scan_and_reconstruct("sim", "160x120", "256x192", tmp_path, capsys)["lit_valid_fraction"] > 0.9
