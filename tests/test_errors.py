@@ -31,7 +31,7 @@ ERROR = "facescan: error: "
 
 
 
-# ----------------------------------------------------------------------------- helpers
+# ----------------------------------------------------------------------------- shared pieces
 def run(argv, capsys):
     code = main([str(a) for a in argv])
     out, err = capsys.readouterr()
